@@ -3,67 +3,90 @@
 
 use crate::replay::Batch;
 use burn::module::{Module, Param};
-use burn::nn::loss::{HuberLossConfig, Reduction};
 use burn::nn::{Linear, LinearConfig};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::store::ModuleRecord;
 use burn::tensor::activation::relu;
-use burn::tensor::{Bytes, Device, Int, Tensor, TensorData};
+use burn::tensor::{Bytes, Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 use shared::model::{ACTIONS, HIDDEN, INPUTS, PaperMlp, argmax};
 use thiserror::Error;
 
 /// The paper's network as a burn module: 82 → 64 ReLU → 3.
+///
+/// The first layer's bias is the last row of its weight matrix, fed by a
+/// constant 1 appended to each observation: the same function, one fewer
+/// parameter for Adam and one fewer broadcast add per update, which matter
+/// at this size (burn's cost is per operation, not per FLOP).
 #[derive(Module, Debug)]
 pub struct QNet {
     l1: Linear,
     l2: Linear,
 }
 
+/// Inputs of the first layer: the observation and the constant 1.
+const AUGMENTED: usize = INPUTS + 1;
+
 impl QNet {
     fn template(device: &Device) -> QNet {
         QNet {
-            l1: LinearConfig::new(INPUTS, HIDDEN).init(device),
+            l1: LinearConfig::new(AUGMENTED, HIDDEN)
+                .with_bias(false)
+                .init(device),
             l2: LinearConfig::new(HIDDEN, ACTIONS).init(device),
         }
     }
 
     fn from_params(p: &PaperMlp, device: &Device) -> QNet {
-        let linear = |w: &[f32], b: &[f32], d_in: usize, d_out: usize| Linear {
-            weight: Param::from_tensor(Tensor::from_data(
-                TensorData::new(w.to_vec(), [d_in, d_out]),
-                device,
-            )),
-            bias: Some(Param::from_tensor(Tensor::from_data(
-                TensorData::new(b.to_vec(), [d_out]),
-                device,
-            ))),
+        let tensor = |v: Vec<f32>, shape: Vec<usize>| {
+            Param::from_tensor(Tensor::from_data(TensorData::new(v, shape), device))
         };
         QNet {
-            l1: linear(&p.w1, &p.b1, INPUTS, HIDDEN),
-            l2: linear(&p.w2, &p.b2, HIDDEN, ACTIONS),
+            l1: Linear {
+                weight: tensor([&p.w1[..], &p.b1].concat(), vec![AUGMENTED, HIDDEN]),
+                bias: None,
+            },
+            l2: Linear {
+                weight: tensor(p.w2.clone(), vec![HIDDEN, ACTIONS]),
+                bias: Some(Param::from_tensor(Tensor::from_data(
+                    TensorData::new(p.b2.clone(), [ACTIONS]),
+                    device,
+                ))),
+            },
         }
     }
 
     fn params(&self) -> PaperMlp {
-        let values = |l: &Linear| {
-            let w = l.weight.val().into_data().try_into_vec::<f32>();
-            let b = l
+        let values = |t: Tensor<2>| t.into_data().try_into_vec::<f32>();
+        let (l1, w2, b2) = (
+            values(self.l1.weight.val()),
+            values(self.l2.weight.val()),
+            self.l2
                 .bias
                 .as_ref()
-                .map(|b| b.val().into_data().try_into_vec::<f32>());
-            match (w, b) {
-                (Ok(w), Some(Ok(b))) => (w, b),
-                _ => unreachable!("the network's parameters are f32 tensors"),
+                .map(|b| b.val().into_data().try_into_vec::<f32>()),
+        );
+        match (l1, w2, b2) {
+            (Ok(mut w1), Ok(w2), Some(Ok(b2))) => {
+                let b1 = w1.split_off(INPUTS * HIDDEN);
+                PaperMlp { w1, b1, w2, b2 }
             }
-        };
-        let (w1, b1) = values(&self.l1);
-        let (w2, b2) = values(&self.l2);
-        PaperMlp { w1, b1, w2, b2 }
+            _ => unreachable!("the network's parameters are f32 tensors"),
+        }
     }
 
+    /// Q-values of `x`, whose rows are observations followed by a 1.
     fn forward(&self, x: Tensor<2>) -> Tensor<2> {
         self.l2.forward(relu(self.l1.forward(x)))
+    }
+}
+
+/// Observations as rows with the constant 1 appended, for [`QNet::forward`].
+fn augmented(obs: &[f32], out: &mut Vec<f32>) {
+    out.clear();
+    for row in obs.chunks_exact(INPUTS) {
+        out.extend_from_slice(row);
+        out.push(1.0);
     }
 }
 
@@ -123,6 +146,7 @@ pub struct Dqn {
     updates: u64,
     targets: Vec<f32>,
     q_next: Vec<f32>,
+    grad_q: Vec<f32>,
 }
 
 impl std::fmt::Debug for Dqn {
@@ -162,6 +186,7 @@ impl Dqn {
             updates: 0,
             targets: Vec::new(),
             q_next: Vec::new(),
+            grad_q: Vec::new(),
         }
     }
 
@@ -203,17 +228,23 @@ impl Dqn {
             self.targets
                 .push(batch.rewards[i] + c.gamma * batch.not_terminal[i] * best);
         }
-        let dev = &self.device;
-        let x = Tensor::<2>::from_data(TensorData::new(batch.obs.clone(), [n, INPUTS]), dev);
-        let a = Tensor::<2, Int>::from_data(TensorData::new(batch.actions.clone(), [n, 1]), dev);
-        let y = Tensor::<2>::from_data(TensorData::new(self.targets.clone(), [n, 1]), dev);
+        let dev = self.device.clone();
+        let mut x = Vec::with_capacity(n * AUGMENTED);
+        augmented(&batch.obs, &mut x);
+        let x = Tensor::<2>::from_data(TensorData::new(x, [n, AUGMENTED]), &dev);
         let online = self.online.take().expect("present");
-        let q = online.forward(x).gather(1, a);
-        let mean_q = q.clone().mean().into_scalar::<f32>();
-        let loss = HuberLossConfig::new(c.huber_delta)
-            .init()
-            .forward(q, y, Reduction::Mean);
-        let loss_value = loss.clone().into_scalar::<f32>();
+        let q = online.forward(x);
+        // The Huber loss and its gradient with respect to Q are cheap to get
+        // by hand; handing burn only `sum(q · g)` (with g held constant) gives
+        // the same parameter gradients through a much smaller graph.
+        let q_values = q
+            .clone()
+            .into_data()
+            .try_into_vec::<f32>()
+            .expect("Q-values are f32");
+        let (loss_value, mean_q) = self.huber_gradient(batch, &q_values);
+        let g = Tensor::<2>::from_data(TensorData::new(self.grad_q.clone(), [n, ACTIONS]), &dev);
+        let loss = (q * g).sum();
         let grads = GradientsParams::from_grads(loss.backward(), &online);
         self.online = Some(self.optim.step(c.learning_rate, online, grads));
         self.updates += 1;
@@ -224,6 +255,30 @@ impl Dqn {
             loss: loss_value,
             mean_q,
         }
+    }
+
+    /// Fills `grad_q` with dL/dQ of the mean Huber loss on the taken actions
+    /// (zero elsewhere); returns the loss and the mean Q of those actions.
+    fn huber_gradient(&mut self, batch: &Batch, q: &[f32]) -> (f32, f32) {
+        let n = batch.len();
+        let delta = self.config.huber_delta;
+        let scale = 1.0 / n as f32;
+        self.grad_q.clear();
+        self.grad_q.resize(n * ACTIONS, 0.0);
+        let (mut loss, mut sum_q) = (0f64, 0f64);
+        for i in 0..n {
+            let a = usize::try_from(batch.actions[i]).expect("actions are 0..3");
+            let qa = q[i * ACTIONS + a];
+            let d = qa - self.targets[i];
+            loss += f64::from(if d.abs() <= delta {
+                0.5 * d * d
+            } else {
+                delta * (d.abs() - 0.5 * delta)
+            });
+            sum_q += f64::from(qa);
+            self.grad_q[i * ACTIONS + a] = d.clamp(-delta, delta) * scale;
+        }
+        ((loss / n as f64) as f32, (sum_q / n as f64) as f32)
     }
 
     /// Everything needed to continue exactly: online network (with its
@@ -283,6 +338,7 @@ impl Dqn {
             updates,
             targets: Vec::new(),
             q_next: Vec::new(),
+            grad_q: Vec::new(),
         })
     }
 }
@@ -332,6 +388,70 @@ mod tests {
         let net = dqn.params();
         let q = net.q_values(&batch.obs[..INPUTS]);
         assert!((q[batch.actions[0] as usize] - batch.rewards[0]).abs() < 0.5);
+    }
+
+    /// The update through burn's own Huber loss on gathered Q-values, which
+    /// the hand-made gradient replaces.
+    fn reference_update(dqn: &mut Dqn, batch: &Batch) {
+        use burn::nn::loss::{HuberLossConfig, Reduction};
+        use burn::tensor::Int;
+        let n = batch.len();
+        let dev = dqn.device.clone();
+        let mut q_next = vec![0f32; n * ACTIONS];
+        dqn.target.q_batch(&batch.next_obs, &mut q_next);
+        let y: Vec<f32> = (0..n)
+            .map(|i| {
+                let next = &q_next[i * ACTIONS..(i + 1) * ACTIONS];
+                batch.rewards[i] + dqn.config.gamma * batch.not_terminal[i] * next[argmax(next)]
+            })
+            .collect();
+        let mut x = Vec::new();
+        augmented(&batch.obs, &mut x);
+        let x = Tensor::<2>::from_data(TensorData::new(x, [n, AUGMENTED]), &dev);
+        let a = Tensor::<2, Int>::from_data(TensorData::new(batch.actions.clone(), [n, 1]), &dev);
+        let y = Tensor::<2>::from_data(TensorData::new(y, [n, 1]), &dev);
+        let online = dqn.online.take().unwrap();
+        let q = online.forward(x).gather(1, a);
+        let loss =
+            HuberLossConfig::new(dqn.config.huber_delta)
+                .init()
+                .forward(q, y, Reduction::Mean);
+        let grads = GradientsParams::from_grads(loss.backward(), &online);
+        dqn.online = Some(dqn.optim.step(dqn.config.learning_rate, online, grads));
+    }
+
+    #[test]
+    fn the_hand_made_loss_gradient_is_burns_huber_gradient() {
+        let init = PaperMlp::init(6);
+        // A large learning rate and small δ, so both Huber branches matter
+        // and any gradient difference shows in the parameters.
+        let config = DqnConfig {
+            learning_rate: 1e-2,
+            huber_delta: 0.3,
+            ..DqnConfig::default()
+        };
+        let r = replay();
+        let mut batch = Batch::default();
+        let (mut ours, mut theirs) = (Dqn::new(config, &init), Dqn::new(config, &init));
+        let mut rng = SweepRng::new(8);
+        for _ in 0..20 {
+            r.sample(64, &mut rng, &mut batch);
+            ours.update(&batch);
+            reference_update(&mut theirs, &batch);
+        }
+        let (a, b) = (ours.params().to_flat(), theirs.params().to_flat());
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max);
+        let moved = a
+            .iter()
+            .zip(init.to_flat())
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max);
+        assert!(moved > 0.05, "the networks should move: {moved}");
+        assert!(worst < 1e-5, "parameters differ by up to {worst}");
     }
 
     #[test]

@@ -7,6 +7,11 @@ pub const INPUTS: usize = OBS_LEN;
 pub const HIDDEN: usize = 64;
 pub const ACTIONS: usize = 3;
 
+/// Observations evaluated together by the batched kernel.
+const TILE: usize = 3;
+/// Hidden units summed together (half the layer).
+const HALF: usize = HIDDEN / 2;
+
 /// Parameters of the paper's MLP. Weights are input-major (`w1[i * HIDDEN + j]`
 /// connects input `i` to hidden unit `j`), as burn's `Linear` stores them;
 /// PyTorch's layout is the transpose.
@@ -61,31 +66,86 @@ impl PaperMlp {
     }
 
     /// Q-values of one observation.
-    #[inline]
     pub fn q_values(&self, obs: &[f32]) -> [f32; ACTIONS] {
-        let obs = &obs[..INPUTS];
-        let mut h = [0f32; HIDDEN];
-        h.copy_from_slice(&self.b1);
-        for (i, &x) in obs.iter().enumerate() {
-            // Most window inputs are 0 (known free) early on, and -1/1/2
-            // otherwise; skipping zeros is a cheap win.
-            if x != 0.0 {
-                let row = &self.w1[i * HIDDEN..(i + 1) * HIDDEN];
-                for (hj, &w) in h.iter_mut().zip(row) {
-                    *hj += x * w;
-                }
-            }
-        }
-        self.head(&h)
+        let mut q = [0f32; ACTIONS];
+        self.q_batch(&obs[..INPUTS], &mut q);
+        q
     }
 
     /// Q-values of `obs.len() / INPUTS` observations into `out` (3 per row).
+    ///
+    /// On x86-64 with AVX2 and FMA the same sums run eight lanes wide with
+    /// fused multiply-adds. That changes no bit: window inputs are -1, 0, 1
+    /// or 2, so each product is exact and rounding it first (as the portable
+    /// path does) is a no-op; the time input, the only other one, is always
+    /// multiplied and added separately. Every machine gets the same Q-values
+    /// and so the same greedy actions.
+    #[allow(unsafe_code)] // runtime feature dispatch, checked just before
     pub fn q_batch(&self, obs: &[f32], out: &mut [f32]) {
-        for (o, q) in obs.chunks_exact(INPUTS).zip(out.chunks_exact_mut(ACTIONS)) {
-            q.copy_from_slice(&self.q_values(o));
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU was just checked to support AVX2 and FMA.
+            unsafe { self.q_batch_fma(obs, out) };
+            return;
+        }
+        self.q_batch_portable(obs, out);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn q_batch_fma(&self, obs: &[f32], out: &mut [f32]) {
+        let mut obs = obs.chunks_exact(INPUTS);
+        let mut out = out.chunks_exact_mut(ACTIONS);
+        let mut h = [[0f32; HIDDEN]; TILE];
+        loop {
+            let xs: [&[f32]; TILE] = match [obs.next(), obs.next(), obs.next()] {
+                [Some(a), Some(b), Some(c)] => [a, b, c],
+                rest => {
+                    for x in rest.into_iter().flatten() {
+                        let mut one = [[0f32; HIDDEN]; 1];
+                        self.hidden::<1>([x], &mut one);
+                        if let Some(q) = out.next() {
+                            q.copy_from_slice(&self.head(&one[0]));
+                        }
+                    }
+                    return;
+                }
+            };
+            fma::hidden(&self.w1, &self.b1, xs, &mut h);
+            for hk in &h {
+                if let Some(q) = out.next() {
+                    q.copy_from_slice(&self.head(hk));
+                }
+            }
         }
     }
 
+    fn q_batch_portable(&self, obs: &[f32], out: &mut [f32]) {
+        for (x, q) in obs.chunks_exact(INPUTS).zip(out.chunks_exact_mut(ACTIONS)) {
+            let mut h = [[0f32; HIDDEN]; 1];
+            self.hidden::<1>([x], &mut h);
+            q.copy_from_slice(&self.head(&h[0]));
+        }
+    }
+
+    /// Hidden pre-activations of `N` observations, the portable way.
+    #[inline(always)]
+    fn hidden<const N: usize>(&self, xs: [&[f32]; N], h: &mut [[f32; HIDDEN]; N]) {
+        for (hk, x) in h.iter_mut().zip(xs) {
+            hk.copy_from_slice(&self.b1);
+            for (&xi, row) in x[..INPUTS].iter().zip(self.w1.chunks_exact(HIDDEN)) {
+                // Adding x · w for x = 0 changes no value, so skip the work.
+                if xi != 0.0 {
+                    for (hj, &w) in hk.iter_mut().zip(row) {
+                        *hj += xi * w;
+                    }
+                }
+            }
+        }
+    }
+
+    #[inline(always)]
     fn head(&self, h: &[f32; HIDDEN]) -> [f32; ACTIONS] {
         let mut q = [0f32; ACTIONS];
         q.copy_from_slice(&self.b2);
@@ -102,6 +162,65 @@ impl PaperMlp {
     /// The greedy action (ties to the lowest index, so `forward` first).
     pub fn greedy(&self, obs: &[f32]) -> usize {
         argmax(&self.q_values(obs))
+    }
+}
+
+/// The first layer with AVX2 and FMA intrinsics.
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)] // SIMD intrinsics; callers have checked the CPU features
+mod fma {
+    use super::{HALF, HIDDEN, INPUTS, TILE};
+    use crate::env::WINDOW_CELLS;
+    use std::arch::x86_64::{
+        __m256, _mm256_add_ps, _mm256_fmadd_ps, _mm256_loadu_ps, _mm256_mul_ps, _mm256_set1_ps,
+        _mm256_storeu_ps,
+    };
+
+    const LANES: usize = 8;
+    const VECS: usize = HALF / LANES;
+
+    /// Pre-activations `h[k] = b1 + x_k · w1` of TILE observations. Half the
+    /// hidden units at a time: 3 × 4 accumulators and 3 broadcasts fill the
+    /// 16 vector registers, and each weight vector is loaded once per tile.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::needless_range_loop)] // register blocking reads best with indices
+    pub(super) fn hidden(
+        w1: &[f32],
+        b1: &[f32],
+        xs: [&[f32]; TILE],
+        h: &mut [[f32; HIDDEN]; TILE],
+    ) {
+        assert!(w1.len() == INPUTS * HIDDEN && b1.len() == HIDDEN);
+        assert!(xs.iter().all(|x| x.len() >= INPUTS));
+        for lo in (0..HIDDEN).step_by(HALF) {
+            // SAFETY: every load and store below stays inside w1, b1 and h,
+            // whose lengths were checked above; the features are enabled.
+            unsafe {
+                let load = |p: &[f32], at: usize| _mm256_loadu_ps(p.as_ptr().add(at));
+                let bias: [__m256; VECS] = std::array::from_fn(|v| load(b1, lo + v * LANES));
+                let mut acc = [bias; TILE];
+                for i in 0..WINDOW_CELLS {
+                    let row = i * HIDDEN + lo;
+                    let x: [__m256; TILE] = std::array::from_fn(|k| _mm256_set1_ps(xs[k][i]));
+                    for v in 0..VECS {
+                        let w = load(w1, row + v * LANES);
+                        for k in 0..TILE {
+                            acc[k][v] = _mm256_fmadd_ps(x[k], w, acc[k][v]);
+                        }
+                    }
+                }
+                // The time input is not a small integer: no fusing here.
+                let row = WINDOW_CELLS * HIDDEN + lo;
+                for k in 0..TILE {
+                    let x = _mm256_set1_ps(xs[k][WINDOW_CELLS]);
+                    for v in 0..VECS {
+                        let w = load(w1, row + v * LANES);
+                        let sum = _mm256_add_ps(acc[k][v], _mm256_mul_ps(x, w));
+                        _mm256_storeu_ps(h[k].as_mut_ptr().add(lo + v * LANES), sum);
+                    }
+                }
+            }
+        }
     }
 }
 
@@ -156,5 +275,34 @@ mod tests {
         assert_eq!(out[3..6], net.q_values(&other)[..]);
         assert_eq!(out[6..], q[..]);
         assert_eq!(argmax(&[1.0, 1.0, 0.5]), 0);
+    }
+
+    #[test]
+    fn every_path_gives_the_same_bits() {
+        let mut rng = SweepRng::new(9);
+        for seed in 0..4 {
+            let mut net = PaperMlp::init(seed);
+            // Biases too, so that no path gets a zero start for free.
+            net.b1
+                .iter_mut()
+                .for_each(|b| *b = rng.unit_f64() as f32 - 0.5);
+            for n in [1, 2, 3, 4, 5, 7, 64] {
+                let obs: Vec<f32> = (0..n * INPUTS)
+                    .map(|i| {
+                        if i % INPUTS == INPUTS - 1 {
+                            rng.unit_f64() as f32
+                        } else {
+                            [-1.0, 0.0, 1.0, 2.0][rng.below(4) as usize]
+                        }
+                    })
+                    .collect();
+                let mut fast = vec![0f32; n * ACTIONS];
+                let mut portable = vec![0f32; n * ACTIONS];
+                net.q_batch(&obs, &mut fast);
+                net.q_batch_portable(&obs, &mut portable);
+                let bits = |v: &[f32]| v.iter().map(|q| q.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&fast), bits(&portable), "seed {seed}, batch {n}");
+            }
+        }
     }
 }
