@@ -1,11 +1,18 @@
 //! Rollouts: running agents on rooms, many episodes at once, reproducibly.
 //!
 //! The actor side of sweep: the evaluation pool that every command uses to
-//! roll out agents, and the ε-greedy rollouts of the Q-network that feed the
-//! learner with transitions.
+//! roll out agents, the ε-greedy rollouts of the Q-network that feed the
+//! learner with transitions, and the actor process that streams them to a
+//! learner over gRPC or shared memory.
 
+pub mod link;
 pub mod pool;
+pub mod process;
 pub mod rollout;
+pub mod shm;
+pub mod sink;
+pub mod wire;
 
 pub use pool::{EpisodeJob, run_pool};
+pub use process::{ActorArgs, ActorError, ActorTransport};
 pub use rollout::{EpisodeReport, RolloutConfig, VecRollout};

@@ -30,6 +30,12 @@ pub enum Command {
     Render(RenderArgs),
     /// Draw a training run's figures (coverage, collisions, ε, loss) as SVG.
     Plot(crate::plot::PlotArgs),
+    /// Run the learner alone, for actors started elsewhere (`sweep actor`).
+    Learner(crate::train::LearnerArgs),
+    /// Run one actor process for a learner.
+    Actor(actor::ActorArgs),
+    /// Print a learner's counters, per actor, live.
+    Status(crate::status::StatusArgs),
 }
 
 /// Exit status for bad configuration or arguments (sysexits' EX_USAGE).
@@ -82,6 +88,12 @@ pub fn main() -> ExitCode {
         Command::Room(args) => room_cmd::run(args),
         Command::Render(args) => render::run(args),
         Command::Plot(args) => crate::plot::run(args),
+        Command::Learner(args) => crate::train::run_learner(args),
+        Command::Actor(args) => {
+            let stop = actor::process::stop_signals(args);
+            actor::process::run(args, &stop).map_err(anyhow::Error::from)
+        }
+        Command::Status(args) => crate::status::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -15,4 +15,7 @@ pub mod render;
 pub mod replay;
 pub mod report;
 pub mod room_cmd;
+pub mod serve;
+pub mod status;
+pub mod supervise;
 pub mod train;

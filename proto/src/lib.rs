@@ -1,5 +1,13 @@
-//! The `sweep.v1` wire protocol between actors, the learner and policy clients.
-//!
-//! Empty for now: the protocol (`.proto` files compiled with tonic-prost-build and
-//! protox) arrives with the distributed-actors work. The crate exists so that the
-//! workspace already has the shape the rest of the system is planned around.
+//! The `sweep.v1` wire protocol between actors, the learner and policy clients:
+//! the `.proto` files in `proto/sweep/v1/`, compiled to tonic and prost code.
+
+#![allow(missing_debug_implementations, unused_qualifications, clippy::all)]
+
+/// The generated `sweep.v1` messages, clients and servers.
+pub mod v1 {
+    tonic::include_proto!("sweep.v1");
+}
+
+/// The encoded descriptor set of `sweep.v1`, for server reflection.
+pub const FILE_DESCRIPTOR_SET: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/sweep_descriptor.bin"));

@@ -59,6 +59,15 @@ pub enum View {
     Allocentric,
 }
 
+impl View {
+    pub fn name(self) -> &'static str {
+        match self {
+            View::Egocentric => "egocentric",
+            View::Allocentric => "allocentric",
+        }
+    }
+}
+
 impl std::str::FromStr for View {
     type Err = String;
     fn from_str(s: &str) -> Result<View, String> {

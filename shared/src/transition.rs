@@ -49,6 +49,122 @@ fn write_flat(window: &[i8; WINDOW_CELLS], time: f32, out: &mut [f32]) {
     out[WINDOW_CELLS] = time;
 }
 
+/// Version of the packed byte layout below (and of the `#[repr(C)]` record).
+pub const LAYOUT_VERSION: u32 = 1;
+/// Bytes per packed transition.
+pub const PACKED_SIZE: usize = 176;
+
+/// Why bytes are not a transition.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DecodeError {
+    #[error("{len} bytes is not a whole number of {PACKED_SIZE}-byte transitions")]
+    Length { len: usize },
+    #[error("transition {index}: {field} is {value}, {expected}")]
+    Field {
+        index: usize,
+        field: &'static str,
+        value: String,
+        expected: &'static str,
+    },
+}
+
+impl Transition {
+    /// Appends the little-endian packed form (the wire layout documented in
+    /// `proto/sweep/v1/learner.proto`).
+    pub fn pack_into(&self, out: &mut Vec<u8>) {
+        out.extend(self.window.iter().map(|&c| c as u8));
+        out.extend(self.next_window.iter().map(|&c| c as u8));
+        out.push(self.action);
+        out.push(self.flags);
+        out.extend_from_slice(&self.time.to_le_bytes());
+        out.extend_from_slice(&self.next_time.to_le_bytes());
+        out.extend_from_slice(&self.reward.to_le_bytes());
+    }
+
+    /// The transitions packed in `bytes`, each checked: cells in -1..=2, an
+    /// action below 3, known flags, times in [0, 1] and a finite reward.
+    pub fn unpack_all(bytes: &[u8], out: &mut Vec<Transition>) -> Result<(), DecodeError> {
+        if !bytes.len().is_multiple_of(PACKED_SIZE) {
+            return Err(DecodeError::Length { len: bytes.len() });
+        }
+        out.reserve(bytes.len() / PACKED_SIZE);
+        for (index, b) in bytes.chunks_exact(PACKED_SIZE).enumerate() {
+            out.push(Self::unpack(b, index)?);
+        }
+        Ok(())
+    }
+
+    fn unpack(b: &[u8], index: usize) -> Result<Transition, DecodeError> {
+        let bad = |field, value: String, expected| DecodeError::Field {
+            index,
+            field,
+            value,
+            expected,
+        };
+        let cells = |at: usize, field| -> Result<[i8; WINDOW_CELLS], DecodeError> {
+            let mut w = [0i8; WINDOW_CELLS];
+            for (dst, &src) in w.iter_mut().zip(&b[at..at + WINDOW_CELLS]) {
+                *dst = src as i8;
+                if !(-1..=2).contains(dst) {
+                    return Err(bad(field, dst.to_string(), "expected a cell in -1..=2"));
+                }
+            }
+            Ok(w)
+        };
+        let f32_at = |at: usize| f32::from_le_bytes([b[at], b[at + 1], b[at + 2], b[at + 3]]);
+        let t = Transition {
+            window: cells(0, "window")?,
+            next_window: cells(WINDOW_CELLS, "next_window")?,
+            action: b[162],
+            flags: b[163],
+            time: f32_at(164),
+            next_time: f32_at(168),
+            reward: f32_at(172),
+        };
+        t.check(index)?;
+        Ok(t)
+    }
+
+    /// Checks the fields of a transition that arrived from elsewhere.
+    pub fn check(&self, index: usize) -> Result<(), DecodeError> {
+        let t = self;
+        let bad = |field, value: String, expected| DecodeError::Field {
+            index,
+            field,
+            value,
+            expected,
+        };
+        for (field, w) in [("window", &t.window), ("next_window", &t.next_window)] {
+            if let Some(c) = w.iter().find(|c| !(-1..=2).contains(*c)) {
+                return Err(bad(field, c.to_string(), "expected a cell in -1..=2"));
+            }
+        }
+        if usize::from(t.action) >= crate::Action::ALL.len() {
+            return Err(bad("action", t.action.to_string(), "expected 0, 1 or 2"));
+        }
+        if t.flags & !(Self::TERMINAL | Self::TRUNCATED) != 0 {
+            return Err(bad(
+                "flags",
+                t.flags.to_string(),
+                "expected bits 0 and 1 only",
+            ));
+        }
+        for (field, v) in [("time", t.time), ("next_time", t.next_time)] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(bad(field, v.to_string(), "expected a number in [0, 1]"));
+            }
+        }
+        if !t.reward.is_finite() {
+            return Err(bad(
+                "reward",
+                t.reward.to_string(),
+                "expected a finite number",
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// The packed observation of `env` now, in `view`.
 pub fn packed_obs(env: &Env, view: View) -> ([i8; WINDOW_CELLS], f32) {
     let mut w = [0i8; WINDOW_CELLS];
@@ -82,6 +198,48 @@ mod tests {
         env.observe(View::Egocentric, &mut b);
         assert_eq!(a, b);
         assert!(t.truncated() && !t.terminal());
-        assert_eq!(size_of::<Transition>(), 176);
+        assert_eq!(size_of::<Transition>(), PACKED_SIZE);
+        let mut bytes = Vec::new();
+        t.pack_into(&mut bytes);
+        let mut back = Vec::new();
+        Transition::unpack_all(&bytes, &mut back).unwrap();
+        assert_eq!(back, [t]);
+    }
+
+    #[test]
+    fn bad_bytes_are_refused_with_the_field() {
+        let t = Transition {
+            window: [1; WINDOW_CELLS],
+            next_window: [0; WINDOW_CELLS],
+            action: 2,
+            flags: 0,
+            time: 0.5,
+            next_time: 0.6,
+            reward: -1.0,
+        };
+        let mut good = Vec::new();
+        t.pack_into(&mut good);
+        t.pack_into(&mut good);
+        let err = |bytes: &[u8]| {
+            Transition::unpack_all(bytes, &mut Vec::new())
+                .unwrap_err()
+                .to_string()
+        };
+        assert!(err(&good[..200]).contains("200 bytes"));
+        let mut b = good.clone();
+        b[PACKED_SIZE + 5] = 7;
+        assert_eq!(
+            err(&b),
+            "transition 1: window is 7, expected a cell in -1..=2"
+        );
+        let mut b = good.clone();
+        b[162] = 3;
+        assert!(err(&b).contains("action is 3"));
+        let mut b = good.clone();
+        b[164..168].copy_from_slice(&f32::NAN.to_le_bytes());
+        assert!(err(&b).contains("time is NaN"));
+        let mut b = good.clone();
+        b[172..176].copy_from_slice(&f32::INFINITY.to_le_bytes());
+        assert!(err(&b).contains("reward is inf"));
     }
 }

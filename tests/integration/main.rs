@@ -1,5 +1,6 @@
 //! Process-spanning tests: they run the real `sweep` binary.
 
+mod actors;
 mod eval;
 mod pictures;
 mod train;

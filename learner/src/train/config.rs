@@ -8,6 +8,33 @@ use shared::View;
 use shared::epsilon::Sinusoidal;
 use std::path::PathBuf;
 
+/// How transitions travel from actors to the learner.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Transport {
+    /// iceoryx2 shared memory, actors on this host.
+    Shm,
+    /// gRPC, actors anywhere.
+    Grpc,
+    /// One actor thread inside the learner process.
+    Thread,
+}
+
+impl Transport {
+    pub fn name(self) -> &'static str {
+        match self {
+            Transport::Shm => "shm",
+            Transport::Grpc => "grpc",
+            Transport::Thread => "thread",
+        }
+    }
+}
+
+/// Actor processes by default: one per core but the learner's, at least one.
+pub fn default_actors() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get().saturating_sub(1).max(1))
+}
+
 /// `sweep train` flags, as typed; unset ones come from `--config`, then the preset.
 #[derive(Debug, Clone, Default, Args)]
 pub struct TrainArgs {
@@ -17,9 +44,17 @@ pub struct TrainArgs {
     /// Training episodes X (the ε schedule spans them) [paper: 10000].
     #[arg(long)]
     pub episodes: Option<u64>,
-    /// Environments stepped together, each running its own episodes [default: 8].
+    /// Actor processes to start [default: cores - 1, at least 1; 0 waits for
+    /// actors started elsewhere].
     #[arg(long)]
     pub actors: Option<usize>,
+    /// How actors send transitions: shm (iceoryx2, this host), grpc, or thread
+    /// (one actor thread inside this process) [default: shm].
+    #[arg(long)]
+    pub transport: Option<Transport>,
+    /// Environments each actor steps together, each running its own episodes [default: 8].
+    #[arg(long)]
+    pub envs: Option<usize>,
     /// Seed of everything random in the run.
     #[arg(long)]
     pub seed: Option<u64>,
@@ -38,6 +73,10 @@ pub struct TrainArgs {
     /// Stop (as if interrupted) once this many episodes are done.
     #[arg(long)]
     pub stop_after: Option<u64>,
+    /// Where the learner serves gRPC for its actors [default: 127.0.0.1 on a
+    /// free port].
+    #[arg(long)]
+    pub listen: Option<String>,
     /// A TOML file with any field of the resolved configuration.
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -50,8 +89,11 @@ pub struct TrainConfig {
     pub preset: String,
     pub seed: u64,
     pub episodes: u64,
-    /// Environments stepped together.
+    /// Actor processes the learner starts (0: only actors started elsewhere).
     pub actors: usize,
+    pub transport: Transport,
+    /// Environments each actor steps together.
+    pub envs: usize,
     pub deterministic: bool,
     pub view: View,
     pub max_steps: u32,
@@ -82,7 +124,9 @@ impl TrainConfig {
             preset: "paper".into(),
             seed: 0,
             episodes: 10_000,
-            actors: 8,
+            actors: default_actors(),
+            transport: Transport::Shm,
+            envs: 8,
             deterministic: false,
             view: View::Egocentric,
             max_steps: shared::env::DEFAULT_MAX_STEPS,
@@ -112,8 +156,11 @@ impl TrainConfig {
         if self.episodes == 0 {
             return bad("episodes must be at least 1".into());
         }
-        if self.actors == 0 {
-            return bad("actors must be at least 1".into());
+        if self.envs == 0 {
+            return bad("envs must be at least 1".into());
+        }
+        if self.transport == Transport::Thread && self.actors != 1 {
+            return bad("the thread transport runs exactly one actor: --actors 1".into());
         }
         if self.batch_size == 0 || self.replay_capacity < self.batch_size {
             return bad("the replay buffer must hold at least one batch".into());
@@ -132,6 +179,8 @@ struct TrainFile {
     seed: Option<u64>,
     episodes: Option<u64>,
     actors: Option<usize>,
+    transport: Option<Transport>,
+    envs: Option<usize>,
     deterministic: Option<bool>,
     view: Option<View>,
     max_steps: Option<u32>,
@@ -159,6 +208,8 @@ impl TrainArgs {
                 seed,
                 episodes,
                 actors,
+                transport,
+                envs,
                 deterministic,
                 view,
                 max_steps,
@@ -182,6 +233,12 @@ impl TrainArgs {
         if let Some(v) = self.actors {
             c.actors = v;
         }
+        if let Some(v) = self.transport {
+            c.transport = v;
+        }
+        if let Some(v) = self.envs {
+            c.envs = v;
+        }
         if let Some(v) = self.view {
             c.view = v;
         }
@@ -189,6 +246,11 @@ impl TrainArgs {
             c.deterministic = true;
         }
         if c.deterministic {
+            // Lock-step needs the environment inside the learner's loop.
+            c.envs = 1;
+            c.actors = 1;
+            c.transport = Transport::Thread;
+        } else if c.transport == Transport::Thread {
             c.actors = 1;
         }
         // The schedule spans the run: X is the episode count.
@@ -219,7 +281,7 @@ mod tests {
         assert_eq!(c.epsilon.episodes, 70);
         assert_eq!(c.batch_size, 32);
         assert!(c.dqn.double);
-        assert_eq!(c.actors, 1);
+        assert_eq!((c.actors, c.envs, c.transport), (1, 1, Transport::Thread));
         let text = toml::to_string(&c).unwrap();
         let back: TrainConfig = toml::from_str(&text).unwrap();
         assert_eq!(back, c);

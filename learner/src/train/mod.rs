@@ -1,9 +1,10 @@
 //! `sweep train`: the paper's DQN, trained on generated rooms.
 //!
-//! One process for now: an actor thread steps K environments (the actors'
-//! vectorised rollouts) and streams transitions to the learner over a bounded
-//! channel, reading back the weights and ε the learner publishes; the learner
-//! trains the configured number of samples per inserted transition. A run directory holds
+//! Actors are processes (`remote`: over shared memory or gRPC) or, with
+//! `--transport thread`, one thread that steps K environments and streams
+//! transitions over a bounded channel, reading back the weights and ε the
+//! learner publishes; the learner trains the configured number of samples per
+//! inserted transition. A run directory holds
 //! `config.toml` (the resolved configuration), `metrics.jsonl` and
 //! `checkpoints/` (`initial`, `e1` … `en` at the ε troughs, periodic `ep-N`,
 //! `final`, and `resume.state` to continue with `--resume`).
@@ -15,9 +16,10 @@
 //! progress, and the resume state is saved only when the run stops or ends.
 
 mod config;
+mod remote;
 mod state;
 
-pub use config::{TrainArgs, TrainConfig};
+pub use config::{TrainArgs, TrainConfig, Transport, default_actors};
 pub use state::{Counters, RunState, StateError, StateRef};
 
 use crate::agent_spec::WEIGHTS_FILE;
@@ -75,7 +77,7 @@ struct Run {
 impl Run {
     fn rollout_config(c: &TrainConfig) -> RolloutConfig {
         RolloutConfig {
-            envs: c.actors,
+            envs: c.envs,
             max_steps: c.max_steps,
             view: c.view,
             seed: derive_seed(c.seed, &[0x726f_6c6c]),
@@ -170,6 +172,16 @@ impl Run {
         Ok(())
     }
 
+    /// The run's identity for actors: stable across `--resume`.
+    fn run_id(&self) -> String {
+        let dir = std::fs::canonicalize(&self.dir).unwrap_or_else(|_| self.dir.clone());
+        let hash = actor::wire::fnv1a(&[
+            dir.to_string_lossy().as_bytes(),
+            &self.config.seed.to_le_bytes(),
+        ]);
+        format!("{}-{:08x}", self.config.preset, hash as u32)
+    }
+
     fn checkpoint(&self, name: &str) -> anyhow::Result<()> {
         let net = self.dqn.params();
         let note = json!({
@@ -187,6 +199,24 @@ impl Run {
             &note,
         )
     }
+}
+
+/// `sweep learner` flags: training flags, for actors started elsewhere.
+#[derive(Debug, Clone, clap::Args)]
+pub struct LearnerArgs {
+    #[command(flatten)]
+    pub train: TrainArgs,
+}
+
+/// `sweep learner`: `sweep train` that listens on a known address and
+/// starts no actors unless asked.
+pub fn run_learner(args: &LearnerArgs) -> anyhow::Result<()> {
+    let mut train = args.train.clone();
+    train.listen.get_or_insert_with(|| "127.0.0.1:50051".into());
+    train.actors.get_or_insert(0);
+    train.transport.get_or_insert(Transport::Grpc);
+    check_resume_args(&train)?;
+    run(&train)
 }
 
 /// `sweep train`.
@@ -219,7 +249,14 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
             tracing::warn!("cannot catch SIGINT/SIGTERM: {e}");
         }
     }
-    let stopped = train(&mut run, &stop, args.stop_after)?;
+    let remote = remote::Remote {
+        listen: args
+            .listen
+            .clone()
+            .unwrap_or_else(|| "127.0.0.1:0".to_string()),
+        spawn: run.config.actors,
+    };
+    let stopped = train(&mut run, &stop, args.stop_after, &remote)?;
     run.save_state()?;
     if stopped {
         eprintln!(
@@ -343,12 +380,19 @@ fn stop_wanted(run: &Run, stop: &AtomicBool, stop_after: Option<u64>) -> bool {
 }
 
 /// The training loop; returns whether it stopped early.
-fn train(run: &mut Run, stop: &AtomicBool, stop_after: Option<u64>) -> anyhow::Result<bool> {
+fn train(
+    run: &mut Run,
+    stop: &AtomicBool,
+    stop_after: Option<u64>,
+    remote: &remote::Remote,
+) -> anyhow::Result<bool> {
     let mut lp = Loop::new(run);
     let stopped = if run.config.deterministic {
         lock_step(run, &mut lp, stop, stop_after)?
-    } else {
+    } else if run.config.transport == Transport::Thread {
         with_actor_thread(run, &mut lp, stop, stop_after)?
+    } else {
+        remote::with_actor_processes(run, &mut lp, stop, stop_after, remote)?
     };
     if stopped {
         lp.bar.abandon();
@@ -366,7 +410,7 @@ fn lock_step(
     stop: &AtomicBool,
     stop_after: Option<u64>,
 ) -> anyhow::Result<bool> {
-    let mut transitions = Vec::with_capacity(run.config.actors);
+    let mut transitions = Vec::with_capacity(run.config.envs);
     let mut finished = Vec::new();
     while run.counters.episodes < run.config.episodes {
         if stop_wanted(run, stop, stop_after) && run.rollout.at_episode_starts() {

@@ -1,0 +1,31 @@
+//! `sweep-actor`: one actor process, for learners started elsewhere.
+
+use clap::Parser;
+use std::process::ExitCode;
+use tracing_subscriber::EnvFilter;
+
+/// An actor for a sweep learner: steps environments with the learner's
+/// latest weights and streams the transitions back.
+#[derive(Debug, Parser)]
+#[command(name = "sweep-actor", version)]
+struct Cli {
+    #[command(flatten)]
+    args: actor::ActorArgs,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("warn"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+    let stop = actor::process::stop_signals(&cli.args);
+    match actor::process::run(&cli.args, &stop) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

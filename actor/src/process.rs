@@ -1,0 +1,281 @@
+//! An actor process: register with the learner, follow its weights, step K
+//! environments ε-greedily and stream the transitions, reconnecting with
+//! backoff when the learner goes away.
+
+use crate::link::{self, LinkError, PolicyCell, Registration};
+use crate::sink::{GrpcSink, OutBatch, Sink, SinkError};
+use crate::{EpisodeReport, RolloutConfig, VecRollout};
+use shared::View;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+use thiserror::Error;
+
+/// How transitions leave this actor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ActorTransport {
+    /// iceoryx2 shared memory (the learner must be on this host).
+    Shm,
+    /// The gRPC stream.
+    Grpc,
+}
+
+impl ActorTransport {
+    pub fn name(self) -> &'static str {
+        match self {
+            ActorTransport::Shm => "shm",
+            ActorTransport::Grpc => "grpc",
+        }
+    }
+}
+
+/// `sweep actor` / `sweep-actor` flags.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ActorArgs {
+    /// The learner's gRPC address (registration and weights travel over it
+    /// whatever the transport).
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    pub learner: String,
+    /// How to send transitions.
+    #[arg(long, value_enum, default_value = "grpc")]
+    pub transport: ActorTransport,
+    /// Join only this run (by id); default: the learner's run.
+    #[arg(long, default_value = "")]
+    pub run_id: String,
+    /// Insist on this many environments (registration fails if the learner
+    /// wants another number); default: the learner's.
+    #[arg(long)]
+    pub envs: Option<u32>,
+    /// Insist on this observation view.
+    #[arg(long)]
+    pub view: Option<View>,
+    /// A name for the learner's counters [default: host:pid].
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Keep trying to reach a missing learner this long, in seconds.
+    #[arg(long, default_value_t = 300)]
+    pub retry_for: u64,
+    /// Stop when stdin closes (set by the learner for the actors it starts,
+    /// so that none outlives it).
+    #[arg(long, hide = true)]
+    pub exit_with_stdin: bool,
+}
+
+/// Sets `stop` on SIGINT/SIGTERM and, if asked, when stdin closes.
+pub fn stop_signals(args: &ActorArgs) -> Arc<AtomicBool> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    if let Err(e) = ctrlc::set_handler(move || s.store(true, Ordering::SeqCst)) {
+        tracing::warn!("cannot catch SIGINT/SIGTERM: {e}");
+    }
+    if args.exit_with_stdin {
+        let s = stop.clone();
+        std::thread::spawn(move || {
+            let mut sink = Vec::new();
+            let _ = std::io::Read::read_to_end(&mut std::io::stdin(), &mut sink);
+            s.store(true, Ordering::SeqCst);
+        });
+    }
+    stop
+}
+
+#[derive(Debug, Error)]
+pub enum ActorError {
+    #[error(transparent)]
+    Link(#[from] LinkError),
+    #[error("the shared-memory transport: {0}")]
+    Shm(String),
+    #[error("cannot start the async runtime: {0}")]
+    Runtime(#[from] std::io::Error),
+}
+
+/// What one registration session sent: printed as a JSON line on stdout when
+/// it ends, so that a supervisor (and tests) can check the learner's counts.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct SessionSummary {
+    pub actor_id: u32,
+    pub run_id: String,
+    pub transport: &'static str,
+    pub sent_transitions: u64,
+    pub sent_batches: u64,
+    pub episodes: u64,
+    pub ended: &'static str,
+}
+
+impl SessionSummary {
+    pub fn json(&self) -> String {
+        format!(
+            "{{\"kind\":\"actor_session\",\"actor_id\":{},\"run_id\":{:?},\"transport\":\"{}\",\"sent_transitions\":{},\"sent_batches\":{},\"episodes\":{},\"ended\":\"{}\"}}",
+            self.actor_id,
+            self.run_id,
+            self.transport,
+            self.sent_transitions,
+            self.sent_batches,
+            self.episodes,
+            self.ended
+        )
+    }
+}
+
+enum Ended {
+    RunOver,
+    Stopped,
+    Lost(String),
+}
+
+/// Runs the actor until the run is over or `stop` is set; reconnects when
+/// the learner goes away, and gives up after `--retry-for` without one.
+pub fn run(args: &ActorArgs, stop: &Arc<AtomicBool>) -> Result<(), ActorError> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .thread_name("actor-io")
+        .enable_all()
+        .build()?;
+    let reg = Registration {
+        run_id: args.run_id.clone(),
+        name: args.name.clone().unwrap_or_else(default_name),
+        transport: args.transport.name(),
+        view: args.view,
+        envs: args.envs,
+        max_steps: None,
+    };
+    let stopped = || stop.load(Ordering::SeqCst);
+    loop {
+        let retry = Duration::from_secs(args.retry_for);
+        let (client, r) = match rt.block_on(link::register(&args.learner, &reg, retry, &stopped)) {
+            Ok(ok) => ok,
+            Err(LinkError::GaveUp { .. }) if stopped() => return Ok(()),
+            Err(e) => return Err(e.into()),
+        };
+        tracing::info!(actor_id = r.actor_id, run = %r.run_id, envs = r.envs, "registered");
+        let cell = Arc::new(PolicyCell::default());
+        rt.spawn(link::follow_weights(
+            client.clone(),
+            r.actor_id,
+            cell.clone(),
+        ));
+        let sink: Box<dyn Sink> = match args.transport {
+            ActorTransport::Grpc => Box::new(GrpcSink::open(&rt, client, r.actor_id)),
+            ActorTransport::Shm => Box::new(
+                crate::shm::ShmSink::open(&r, cell.clone())
+                    .map_err(|e| ActorError::Shm(e.to_string()))?,
+            ),
+        };
+        let mut summary = SessionSummary {
+            actor_id: r.actor_id,
+            run_id: r.run_id.clone(),
+            transport: args.transport.name(),
+            ..SessionSummary::default()
+        };
+        let ended = session(&r, &cell, sink, stop, &mut summary);
+        summary.ended = match &ended {
+            Ended::RunOver => "run_over",
+            Ended::Stopped => "stopped",
+            Ended::Lost(_) => "lost",
+        };
+        println!("{}", summary.json());
+        match ended {
+            Ended::RunOver | Ended::Stopped => return Ok(()),
+            Ended::Lost(why) => {
+                tracing::warn!(%why, "lost the learner; reconnecting");
+            }
+        }
+    }
+}
+
+fn default_name() -> String {
+    let host = std::fs::read_to_string("/etc/hostname")
+        .map(|h| h.trim().to_string())
+        .unwrap_or_else(|_| "actor".into());
+    format!("{host}:{}", std::process::id())
+}
+
+/// One registration: steps and streams until the run ends, the actor is
+/// stopped, or the link breaks.
+fn session(
+    r: &proto::v1::RegisterResponse,
+    cell: &PolicyCell,
+    mut sink: Box<dyn Sink>,
+    stop: &AtomicBool,
+    summary: &mut SessionSummary,
+) -> Ended {
+    let view = match r.view.parse::<View>() {
+        Ok(v) => v,
+        Err(e) => return Ended::Lost(format!("the learner's view: {e}")),
+    };
+    // Wait for the first weights: acting before them would waste episodes.
+    let start = Instant::now();
+    let mut policy = loop {
+        if let Some(p) = cell.get() {
+            break p;
+        }
+        if let Some(why) = cell.lost() {
+            return Ended::Lost(why);
+        }
+        if stop.load(Ordering::SeqCst) {
+            return finish(sink, Ended::Stopped);
+        }
+        if start.elapsed() > Duration::from_secs(30) {
+            return Ended::Lost("no weights within 30 s".into());
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    };
+    let mut rollout = VecRollout::new(RolloutConfig {
+        envs: r.envs.max(1) as usize,
+        max_steps: r.max_steps,
+        view,
+        seed: r.seed,
+    });
+    let batch = (r.batch_size.max(1) as usize).max(r.envs as usize);
+    let mut transitions = Vec::with_capacity(batch + r.envs as usize);
+    let mut episodes: Vec<EpisodeReport> = Vec::new();
+    let mut oldest = u64::MAX;
+    loop {
+        if stop.load(Ordering::SeqCst) {
+            return finish(sink, Ended::Stopped);
+        }
+        if let Some(why) = cell.lost() {
+            return Ended::Lost(why);
+        }
+        if let Some(p) = cell.get() {
+            policy = p;
+        }
+        if policy.run_over {
+            return finish(sink, Ended::RunOver);
+        }
+        oldest = oldest.min(policy.version);
+        rollout.step(
+            &policy.net,
+            policy.version,
+            policy.epsilon,
+            &mut transitions,
+            &mut episodes,
+        );
+        if transitions.len() >= batch {
+            let out = OutBatch {
+                seq: summary.sent_batches,
+                weights_version: oldest,
+                transitions: &transitions,
+                episodes: &episodes,
+            };
+            match sink.send(&out) {
+                Ok(()) => {
+                    summary.sent_batches += 1;
+                    summary.sent_transitions += transitions.len() as u64;
+                    summary.episodes += episodes.len() as u64;
+                }
+                Err(SinkError::Gone(why)) => return Ended::Lost(why),
+            }
+            transitions.clear();
+            episodes.clear();
+            oldest = u64::MAX;
+        }
+    }
+}
+
+fn finish(sink: Box<dyn Sink>, ended: Ended) -> Ended {
+    match sink.finish() {
+        Ok(()) => ended,
+        Err(SinkError::Gone(why)) => Ended::Lost(why),
+    }
+}

@@ -1,0 +1,116 @@
+//! Where an actor's transition batches go: the gRPC client stream here, the
+//! shared-memory publisher in `shm`.
+
+use crate::EpisodeReport;
+use crate::wire::episode_to_wire;
+use proto::v1;
+use proto::v1::learner_client::LearnerClient;
+use shared::transition::{LAYOUT_VERSION, PACKED_SIZE, Transition};
+use thiserror::Error;
+use tokio::sync::mpsc;
+use tonic::transport::Channel;
+
+#[derive(Debug, Error)]
+pub enum SinkError {
+    #[error("the learner is gone: {0}")]
+    Gone(String),
+}
+
+/// One batch as the rollout loop hands it over.
+#[derive(Debug)]
+pub struct OutBatch<'a> {
+    pub seq: u64,
+    /// The oldest weights version that acted in the batch.
+    pub weights_version: u64,
+    pub transitions: &'a [Transition],
+    pub episodes: &'a [EpisodeReport],
+}
+
+pub trait Sink {
+    /// Hands over one batch, waiting while the learner is behind (so the
+    /// learner's replay ratio holds); an error means the learner is gone.
+    fn send(&mut self, batch: &OutBatch<'_>) -> Result<(), SinkError>;
+    /// Ends the stream and waits until the learner has taken all of it.
+    fn finish(self: Box<Self>) -> Result<(), SinkError>;
+}
+
+/// Batches in flight between the rollout thread and the stream.
+const IN_FLIGHT: usize = 4;
+
+/// The client-streamed `StreamTransitions` call.
+#[derive(Debug)]
+pub struct GrpcSink {
+    tx: Option<mpsc::Sender<v1::TransitionBatch>>,
+    call: tokio::task::JoinHandle<Result<v1::StreamSummary, tonic::Status>>,
+    handle: tokio::runtime::Handle,
+    actor_id: u32,
+    bytes: Vec<u8>,
+}
+
+impl GrpcSink {
+    pub fn open(
+        rt: &tokio::runtime::Runtime,
+        mut client: LearnerClient<Channel>,
+        actor_id: u32,
+    ) -> GrpcSink {
+        let (tx, rx) = mpsc::channel(IN_FLIGHT);
+        let call = rt.spawn(async move {
+            client
+                .stream_transitions(tokio_stream::wrappers::ReceiverStream::new(rx))
+                .await
+                .map(tonic::Response::into_inner)
+        });
+        GrpcSink {
+            tx: Some(tx),
+            call,
+            handle: rt.handle().clone(),
+            actor_id,
+            bytes: Vec::new(),
+        }
+    }
+
+    fn failure(&mut self) -> SinkError {
+        // The call ended early; its status says why.
+        self.tx = None;
+        let why = match self.handle.block_on(&mut self.call) {
+            Ok(Err(s)) => format!("{:?}: {}", s.code(), s.message()),
+            Ok(Ok(_)) => "the learner closed the transition stream".into(),
+            Err(e) => e.to_string(),
+        };
+        SinkError::Gone(why)
+    }
+}
+
+impl Sink for GrpcSink {
+    fn send(&mut self, b: &OutBatch<'_>) -> Result<(), SinkError> {
+        let mut bytes = std::mem::take(&mut self.bytes);
+        bytes.clear();
+        bytes.reserve(b.transitions.len() * PACKED_SIZE);
+        for t in b.transitions {
+            t.pack_into(&mut bytes);
+        }
+        let msg = v1::TransitionBatch {
+            actor_id: self.actor_id,
+            seq: b.seq,
+            layout_version: LAYOUT_VERSION,
+            count: b.transitions.len() as u32,
+            transitions: bytes.into(),
+            weights_version: b.weights_version,
+            episodes: b.episodes.iter().map(episode_to_wire).collect(),
+        };
+        let sent = match &self.tx {
+            Some(tx) => tx.blocking_send(msg).is_ok(),
+            None => false,
+        };
+        if sent { Ok(()) } else { Err(self.failure()) }
+    }
+
+    fn finish(mut self: Box<Self>) -> Result<(), SinkError> {
+        self.tx = None;
+        match self.handle.block_on(&mut self.call) {
+            Ok(Ok(_)) => Ok(()),
+            Ok(Err(s)) => Err(SinkError::Gone(format!("{:?}: {}", s.code(), s.message()))),
+            Err(e) => Err(SinkError::Gone(e.to_string())),
+        }
+    }
+}

@@ -1,0 +1,320 @@
+//! The `Learner` gRPC service: registration, transition streams, weights
+//! streams and stats, with health and reflection beside it.
+
+use super::hub::{DropReason, Hub, Ingress};
+use actor::wire;
+use proto::v1;
+use proto::v1::learner_server::{Learner, LearnerServer};
+use shared::env::OBS_LEN;
+use shared::transition::{LAYOUT_VERSION, PACKED_SIZE, Transition};
+use std::pin::Pin;
+use std::sync::Arc;
+use tokio_stream::Stream;
+use tonic::{Request, Response, Status, Streaming};
+
+#[derive(Debug, Clone)]
+pub struct LearnerService {
+    hub: Arc<Hub>,
+}
+
+/// HTTP/2 flow-control window per stream, in bytes.
+pub const STREAM_WINDOW: u32 = 256 << 10;
+
+/// Largest message accepted: a transition batch of 64 Ki records is 11 MiB.
+pub const MAX_MESSAGE: usize = 16 << 20;
+
+impl LearnerService {
+    pub fn server(hub: Arc<Hub>) -> LearnerServer<LearnerService> {
+        LearnerServer::new(LearnerService { hub })
+            .max_decoding_message_size(MAX_MESSAGE)
+            .max_encoding_message_size(MAX_MESSAGE)
+    }
+}
+
+/// Compares what an actor asks for with what the learner runs.
+fn check_registration(hub: &Hub, r: &v1::RegisterRequest) -> Result<&'static str, Status> {
+    let info = &hub.info;
+    let transport = match r.transport.as_str() {
+        "grpc" => "grpc",
+        "shm" if info.shm.is_some() => "shm",
+        "shm" => {
+            return Err(Status::failed_precondition(
+                "this learner has no shared-memory transport (it runs with --transport grpc)",
+            ));
+        }
+        other => {
+            return Err(Status::invalid_argument(format!(
+                "transport: {other:?} is not grpc or shm"
+            )));
+        }
+    };
+    if !r.run_id.is_empty() && r.run_id != info.run_id {
+        return Err(Status::failed_precondition(format!(
+            "run id differs: the actor wants {:?}, this learner runs {:?}",
+            r.run_id, info.run_id
+        )));
+    }
+    let layout = r
+        .layout
+        .as_ref()
+        .ok_or_else(|| Status::invalid_argument("layout: missing"))?;
+    if wire::layout_hash(layout) != r.layout_hash {
+        return Err(Status::invalid_argument(
+            "layout_hash does not match layout (a damaged or foreign client)",
+        ));
+    }
+    let mut differs = Vec::new();
+    if layout.transition_layout_version != LAYOUT_VERSION {
+        differs.push(format!(
+            "transition layout version {} (learner: {LAYOUT_VERSION})",
+            layout.transition_layout_version
+        ));
+    }
+    if layout.transition_size as usize != PACKED_SIZE {
+        differs.push(format!(
+            "transition size {} bytes (learner: {PACKED_SIZE})",
+            layout.transition_size
+        ));
+    }
+    if layout.observation_len as usize != OBS_LEN {
+        differs.push(format!(
+            "observation length {} (learner: {OBS_LEN})",
+            layout.observation_len
+        ));
+    }
+    if !layout.view.is_empty() && layout.view != info.view.name() {
+        differs.push(format!(
+            "view {} (learner: {})",
+            layout.view,
+            info.view.name()
+        ));
+    }
+    let settings = r.settings.clone().unwrap_or_default();
+    if wire::settings_hash(&settings) != r.config_hash {
+        return Err(Status::invalid_argument(
+            "config_hash does not match settings (a damaged or foreign client)",
+        ));
+    }
+    if let Some(envs) = settings.envs
+        && envs != info.envs
+    {
+        differs.push(format!("envs {envs} (learner: {})", info.envs));
+    }
+    if let Some(m) = settings.max_steps
+        && m != info.max_steps
+    {
+        differs.push(format!("max_steps {m} (learner: {})", info.max_steps));
+    }
+    if let Some(v) = &settings.view
+        && v != info.view.name()
+    {
+        differs.push(format!("settings.view {v} (learner: {})", info.view.name()));
+    }
+    if !differs.is_empty() {
+        return Err(Status::failed_precondition(format!(
+            "the actor does not match this learner's run: {}",
+            differs.join("; ")
+        )));
+    }
+    Ok(transport)
+}
+
+/// Checks and unpacks one batch; `Err` says what is wrong.
+fn unpack(b: &v1::TransitionBatch) -> Result<Ingress, String> {
+    if b.layout_version != LAYOUT_VERSION {
+        return Err(format!(
+            "layout_version {} (expected {LAYOUT_VERSION})",
+            b.layout_version
+        ));
+    }
+    if b.transitions.len() != b.count as usize * PACKED_SIZE {
+        return Err(format!(
+            "count {} does not match {} bytes of transitions",
+            b.count,
+            b.transitions.len()
+        ));
+    }
+    let mut transitions = Vec::new();
+    Transition::unpack_all(&b.transitions, &mut transitions).map_err(|e| e.to_string())?;
+    let episodes = b
+        .episodes
+        .iter()
+        .map(wire::episode_from_wire)
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(Ingress {
+        actor_id: b.actor_id,
+        weights_version: b.weights_version,
+        transitions,
+        episodes,
+    })
+}
+
+type WeightsStream = Pin<Box<dyn Stream<Item = Result<v1::Weights, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Learner for LearnerService {
+    async fn register(
+        &self,
+        request: Request<v1::RegisterRequest>,
+    ) -> Result<Response<v1::RegisterResponse>, Status> {
+        let r = request.into_inner();
+        let transport = check_registration(&self.hub, &r)?;
+        let info = &self.hub.info;
+        let id = self.hub.register(&r.actor_name, transport);
+        tracing::info!(actor_id = id, name = %r.actor_name, transport, "actor registered");
+        let (prefix, root) = info
+            .shm
+            .as_ref()
+            .map(|s| (s.prefix.clone(), s.root.clone()))
+            .unwrap_or_default();
+        Ok(Response::new(v1::RegisterResponse {
+            run_id: info.run_id.clone(),
+            actor_id: id,
+            envs: info.envs,
+            max_steps: info.max_steps,
+            view: info.view.name().into(),
+            seed: shared::rng::derive_seed(info.seed, &[0x6163_746f, u64::from(id)]),
+            batch_size: if transport == "shm" {
+                actor::shm::RECORD_TRANSITIONS as u32
+            } else {
+                info.grpc_batch
+            },
+            shm_prefix: prefix,
+            shm_root: root,
+        }))
+    }
+
+    async fn stream_transitions(
+        &self,
+        request: Request<Streaming<v1::TransitionBatch>>,
+    ) -> Result<Response<v1::StreamSummary>, Status> {
+        let mut stream = request.into_inner();
+        let hub = &self.hub;
+        let mut summary = v1::StreamSummary::default();
+        let mut actor = None;
+        let result = loop {
+            let b = match stream.message().await {
+                Ok(Some(b)) => b,
+                Ok(None) => break Ok(()),
+                Err(s) => break Err(s),
+            };
+            if actor.is_none() && hub.is_registered(b.actor_id) {
+                actor = Some(b.actor_id);
+                hub.set_connected(b.actor_id, true);
+            }
+            let n = u64::from(b.count);
+            hub.received(b.actor_id, b.seq, n);
+            summary.received += n;
+            if !hub.is_registered(b.actor_id) {
+                hub.dropped(b.actor_id, DropReason::UnknownActor, n);
+                summary.dropped += n;
+                continue;
+            }
+            match unpack(&b) {
+                Ok(ingress) => {
+                    // Waits while the trainer is behind: HTTP/2 flow control
+                    // then holds the actor back, and nothing is lost.
+                    if let Err(lost) = hub.ingress.send(ingress).await {
+                        // The trainer has gone: the run is over.
+                        let n = lost.0.transitions.len() as u64;
+                        hub.dropped(b.actor_id, DropReason::RunOver, n);
+                        summary.dropped += n;
+                    } else {
+                        summary.inserted += n;
+                    }
+                }
+                Err(why) => {
+                    tracing::warn!(actor_id = b.actor_id, seq = b.seq, %why, "malformed batch");
+                    hub.dropped(b.actor_id, DropReason::Malformed, n);
+                    summary.dropped += n;
+                }
+            }
+        };
+        if let Some(id) = actor {
+            hub.set_connected(id, false);
+        }
+        result.map(|()| Response::new(summary))
+    }
+
+    type StreamWeightsStream = WeightsStream;
+
+    async fn stream_weights(
+        &self,
+        request: Request<v1::WeightsRequest>,
+    ) -> Result<Response<WeightsStream>, Status> {
+        let r = request.into_inner();
+        if !self.hub.is_registered(r.actor_id) {
+            return Err(Status::not_found(format!(
+                "actor_id {} is not registered",
+                r.actor_id
+            )));
+        }
+        let mut rx = self.hub.weights.subscribe();
+        let have = r.have_version;
+        let stream = async_stream(move |tx| async move {
+            let mut first = true;
+            loop {
+                let p = rx.borrow_and_update().clone();
+                let wanted = !first || have == 0 || p.version > have || p.run_over;
+                if wanted && (tx.send(Ok(p.to_wire())).await.is_err() || p.run_over) {
+                    return;
+                }
+                first = false;
+                if rx.changed().await.is_err() {
+                    return;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(stream)))
+    }
+
+    async fn stats(
+        &self,
+        _request: Request<v1::StatsRequest>,
+    ) -> Result<Response<v1::StatsResponse>, Status> {
+        Ok(Response::new(self.hub.stats()))
+    }
+}
+
+/// A stream fed by a task through a small channel.
+fn async_stream<F, Fut>(f: F) -> tokio_stream::wrappers::ReceiverStream<Result<v1::Weights, Status>>
+where
+    F: FnOnce(tokio::sync::mpsc::Sender<Result<v1::Weights, Status>>) -> Fut,
+    Fut: Future<Output = ()> + Send + 'static,
+{
+    let (tx, rx) = tokio::sync::mpsc::channel(2);
+    tokio::spawn(f(tx));
+    tokio_stream::wrappers::ReceiverStream::new(rx)
+}
+
+/// Serves the learner (and `extra`, such as the Policy service) on
+/// `listener` until `shutdown` resolves.
+pub async fn serve(
+    hub: Arc<Hub>,
+    listener: tokio::net::TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), tonic::transport::Error> {
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_serving::<LearnerServer<LearnerService>>().await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .expect("the embedded descriptor sets are valid");
+    tonic::transport::Server::builder()
+        .tcp_nodelay(true)
+        // Big enough for full speed on a fast link, small enough that a
+        // stream does not hold seconds of stale transitions while the
+        // trainer throttles the actors (64 KiB defaults cap a stream at about
+        // 0.4 M transitions/s; 256 KiB is about six batches).
+        .initial_stream_window_size(STREAM_WINDOW)
+        .initial_connection_window_size(STREAM_WINDOW * 4)
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(LearnerService::server(hub))
+        .serve_with_incoming_shutdown(
+            tokio_stream::wrappers::TcpListenerStream::new(listener),
+            shutdown,
+        )
+        .await
+}

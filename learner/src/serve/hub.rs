@@ -1,0 +1,307 @@
+//! What the transports and the trainer share: the run's identity, the actor
+//! accounts, the ingress queue and the latest published weights.
+
+use actor::EpisodeReport;
+use bytes::Bytes;
+use proto::v1;
+use shared::View;
+use shared::transition::Transition;
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::{Arc, Mutex};
+use tokio::sync::{mpsc, watch};
+
+/// Why transitions were not inserted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum DropReason {
+    /// The bytes or the episode records failed validation.
+    Malformed,
+    /// The batch names an actor that never registered.
+    UnknownActor,
+    /// The batch arrived after training ended.
+    RunOver,
+    /// A shared-memory record overwritten before it was read (never expected:
+    /// safe overflow is off; counted to prove it).
+    Overwritten,
+}
+
+impl DropReason {
+    pub fn name(self) -> &'static str {
+        match self {
+            DropReason::Malformed => "malformed",
+            DropReason::UnknownActor => "unknown_actor",
+            DropReason::RunOver => "run_over",
+            DropReason::Overwritten => "overwritten",
+        }
+    }
+}
+
+/// One actor's counters.
+#[derive(Debug, Clone, Default)]
+pub struct Account {
+    pub name: String,
+    pub transport: &'static str,
+    pub connected: bool,
+    pub received: u64,
+    pub inserted: u64,
+    pub dropped: BTreeMap<DropReason, u64>,
+    pub staleness_sum: f64,
+    pub staleness_max: u64,
+    pub episodes: u64,
+    /// The sequence number expected next, to notice lost batches.
+    pub next_seq: u64,
+    pub lost_batches: u64,
+}
+
+impl Account {
+    pub fn dropped_total(&self) -> u64 {
+        self.dropped.values().sum()
+    }
+}
+
+/// Transitions on their way to the replay buffer.
+#[derive(Debug)]
+pub struct Ingress {
+    pub actor_id: u32,
+    pub weights_version: u64,
+    pub transitions: Vec<Transition>,
+    pub episodes: Vec<EpisodeReport>,
+}
+
+/// The learner's latest publication.
+#[derive(Debug, Clone, Default)]
+pub struct Published {
+    pub version: u64,
+    pub epsilon: f64,
+    pub weights: Bytes,
+    pub run_over: bool,
+}
+
+impl Published {
+    pub fn to_wire(&self) -> v1::Weights {
+        v1::Weights {
+            version: self.version,
+            epsilon: self.epsilon,
+            weights: self.weights.clone(),
+            run_over: self.run_over,
+        }
+    }
+}
+
+/// Where the shared-memory transport of a run lives.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ShmNames {
+    pub prefix: String,
+    pub root: String,
+}
+
+/// The training-side numbers `Stats` reports.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Progress {
+    pub episodes: u64,
+    pub target_episodes: u64,
+    pub updates: u64,
+    pub env_steps: u64,
+    pub epsilon: f64,
+    pub replay_len: u64,
+}
+
+/// What every actor of the run is told when it registers.
+#[derive(Debug, Clone)]
+pub struct RunInfo {
+    pub run_id: String,
+    pub seed: u64,
+    pub view: View,
+    pub envs: u32,
+    pub max_steps: u32,
+    /// Transitions per gRPC message.
+    pub grpc_batch: u32,
+    pub shm: Option<ShmNames>,
+}
+
+#[derive(Debug)]
+pub struct Hub {
+    pub info: RunInfo,
+    next_actor: AtomicU32,
+    accounts: Mutex<BTreeMap<u32, Account>>,
+    pub ingress: mpsc::Sender<Ingress>,
+    pub weights: watch::Sender<Published>,
+    progress: Mutex<Progress>,
+}
+
+/// Batches waiting between the transports and the trainer.
+pub const INGRESS_DEPTH: usize = 16;
+
+impl Hub {
+    pub fn new(info: RunInfo, first: Published) -> (Arc<Hub>, mpsc::Receiver<Ingress>) {
+        let (tx, rx) = mpsc::channel(INGRESS_DEPTH);
+        let (weights, _) = watch::channel(first);
+        let hub = Hub {
+            info,
+            next_actor: AtomicU32::new(1),
+            accounts: Mutex::new(BTreeMap::new()),
+            ingress: tx,
+            weights,
+            progress: Mutex::new(Progress::default()),
+        };
+        (Arc::new(hub), rx)
+    }
+
+    fn accounts(&self) -> std::sync::MutexGuard<'_, BTreeMap<u32, Account>> {
+        self.accounts.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// A new actor id and its account.
+    pub fn register(&self, name: &str, transport: &'static str) -> u32 {
+        let id = self.next_actor.fetch_add(1, Ordering::SeqCst);
+        self.accounts().insert(
+            id,
+            Account {
+                name: name.into(),
+                transport,
+                connected: true,
+                ..Account::default()
+            },
+        );
+        id
+    }
+
+    pub fn is_registered(&self, actor_id: u32) -> bool {
+        self.accounts().contains_key(&actor_id)
+    }
+
+    /// Counts a batch as received; notes a gap in its sequence numbers.
+    /// Batches from unknown actors are counted under id 0.
+    pub fn received(&self, actor_id: u32, seq: u64, n: u64) {
+        let mut accounts = self.accounts();
+        let a = accounts.entry(actor_id).or_insert_with(|| Account {
+            name: "unregistered".into(),
+            ..Account::default()
+        });
+        a.received += n;
+        if seq != a.next_seq {
+            a.lost_batches += seq.saturating_sub(a.next_seq);
+            tracing::warn!(actor_id, seq, expected = a.next_seq, "batches went missing");
+        }
+        a.next_seq = seq + 1;
+    }
+
+    pub fn dropped(&self, actor_id: u32, reason: DropReason, n: u64) {
+        if n == 0 {
+            return;
+        }
+        let mut accounts = self.accounts();
+        let a = accounts.entry(actor_id).or_default();
+        *a.dropped.entry(reason).or_default() += n;
+    }
+
+    /// Counts `n` transitions as inserted, made by `version` while the learner
+    /// was at `learner_version`.
+    pub fn inserted(
+        &self,
+        actor_id: u32,
+        n: u64,
+        episodes: u64,
+        version: u64,
+        learner_version: u64,
+    ) {
+        let mut accounts = self.accounts();
+        let a = accounts.entry(actor_id).or_default();
+        let stale = learner_version.saturating_sub(version);
+        a.inserted += n;
+        a.episodes += episodes;
+        a.staleness_sum += stale as f64 * n as f64;
+        a.staleness_max = a.staleness_max.max(stale);
+    }
+
+    pub fn set_connected(&self, actor_id: u32, connected: bool) {
+        if let Some(a) = self.accounts().get_mut(&actor_id) {
+            a.connected = connected;
+        }
+    }
+
+    pub fn connected(&self) -> usize {
+        self.accounts().values().filter(|a| a.connected).count()
+    }
+
+    pub fn snapshot(&self) -> BTreeMap<u32, Account> {
+        self.accounts().clone()
+    }
+
+    pub fn set_progress(&self, p: Progress) {
+        *self.progress.lock().unwrap_or_else(|e| e.into_inner()) = p;
+    }
+
+    pub fn progress(&self) -> Progress {
+        *self.progress.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    pub fn publish(&self, p: Published) {
+        self.weights.send_replace(p);
+    }
+
+    pub fn stats(&self) -> v1::StatsResponse {
+        let p = self.progress();
+        v1::StatsResponse {
+            run_id: self.info.run_id.clone(),
+            episodes: p.episodes,
+            target_episodes: p.target_episodes,
+            updates: p.updates,
+            env_steps: p.env_steps,
+            epsilon: p.epsilon,
+            replay_len: p.replay_len,
+            actors: self
+                .snapshot()
+                .into_iter()
+                .map(|(id, a)| v1::ActorStats {
+                    actor_id: id,
+                    name: a.name.clone(),
+                    transport: a.transport.into(),
+                    connected: a.connected,
+                    received: a.received,
+                    inserted: a.inserted,
+                    dropped: a
+                        .dropped
+                        .iter()
+                        .map(|(r, n)| (r.name().to_string(), *n))
+                        .collect(),
+                    staleness_mean: if a.inserted == 0 {
+                        0.0
+                    } else {
+                        a.staleness_sum / a.inserted as f64
+                    },
+                    staleness_max: a.staleness_max,
+                    episodes: a.episodes,
+                })
+                .collect(),
+        }
+    }
+}
+
+/// The accounting as one JSON object, for metrics.jsonl.
+pub fn accounting_json(stats: &v1::StatsResponse) -> serde_json::Value {
+    let actors: Vec<_> = stats
+        .actors
+        .iter()
+        .map(|a| {
+            serde_json::json!({
+                "actor_id": a.actor_id,
+                "name": a.name,
+                "transport": a.transport,
+                "connected": a.connected,
+                "received": a.received,
+                "inserted": a.inserted,
+                "dropped": a.dropped,
+                "staleness_mean": a.staleness_mean,
+                "staleness_max": a.staleness_max,
+                "episodes": a.episodes,
+            })
+        })
+        .collect();
+    serde_json::json!({
+        "kind": "actors",
+        "episode": stats.episodes,
+        "updates": stats.updates,
+        "actors": actors,
+    })
+}

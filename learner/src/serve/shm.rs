@@ -1,0 +1,213 @@
+//! The learner's shared-memory side: a thread that takes actors' records into
+//! the ingress queue and publishes the weights to the slice service.
+
+use super::hub::{DropReason, Hub, Ingress, ShmNames};
+use actor::shm::{self, Limits, RECORD_EPISODES, RECORD_TRANSITIONS, Services, ShmRecord};
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use shared::transition::LAYOUT_VERSION;
+use std::collections::{BTreeMap, VecDeque};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+/// The running ingest thread.
+#[derive(Debug)]
+pub struct ShmIngest {
+    quit: Arc<AtomicBool>,
+    thread: std::thread::JoinHandle<()>,
+}
+
+/// Checks one record and unpacks it; `Err` says what is wrong.
+fn unpack(r: &ShmRecord) -> Result<Ingress, String> {
+    if r.layout_version != LAYOUT_VERSION {
+        return Err(format!(
+            "layout_version {} (expected {LAYOUT_VERSION})",
+            r.layout_version
+        ));
+    }
+    let (n, e) = (r.count as usize, r.episode_count as usize);
+    if n > RECORD_TRANSITIONS || e > RECORD_EPISODES {
+        return Err(format!(
+            "{n} transitions and {e} episodes do not fit a record"
+        ));
+    }
+    let transitions = r.transitions[..n].to_vec();
+    for (i, t) in transitions.iter().enumerate() {
+        t.check(i).map_err(|e| e.to_string())?;
+    }
+    let episodes = r.episodes[..e]
+        .iter()
+        .map(shm::ShmEpisode::report)
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(Ingress {
+        actor_id: r.actor_id,
+        weights_version: r.weights_version,
+        transitions,
+        episodes,
+    })
+}
+
+/// Counts one record and unpacks it; `None` if there is nothing to train on.
+fn take_record(hub: &Hub, r: &ShmRecord) -> Option<Ingress> {
+    let (id, n) = (
+        r.actor_id,
+        u64::from(r.count.min(RECORD_TRANSITIONS as u32)),
+    );
+    hub.received(id, r.seq, n);
+    if !hub.is_registered(id) {
+        hub.dropped(id, DropReason::UnknownActor, n);
+        return None;
+    }
+    if r.flags & ShmRecord::LAST != 0 {
+        hub.set_connected(id, false);
+    }
+    match unpack(r) {
+        Ok(i) if i.transitions.is_empty() && i.episodes.is_empty() => None,
+        Ok(i) => Some(i),
+        Err(why) => {
+            tracing::warn!(actor_id = id, %why, "malformed shm record");
+            hub.dropped(id, DropReason::Malformed, n);
+            None
+        }
+    }
+}
+
+impl ShmIngest {
+    /// Creates the run's services (cleaning what dead nodes left) and starts
+    /// the thread; fails if shared memory cannot be set up.
+    pub fn start(hub: Arc<Hub>, names: &ShmNames, actors: usize) -> anyhow::Result<ShmIngest> {
+        let cfg = shm::config(&names.prefix, &names.root)?;
+        let quit = Arc::new(AtomicBool::new(false));
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+        let root = names.root.clone();
+        let q = quit.clone();
+        let thread = std::thread::Builder::new()
+            .name("shm-ingest".into())
+            .spawn(move || {
+                let setup = (|| -> Result<_, shm::ShmError> {
+                    let node = shm::node(&cfg, "learner")?;
+                    node.try_cleanup_dead_nodes();
+                    let limits = Limits::for_actors(actors.max(1));
+                    let services = Services::open(&node, &root, limits)?;
+                    let subscriber = services
+                        .transitions
+                        .subscriber_builder()
+                        .buffer_size(limits.buffer)
+                        .create()
+                        .map_err(|e| shm::ShmError::Iceoryx {
+                            what: "subscriber",
+                            detail: format!("{e:?}"),
+                        })?;
+                    let weights = services
+                        .weights
+                        .publisher_builder()
+                        .initial_max_slice_len(64 << 10)
+                        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+                        .create()
+                        .map_err(|e| shm::ShmError::Iceoryx {
+                            what: "weights publisher",
+                            detail: format!("{e:?}"),
+                        })?;
+                    let sent = services.sent.listener_builder().create().map_err(|e| {
+                        shm::ShmError::Iceoryx {
+                            what: "listener",
+                            detail: format!("{e:?}"),
+                        }
+                    })?;
+                    let drained = services.drained.notifier_builder().create().map_err(|e| {
+                        shm::ShmError::Iceoryx {
+                            what: "notifier",
+                            detail: format!("{e:?}"),
+                        }
+                    })?;
+                    Ok((node, services, subscriber, weights, sent, drained))
+                })();
+                let (node, _services, subscriber, weights, sent, drained) = match setup {
+                    Ok(s) => {
+                        let _ = ready_tx.send(Ok(()));
+                        s
+                    }
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e));
+                        return;
+                    }
+                };
+                let max_round = Limits::for_actors(actors.max(1)).buffer * 4;
+                let mut backlog: BTreeMap<u32, VecDeque<Ingress>> = BTreeMap::new();
+                let mut watch = hub.weights.subscribe();
+                watch.mark_changed();
+                let mut last_cleanup = Instant::now();
+                let mut last_connections = Instant::now();
+                while !q.load(Ordering::SeqCst) {
+                    if watch.has_changed().unwrap_or(false) {
+                        let p = watch.borrow_and_update().clone();
+                        let payload = shm::weights_payload(p.epsilon, p.run_over, &p.weights);
+                        match weights.loan_slice_uninit(payload.len()) {
+                            Ok(s) => {
+                                let _ = s.write_from_slice(&payload).send();
+                            }
+                            Err(e) => tracing::warn!("cannot publish weights over shm: {e:?}"),
+                        }
+                    }
+                    let _ = sent.timed_wait(|_| {}, Duration::from_millis(20));
+                    // Take everything waiting, then hand it on one record
+                    // per actor at a time: receive() drains one publisher
+                    // before the next, and a fast actor that refills its
+                    // queue at once would otherwise starve the others.
+                    let mut took = 0;
+                    while took < max_round {
+                        let sample = match subscriber.receive() {
+                            Ok(Some(s)) => s,
+                            Ok(None) => break,
+                            Err(e) => {
+                                tracing::warn!("shm receive: {e:?}");
+                                break;
+                            }
+                        };
+                        took += 1;
+                        if let Some(ingress) = take_record(&hub, sample.payload()) {
+                            backlog
+                                .entry(ingress.actor_id)
+                                .or_default()
+                                .push_back(ingress);
+                        }
+                    }
+                    if took > 0 {
+                        let _ = drained.notify();
+                    }
+                    while !backlog.is_empty() {
+                        backlog.retain(|_, queue| {
+                            if let Some(ingress) = queue.pop_front() {
+                                let id = ingress.actor_id;
+                                if let Err(lost) = hub.ingress.blocking_send(ingress) {
+                                    let n = lost.0.transitions.len() as u64;
+                                    hub.dropped(id, DropReason::RunOver, n);
+                                }
+                            }
+                            !queue.is_empty()
+                        });
+                    }
+                    if last_connections.elapsed() > Duration::from_millis(200) {
+                        // Late subscribers get the weights history only now.
+                        let _ = weights.update_connections();
+                        last_connections = Instant::now();
+                    }
+                    if last_cleanup.elapsed() > Duration::from_secs(1) {
+                        node.try_cleanup_dead_nodes();
+                        last_cleanup = Instant::now();
+                    }
+                }
+            })?;
+        match ready_rx.recv() {
+            Ok(Ok(())) => Ok(ShmIngest { quit, thread }),
+            Ok(Err(e)) => Err(anyhow::anyhow!("cannot set up shared memory: {e}")),
+            Err(_) => Err(anyhow::anyhow!("the shared-memory thread failed to start")),
+        }
+    }
+
+    pub fn stop(self) {
+        self.quit.store(true, Ordering::SeqCst);
+        let _ = self.thread.join();
+    }
+}

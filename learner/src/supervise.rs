@@ -1,0 +1,227 @@
+//! Actor processes started by `sweep train`: spawned from this executable,
+//! restarted when one crashes, stopped when training ends.
+//!
+//! Each child's stdin is a pipe that the supervisor never writes: when it
+//! closes (the supervisor is done, or the learner died), the actor stops on
+//! its own, so no actor outlives its learner.
+
+use std::io::BufRead;
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// How the actors are started.
+#[derive(Debug, Clone)]
+pub struct ActorCommand {
+    pub learner: String,
+    pub transport: &'static str,
+    pub run_id: String,
+}
+
+struct Slot {
+    child: Option<Child>,
+    /// Reads the child's stdout; ends when the child does.
+    reader: Option<std::thread::JoinHandle<()>>,
+    restarts: u32,
+}
+
+impl Slot {
+    fn join_reader(&mut self) {
+        if let Some(r) = self.reader.take() {
+            let _ = r.join();
+        }
+    }
+}
+
+/// The actor processes of one run.
+pub struct Supervisor {
+    command: ActorCommand,
+    slots: Vec<Slot>,
+    /// Session summaries the actors printed on stdout.
+    sessions: Arc<Mutex<Vec<serde_json::Value>>>,
+    pub restarts: u32,
+}
+
+impl std::fmt::Debug for Supervisor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Supervisor")
+            .field("actors", &self.slots.len())
+            .field("restarts", &self.restarts)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Restarts allowed per actor before the run gives up on it.
+const MAX_RESTARTS: u32 = 20;
+
+impl Supervisor {
+    pub fn start(command: ActorCommand, n: usize) -> anyhow::Result<Supervisor> {
+        let mut s = Supervisor {
+            command,
+            slots: Vec::new(),
+            sessions: Arc::default(),
+            restarts: 0,
+        };
+        for i in 0..n {
+            let (child, reader) = s.spawn(i)?;
+            s.slots.push(Slot {
+                child: Some(child),
+                reader: Some(reader),
+                restarts: 0,
+            });
+        }
+        Ok(s)
+    }
+
+    fn spawn(&self, i: usize) -> anyhow::Result<(Child, std::thread::JoinHandle<()>)> {
+        let exe = std::env::current_exe()?;
+        let c = &self.command;
+        let mut child = Command::new(exe)
+            .args([
+                "actor",
+                "--learner",
+                &c.learner,
+                "--transport",
+                c.transport,
+                "--run-id",
+                &c.run_id,
+                "--name",
+                &format!("local-{i}"),
+                "--retry-for",
+                "20",
+                "--exit-with-stdin",
+            ])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .map_err(|e| anyhow::anyhow!("cannot start actor process {i}: {e}"))?;
+        let stdout = child.stdout.take().expect("piped");
+        let sessions = self.sessions.clone();
+        let reader = std::thread::spawn(move || {
+            for line in std::io::BufReader::new(stdout).lines() {
+                let Ok(line) = line else { break };
+                match serde_json::from_str::<serde_json::Value>(&line) {
+                    Ok(v) => sessions.lock().unwrap_or_else(|e| e.into_inner()).push(v),
+                    Err(_) => println!("{line}"),
+                }
+            }
+        });
+        tracing::info!(actor = i, pid = child.id(), "actor process started");
+        Ok((child, reader))
+    }
+
+    /// Process ids of the running actors.
+    pub fn pids(&self) -> Vec<u32> {
+        self.slots
+            .iter()
+            .filter_map(|s| s.child.as_ref().map(Child::id))
+            .collect()
+    }
+
+    /// Actors still running; reaps (without restarting) those that exited.
+    pub fn running(&mut self) -> usize {
+        let mut n = 0;
+        for slot in &mut self.slots {
+            if let Some(child) = slot.child.as_mut() {
+                match child.try_wait() {
+                    Ok(None) => n += 1,
+                    _ => slot.child = None,
+                }
+            }
+        }
+        n
+    }
+
+    /// Restarts actors that exited; call it regularly while training.
+    pub fn check(&mut self) -> anyhow::Result<()> {
+        for i in 0..self.slots.len() {
+            let exited = match self.slots[i].child.as_mut().map(Child::try_wait) {
+                Some(Ok(Some(status))) => Some(status),
+                _ => None,
+            };
+            let Some(status) = exited else { continue };
+            let slot = &mut self.slots[i];
+            if slot.restarts >= MAX_RESTARTS {
+                anyhow::bail!("actor process {i} keeps failing ({status}); giving up");
+            }
+            tracing::warn!(actor = i, %status, "actor process exited; restarting it");
+            slot.restarts += 1;
+            self.restarts += 1;
+            // A crash loop should not spin: wait a little more each time.
+            std::thread::sleep(Duration::from_millis(
+                100 * u64::from(slot.restarts.min(10)),
+            ));
+            slot.join_reader();
+            let (child, reader) = self.spawn(i)?;
+            self.slots[i].child = Some(child);
+            self.slots[i].reader = Some(reader);
+        }
+        Ok(())
+    }
+
+    /// Waits up to `grace` for the actors to exit on their own (the run is
+    /// over), then closes their stdin (they stop), then kills what is left.
+    pub fn stop(&mut self, grace: Duration) {
+        let deadline = Instant::now() + grace;
+        let mut closed = false;
+        loop {
+            let mut running = 0;
+            for slot in &mut self.slots {
+                if let Some(child) = slot.child.as_mut() {
+                    match child.try_wait() {
+                        Ok(Some(_)) | Err(_) => slot.child = None,
+                        Ok(None) => running += 1,
+                    }
+                }
+            }
+            if running == 0 {
+                self.slots.iter_mut().for_each(Slot::join_reader);
+                return;
+            }
+            if !closed && Instant::now() + grace / 2 >= deadline {
+                for slot in &mut self.slots {
+                    if let Some(child) = slot.child.as_mut() {
+                        drop(child.stdin.take());
+                    }
+                }
+                closed = true;
+            }
+            if Instant::now() >= deadline {
+                for slot in &mut self.slots {
+                    if let Some(mut child) = slot.child.take() {
+                        tracing::warn!(pid = child.id(), "actor did not stop; killing it");
+                        let _ = child.kill();
+                        let _ = child.wait();
+                    }
+                }
+                self.slots.iter_mut().for_each(Slot::join_reader);
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    /// Closes every actor's stdin at once: they flush and stop.
+    pub fn ask_to_stop(&mut self) {
+        for slot in &mut self.slots {
+            if let Some(child) = slot.child.as_mut() {
+                drop(child.stdin.take());
+            }
+        }
+    }
+
+    pub fn sessions(&self) -> Vec<serde_json::Value> {
+        self.sessions
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
+    }
+}
+
+impl Drop for Supervisor {
+    fn drop(&mut self) {
+        self.ask_to_stop();
+        self.stop(Duration::from_secs(5));
+    }
+}

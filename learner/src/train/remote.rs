@@ -1,0 +1,204 @@
+//! Training with actor processes: the learner serves gRPC (and shared memory),
+//! starts and supervises its actors, and feeds their transitions to the loop.
+
+use super::Transport;
+use super::{Loop, Run, stop_wanted};
+use crate::serve::grpc;
+use crate::serve::hub::{DropReason, Hub, Ingress, Progress, Published, RunInfo, ShmNames};
+use crate::supervise::{ActorCommand, Supervisor};
+use anyhow::Context;
+use shared::model::encode;
+use std::io::Write;
+use std::sync::atomic::AtomicBool;
+use std::time::{Duration, Instant};
+
+/// Where the learner listens and how many actors it starts.
+#[derive(Debug, Clone)]
+pub struct Remote {
+    pub listen: String,
+    pub spawn: usize,
+}
+
+/// Transitions per gRPC message: large enough to amortise the per-message
+/// cost, small enough to keep the actors' policy fresh.
+const GRPC_BATCH: u32 = 256;
+
+/// How long actors get to finish after the run is over.
+const DRAIN: Duration = Duration::from_secs(10);
+
+fn published(run: &Run) -> Published {
+    Published {
+        version: run.published_version,
+        epsilon: run.config.epsilon.epsilon(run.counters.episodes),
+        weights: encode(&run.published, run.layout, run.published_version).into(),
+        run_over: false,
+    }
+}
+
+/// Runs the loop on transitions from actor processes; returns whether it stopped early.
+pub(super) fn with_actor_processes(
+    run: &mut Run,
+    lp: &mut Loop,
+    stop: &AtomicBool,
+    stop_after: Option<u64>,
+    remote: &Remote,
+) -> anyhow::Result<bool> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .thread_name("learner-io")
+        .enable_all()
+        .build()?;
+    let listener = rt
+        .block_on(tokio::net::TcpListener::bind(&remote.listen))
+        .with_context(|| format!("cannot listen on {}", remote.listen))?;
+    let addr = listener.local_addr()?;
+    let run_id = run.run_id();
+    let shm = (run.config.transport == Transport::Shm).then(|| ShmNames {
+        prefix: actor::shm::prefix_for(&run_id),
+        root: actor::shm::root_for(&run_id),
+    });
+    let info = RunInfo {
+        run_id: run_id.clone(),
+        seed: run.config.seed,
+        view: run.config.view,
+        envs: run.config.envs as u32,
+        max_steps: run.config.max_steps,
+        grpc_batch: GRPC_BATCH,
+        shm: shm.clone(),
+    };
+    let (hub, mut ingress) = Hub::new(info, published(run));
+    // Shared memory first: an actor may register the moment gRPC serves.
+    let shm_ingest = match &shm {
+        Some(names) => Some(crate::serve::shm::ShmIngest::start(
+            hub.clone(),
+            names,
+            remote.spawn.max(8),
+        )?),
+        None => None,
+    };
+    let (quit_tx, quit_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = rt.spawn(grpc::serve(hub.clone(), listener, async {
+        let _ = quit_rx.await;
+    }));
+    tracing::info!(%addr, run = %run_id, "learner listening");
+    eprintln!("learner listening on {addr} (run {run_id})");
+    let mut supervisor = if remote.spawn > 0 {
+        Some(Supervisor::start(
+            ActorCommand {
+                learner: format!("http://{addr}"),
+                transport: run.config.transport.name(),
+                run_id: run_id.clone(),
+            },
+            remote.spawn,
+        )?)
+    } else {
+        None
+    };
+    let mut last_eps = f64::NAN;
+    let mut last_accounting = Instant::now();
+    let mut stopped = false;
+    let outcome: anyhow::Result<()> = (|| {
+        while run.counters.episodes < run.config.episodes {
+            if stop_wanted(run, stop, stop_after) {
+                stopped = true;
+                break;
+            }
+            if let Some(s) = supervisor.as_mut() {
+                s.check()?;
+            }
+            let next = rt.block_on(async {
+                tokio::time::timeout(Duration::from_millis(200), ingress.recv()).await
+            });
+            let Ok(Some(batch)) = next else { continue };
+            take(run, lp, &hub, batch)?;
+            let eps = run.config.epsilon.epsilon(run.counters.episodes);
+            let current = hub.weights.borrow().version;
+            if current != run.published_version || (eps - last_eps).abs() > 1e-4 {
+                hub.publish(published(run));
+                last_eps = eps;
+            }
+            if last_accounting.elapsed() > Duration::from_secs(2) {
+                hub.set_progress(progress(run));
+                write_accounting(run, &hub)?;
+                last_accounting = Instant::now();
+            }
+        }
+        Ok(())
+    })();
+    // Tell the actors (they stop at once), then count what is still coming.
+    if !stopped {
+        hub.publish(Published {
+            run_over: true,
+            ..published(run)
+        });
+    } else if let Some(s) = supervisor.as_mut() {
+        s.ask_to_stop();
+    }
+    hub.set_progress(progress(run));
+    let deadline = Instant::now() + DRAIN;
+    loop {
+        let children = supervisor.as_mut().map_or(0, Supervisor::running);
+        if (children == 0 && hub.connected() == 0) || Instant::now() >= deadline {
+            break;
+        }
+        let next = rt.block_on(async {
+            tokio::time::timeout(Duration::from_millis(50), ingress.recv()).await
+        });
+        if let Ok(Some(b)) = next {
+            hub.dropped(b.actor_id, DropReason::RunOver, b.transitions.len() as u64);
+        }
+    }
+    if let Some(mut s) = supervisor.take() {
+        s.stop(Duration::from_secs(5));
+        for session in s.sessions() {
+            writeln!(run.metrics, "{session}")?;
+        }
+    }
+    if let Some(shm) = shm_ingest {
+        shm.stop();
+    }
+    // Whatever is left in the queue now will never be trained on.
+    ingress.close();
+    while let Ok(b) = ingress.try_recv() {
+        hub.dropped(b.actor_id, DropReason::RunOver, b.transitions.len() as u64);
+    }
+    write_accounting(run, &hub)?;
+    let _ = quit_tx.send(());
+    let _ = rt.block_on(server);
+    outcome.map(|()| stopped)
+}
+
+/// Inserts one batch (or counts it as dropped if the run is already over).
+fn take(run: &mut Run, lp: &mut Loop, hub: &Hub, b: Ingress) -> anyhow::Result<()> {
+    let n = b.transitions.len() as u64;
+    if run.counters.episodes >= run.config.episodes {
+        hub.dropped(b.actor_id, DropReason::RunOver, n);
+        return Ok(());
+    }
+    hub.inserted(
+        b.actor_id,
+        n,
+        b.episodes.len() as u64,
+        b.weights_version,
+        run.dqn.updates(),
+    );
+    lp.ingest(run, &b.transitions)?;
+    lp.finish(run, &b.episodes)
+}
+
+fn progress(run: &Run) -> Progress {
+    Progress {
+        episodes: run.counters.episodes,
+        target_episodes: run.config.episodes,
+        updates: run.dqn.updates(),
+        env_steps: run.counters.env_steps,
+        epsilon: run.config.epsilon.epsilon(run.counters.episodes),
+        replay_len: run.replay.len() as u64,
+    }
+}
+
+fn write_accounting(run: &mut Run, hub: &Hub) -> anyhow::Result<()> {
+    let line = crate::serve::hub::accounting_json(&hub.stats());
+    writeln!(run.metrics, "{line}")?;
+    Ok(())
+}

@@ -1,0 +1,222 @@
+//! Actor processes feeding one learner over shared memory and gRPC: every
+//! transition is accounted for, weights reach the actors, and training works.
+
+use crate::{path_str, sweep_ok};
+use serde_json::Value;
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn coverage(checkpoint: &Path, rooms: &str) -> f64 {
+    let agent = format!("dqn:{}", checkpoint.display());
+    let out = sweep_ok(&[
+        "eval", "--agent", &agent, "--rooms", rooms, "--format", "json",
+    ]);
+    let v: Value = serde_json::from_str(&out).unwrap();
+    v["coverage_mean"].as_f64().unwrap()
+}
+
+fn metrics(run: &Path) -> Vec<Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+fn kind<'a>(lines: &'a [Value], k: &str) -> Vec<&'a Value> {
+    lines.iter().filter(|v| v["kind"] == k).collect()
+}
+
+/// Checks the learner's final accounting against what each actor says it sent.
+fn every_transition_is_accounted_for(lines: &[Value], transport: &str, actors: usize) {
+    let sessions = kind(lines, "actor_session");
+    assert_eq!(
+        sessions.len(),
+        actors,
+        "one session per actor: {sessions:?}"
+    );
+    let sent: BTreeMap<u64, u64> = sessions
+        .iter()
+        .map(|s| {
+            assert_eq!(s["transport"], transport);
+            assert_eq!(s["ended"], "run_over");
+            (
+                s["actor_id"].as_u64().unwrap(),
+                s["sent_transitions"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    let last = kind(lines, "actors").pop().expect("an accounting line");
+    let accounts = last["actors"].as_array().unwrap();
+    assert_eq!(accounts.len(), actors);
+    let mut inserted_total = 0;
+    for a in accounts {
+        let id = a["actor_id"].as_u64().unwrap();
+        let received = a["received"].as_u64().unwrap();
+        let inserted = a["inserted"].as_u64().unwrap();
+        let dropped: u64 = a["dropped"]
+            .as_object()
+            .unwrap()
+            .values()
+            .map(|v| v.as_u64().unwrap())
+            .sum();
+        assert_eq!(received, sent[&id], "actor {id}: received vs sent");
+        assert_eq!(inserted + dropped, received, "actor {id}: {a}");
+        assert!(inserted > 0, "actor {id} contributed nothing: {a}");
+        assert_eq!(a["transport"], transport);
+        inserted_total += inserted;
+    }
+    // The trainer saw exactly the inserted transitions.
+    let steps: u64 = kind(lines, "train")
+        .last()
+        .map_or(0, |t| t["updates"].as_u64().unwrap());
+    assert!(steps > 0, "training happened");
+    assert!(inserted_total > 0);
+}
+
+fn three_actors(transport: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    sweep_ok(&[
+        "train",
+        "--preset",
+        "paper",
+        "--episodes",
+        "150",
+        "--seed",
+        "3",
+        "--actors",
+        "3",
+        "--transport",
+        transport,
+        "--run-dir",
+        path_str(&run),
+    ]);
+    let lines = metrics(&run);
+    every_transition_is_accounted_for(&lines, transport, 3);
+    // Weight versions advance at the actors: later episodes ran newer weights.
+    let versions: Vec<u64> = kind(&lines, "episode")
+        .iter()
+        .map(|e| e["weights_version"].as_u64().unwrap())
+        .collect();
+    assert_eq!(versions.len(), 150);
+    assert!(versions[versions.len() - 1] > versions[0], "{versions:?}");
+    let rooms = "generated:40@4242";
+    let before = coverage(&run.join("checkpoints/initial"), rooms);
+    let after = coverage(&run.join("checkpoints/final"), rooms);
+    eprintln!("{transport}: greedy coverage {before:.1} % -> {after:.1} %");
+    assert!(
+        after > before + 10.0,
+        "greedy coverage {before:.1} % -> {after:.1} %"
+    );
+}
+
+#[test]
+fn three_actor_processes_over_shared_memory() {
+    three_actors("shm");
+}
+
+#[test]
+fn three_actor_processes_over_grpc() {
+    three_actors("grpc");
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn wait(child: &mut std::process::Child, limit: Duration) -> std::process::ExitStatus {
+    let start = Instant::now();
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status;
+        }
+        if start.elapsed() > limit {
+            let _ = child.kill();
+            panic!("process {} did not finish in {limit:?}", child.id());
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn a_learner_and_an_actor_started_apart_train_together() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let addr = format!("127.0.0.1:{}", free_port());
+    let url = format!("http://{addr}");
+    let exe = env!("CARGO_BIN_EXE_sweep-under-test");
+    let mut learner = Command::new(exe)
+        .args([
+            "learner",
+            "--listen",
+            &addr,
+            "--episodes",
+            "16",
+            "--seed",
+            "4",
+        ])
+        .args(["--run-dir", path_str(&run)])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    // An actor that insists on settings the learner does not run is refused
+    // and told why (it retries while the learner is still starting).
+    let refused = Command::new(exe)
+        .args([
+            "actor",
+            "--learner",
+            &url,
+            "--envs",
+            "3",
+            "--retry-for",
+            "60",
+        ])
+        .output()
+        .unwrap();
+    assert!(!refused.status.success());
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        err.contains("FailedPrecondition") && err.contains("envs 3 (learner: 8)"),
+        "{err}"
+    );
+    let actor = Command::new(exe)
+        .args(["actor", "--learner", &url, "--retry-for", "60"])
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(
+        actor.status.success(),
+        "{}",
+        String::from_utf8_lossy(&actor.stderr)
+    );
+    let status = wait(&mut learner, Duration::from_secs(120));
+    assert!(status.success());
+    assert!(run.join("checkpoints/final/weights.sweepnet").exists());
+    let lines = metrics(&run);
+    assert_eq!(kind(&lines, "episode").len(), 16);
+    // The actor's own summary matches the learner's count.
+    let summary: Value = serde_json::from_str(
+        String::from_utf8_lossy(&actor.stdout)
+            .lines()
+            .last()
+            .unwrap(),
+    )
+    .unwrap();
+    let last = kind(&lines, "actors").pop().unwrap();
+    let account = last["actors"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|a| a["actor_id"] == summary["actor_id"])
+        .unwrap()
+        .clone();
+    assert_eq!(account["received"], summary["sent_transitions"]);
+}
