@@ -58,6 +58,11 @@ impl Replay {
         self.items.is_empty()
     }
 
+    /// The stored transitions, in slot order.
+    pub fn transitions(&self) -> &[Transition] {
+        &self.items
+    }
+
     pub fn capacity(&self) -> usize {
         self.capacity
     }

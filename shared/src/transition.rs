@@ -135,7 +135,14 @@ impl Transition {
             expected,
         };
         for (field, w) in [("window", &t.window), ("next_window", &t.next_window)] {
-            if let Some(c) = w.iter().find(|c| !(-1..=2).contains(*c)) {
+            // A branch-free scan first (it vectorises); find the culprit only
+            // when there is one.
+            let out_of_range = w
+                .iter()
+                .fold(0u8, |acc, &c| acc | u8::from((c as u8).wrapping_add(1) > 3));
+            if out_of_range != 0
+                && let Some(c) = w.iter().find(|c| !(-1..=2).contains(*c))
+            {
                 return Err(bad(field, c.to_string(), "expected a cell in -1..=2"));
             }
         }

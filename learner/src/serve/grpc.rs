@@ -9,6 +9,7 @@ use shared::env::OBS_LEN;
 use shared::transition::{LAYOUT_VERSION, PACKED_SIZE, Transition};
 use std::pin::Pin;
 use std::sync::Arc;
+use tokio::net::TcpStream;
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status, Streaming};
 
@@ -287,6 +288,20 @@ where
     tokio_stream::wrappers::ReceiverStream::new(rx)
 }
 
+/// Accepted connections with Nagle's algorithm off: `Server::tcp_nodelay`
+/// applies only to addresses tonic binds itself, and with Nagle on, small
+/// HTTP/2 window updates wait for delayed ACKs (stalls of 40 to 200 ms).
+pub fn incoming(
+    listener: tokio::net::TcpListener,
+) -> impl Stream<Item = std::io::Result<TcpStream>> + use<> {
+    use tokio_stream::StreamExt;
+    tokio_stream::wrappers::TcpListenerStream::new(listener).map(|s| {
+        let s = s?;
+        s.set_nodelay(true)?;
+        Ok(s)
+    })
+}
+
 /// Serves the learner (and `extra`, such as the Policy service) on
 /// `listener` until `shutdown` resolves.
 pub async fn serve(
@@ -312,9 +327,6 @@ pub async fn serve(
         .add_service(health_service)
         .add_service(reflection)
         .add_service(LearnerService::server(hub))
-        .serve_with_incoming_shutdown(
-            tokio_stream::wrappers::TcpListenerStream::new(listener),
-            shutdown,
-        )
+        .serve_with_incoming_shutdown(incoming(listener), shutdown)
         .await
 }
