@@ -137,8 +137,14 @@ pub(super) fn with_actor_processes(
     hub.set_progress(progress(run));
     let deadline = Instant::now() + DRAIN;
     loop {
-        let children = supervisor.as_mut().map_or(0, Supervisor::running);
-        if (children == 0 && hub.connected() == 0) || Instant::now() >= deadline {
+        // Our own actors are done when their processes are (one killed
+        // mid-run never said goodbye); actors from elsewhere when they
+        // have all disconnected.
+        let done = match supervisor.as_mut() {
+            Some(s) => s.running() == 0,
+            None => hub.connected() == 0,
+        };
+        if done || Instant::now() >= deadline {
             break;
         }
         let next = rt.block_on(async {
