@@ -16,6 +16,7 @@ use std::time::{Duration, Instant};
 pub struct ShmIngest {
     quit: Arc<AtomicBool>,
     thread: std::thread::JoinHandle<()>,
+    prefix: String,
 }
 
 /// Checks one record and unpacks it; `Err` says what is wrong.
@@ -200,14 +201,29 @@ impl ShmIngest {
                 }
             })?;
         match ready_rx.recv() {
-            Ok(Ok(())) => Ok(ShmIngest { quit, thread }),
+            Ok(Ok(())) => Ok(ShmIngest {
+                quit,
+                thread,
+                prefix: names.prefix.clone(),
+            }),
             Ok(Err(e)) => Err(anyhow::anyhow!("cannot set up shared memory: {e}")),
             Err(_) => Err(anyhow::anyhow!("the shared-memory thread failed to start")),
         }
     }
 
+    /// Stops the thread; then removes the 16-byte management file that
+    /// iceoryx2 leaves in /dev/shm even after a clean exit (one per prefix,
+    /// and every run has its own prefix, so they would pile up).
     pub fn stop(self) {
         self.quit.store(true, Ordering::SeqCst);
         let _ = self.thread.join();
+        if let Ok(dir) = std::fs::read_dir("/dev/shm") {
+            for e in dir.flatten() {
+                let name = e.file_name().to_string_lossy().into_owned();
+                if name.starts_with(&self.prefix) && name.ends_with("global_mgmt") {
+                    let _ = std::fs::remove_file(e.path());
+                }
+            }
+        }
     }
 }
