@@ -6,6 +6,7 @@ use proto::v1;
 use proto::v1::learner_client::LearnerClient;
 use shared::View;
 use shared::model::PaperMlp;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use thiserror::Error;
@@ -142,18 +143,29 @@ pub struct Policy {
     pub net: Arc<PaperMlp>,
     pub version: u64,
     pub epsilon: f64,
-    pub run_over: bool,
 }
 
-/// Shared between the weights stream and the rollout loop.
+/// Shared between the weights' path (the gRPC stream, or shared memory) and
+/// the rollout loop, which looks inside only when `generation` moved.
 #[derive(Debug, Default)]
 pub struct PolicyCell {
     inner: Mutex<Option<Policy>>,
     /// Set when the weights stream broke: the learner is gone.
     lost: Mutex<Option<String>>,
+    run_over: AtomicBool,
+    generation: AtomicU64,
 }
 
 impl PolicyCell {
+    /// Changes so far; compare it to skip the locks when nothing happened.
+    pub fn generation(&self) -> u64 {
+        self.generation.load(Ordering::Acquire)
+    }
+
+    fn changed(&self) {
+        self.generation.fetch_add(1, Ordering::Release);
+    }
+
     pub fn get(&self) -> Option<Policy> {
         self.inner.lock().unwrap_or_else(|e| e.into_inner()).clone()
     }
@@ -162,51 +174,61 @@ impl PolicyCell {
         self.lost.lock().unwrap_or_else(|e| e.into_inner()).clone()
     }
 
-    /// Takes `w` unless it is older than what the cell holds (weights can
-    /// arrive over two paths: the gRPC stream and shared memory).
+    pub fn run_over(&self) -> bool {
+        self.run_over.load(Ordering::Acquire)
+    }
+
+    /// Takes the weights and ε in `w` unless they are older than what the
+    /// cell holds; notes the end of the run. Empty weights (a control-only
+    /// stream) carry only the end of the run.
     pub fn apply(&self, w: &v1::Weights) -> Result<(), LinkError> {
-        let mut inner = self.inner.lock().unwrap_or_else(|e| e.into_inner());
-        if let Some(p) = inner.as_ref()
-            && (w.version < p.version || (p.run_over && !w.run_over))
-        {
-            return Ok(());
-        }
-        let net = if w.weights.is_empty() {
-            match inner.as_ref() {
-                Some(p) => p.net.clone(),
-                None => return Err(LinkError::Weights("ε without any weights".into())),
+        if !w.weights.is_empty() {
+            if !(0.0..=1.0).contains(&w.epsilon) {
+                return Err(LinkError::Weights(format!("ε = {}", w.epsilon)));
             }
-        } else {
-            let (_, net) =
-                shared::model::decode(&w.weights).map_err(|e| LinkError::Weights(e.to_string()))?;
-            Arc::new(net)
-        };
-        if !(0.0..=1.0).contains(&w.epsilon) {
-            return Err(LinkError::Weights(format!("ε = {}", w.epsilon)));
+            let mut inner = self.inner.lock().unwrap_or_else(|e| e.into_inner());
+            if inner.as_ref().is_none_or(|p| w.version >= p.version) {
+                let net = if let Some(p) = inner.as_ref().filter(|p| p.version == w.version) {
+                    p.net.clone()
+                } else {
+                    let (_, net) = shared::model::decode(&w.weights)
+                        .map_err(|e| LinkError::Weights(e.to_string()))?;
+                    Arc::new(net)
+                };
+                *inner = Some(Policy {
+                    net,
+                    version: w.version,
+                    epsilon: w.epsilon,
+                });
+            }
         }
-        *inner = Some(Policy {
-            net,
-            version: w.version,
-            epsilon: w.epsilon,
-            run_over: w.run_over,
-        });
+        if w.run_over {
+            self.run_over.store(true, Ordering::Release);
+        }
+        self.changed();
         Ok(())
     }
 
     pub fn set_lost(&self, why: String) {
         *self.lost.lock().unwrap_or_else(|e| e.into_inner()) = Some(why);
+        self.changed();
     }
 }
 
-/// Follows the weights stream into `cell` until it ends.
+/// Follows the weights stream into `cell` until it ends. With `control_only`
+/// the learner sends ε-free, weight-free messages: the stream then only says
+/// that the learner lives and when the run is over (the weights come over
+/// shared memory).
 pub async fn follow_weights(
     mut client: LearnerClient<Channel>,
     actor_id: u32,
+    control_only: bool,
     cell: Arc<PolicyCell>,
 ) {
     let request = v1::WeightsRequest {
         actor_id,
         have_version: 0,
+        control_only,
     };
     let why = match client.stream_weights(request).await {
         Ok(stream) => {
@@ -229,4 +251,55 @@ pub async fn follow_weights(
         Err(s) => format!("weights stream refused: {}", s.message()),
     };
     cell.set_lost(why);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use shared::model::{ObsLayout, encode};
+
+    fn weights(version: u64, epsilon: f64, run_over: bool) -> v1::Weights {
+        let net = PaperMlp::init(version);
+        v1::Weights {
+            version,
+            epsilon,
+            weights: encode(&net, ObsLayout::Egocentric9, version).into(),
+            run_over,
+        }
+    }
+
+    #[test]
+    fn the_cell_keeps_the_newest_weights_and_the_end_of_the_run() {
+        let cell = PolicyCell::default();
+        let g0 = cell.generation();
+        cell.apply(&weights(5, 0.5, false)).unwrap();
+        assert!(cell.generation() > g0);
+        // Older weights (from the slower of two paths) are ignored.
+        cell.apply(&weights(3, 0.9, false)).unwrap();
+        let p = cell.get().unwrap();
+        assert_eq!((p.version, p.epsilon), (5, 0.5));
+        assert_eq!(*p.net, PaperMlp::init(5));
+        // A control-only message touches neither weights nor ε.
+        let control = v1::Weights {
+            weights: Default::default(),
+            ..weights(9, 0.1, false)
+        };
+        cell.apply(&control).unwrap();
+        assert_eq!(cell.get().unwrap().version, 5);
+        assert!(!cell.run_over());
+        cell.apply(&v1::Weights {
+            run_over: true,
+            ..control
+        })
+        .unwrap();
+        assert!(cell.run_over());
+        assert!(
+            cell.apply(&weights(6, 1.5, false)).is_err(),
+            "ε out of range"
+        );
+        let mut bad = weights(7, 0.5, false);
+        bad.weights = bad.weights.slice(..100);
+        assert!(cell.apply(&bad).is_err(), "damaged weights");
+        assert_eq!(cell.get().unwrap().version, 5, "nothing damaged got in");
+    }
 }

@@ -149,9 +149,13 @@ pub fn run(args: &ActorArgs, stop: &Arc<AtomicBool>) -> Result<(), ActorError> {
         };
         tracing::info!(actor_id = r.actor_id, run = %r.run_id, envs = r.envs, "registered");
         let cell = Arc::new(PolicyCell::default());
+        // Over shared memory the weights come on the slice service; the gRPC
+        // stream then only tells that the learner lives and when it is over.
+        let control_only = args.transport == ActorTransport::Shm;
         rt.spawn(link::follow_weights(
             client.clone(),
             r.actor_id,
+            control_only,
             cell.clone(),
         ));
         let sink: Box<dyn Sink> = match args.transport {
@@ -206,6 +210,7 @@ fn session(
     // Wait for the first weights: acting before them would waste episodes.
     let start = Instant::now();
     let mut policy = loop {
+        sink.poll();
         if let Some(p) = cell.get() {
             break p;
         }
@@ -230,18 +235,24 @@ fn session(
     let mut transitions = Vec::with_capacity(batch + r.envs as usize);
     let mut episodes: Vec<EpisodeReport> = Vec::new();
     let mut oldest = u64::MAX;
+    let mut seen = None;
     loop {
         if stop.load(Ordering::SeqCst) {
             return finish(sink, Ended::Stopped);
         }
-        if let Some(why) = cell.lost() {
-            return Ended::Lost(why);
-        }
-        if let Some(p) = cell.get() {
-            policy = p;
-        }
-        if policy.run_over {
-            return finish(sink, Ended::RunOver);
+        // The locks only when something changed (most steps skip them).
+        let generation = cell.generation();
+        if seen != Some(generation) {
+            seen = Some(generation);
+            if let Some(why) = cell.lost() {
+                return Ended::Lost(why);
+            }
+            if cell.run_over() {
+                return finish(sink, Ended::RunOver);
+            }
+            if let Some(p) = cell.get() {
+                policy = p;
+            }
         }
         oldest = oldest.min(policy.version);
         rollout.step(

@@ -108,7 +108,8 @@ pub enum ShmError {
     Name(String),
 }
 
-fn ice<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> ShmError {
+/// Maps an iceoryx2 error to [`ShmError::Iceoryx`], saying which step failed.
+pub fn ice<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> ShmError {
     move |e| ShmError::Iceoryx {
         what,
         detail: format!("{e:?}"),
@@ -367,7 +368,7 @@ impl ShmSink {
     }
 
     /// Takes the newest weights from shared memory into the policy cell.
-    pub fn poll_weights(&mut self) {
+    fn poll_weights(&mut self) {
         let mut newest = None;
         while let Ok(Some(sample)) = self.weights.receive() {
             newest = weights_from_payload(sample.payload());
@@ -443,6 +444,10 @@ impl Sink for ShmSink {
                 return Ok(());
             }
         }
+    }
+
+    fn poll(&mut self) {
+        self.poll_weights();
     }
 
     fn finish(mut self: Box<Self>) -> Result<(), SinkError> {

@@ -32,6 +32,9 @@ pub trait Sink {
     fn send(&mut self, batch: &OutBatch<'_>) -> Result<(), SinkError>;
     /// Ends the stream and waits until the learner has taken all of it.
     fn finish(self: Box<Self>) -> Result<(), SinkError>;
+    /// Takes in what the learner published on this transport's own path
+    /// (shared memory carries the weights itself); `send` does it too.
+    fn poll(&mut self) {}
 }
 
 /// Batches in flight between the rollout thread and the stream.

@@ -75,6 +75,24 @@ fn warm_replay() -> Replay {
     r
 }
 
+/// Plays an actor: sends all of `data`, in batches of 256, each time it is
+/// told to go; returns when told to stop.
+fn send_on_request(sink: &mut dyn Sink, data: &[Transition], go: &std::sync::mpsc::Receiver<bool>) {
+    let mut seq = 0;
+    while go.recv().unwrap_or(false) {
+        for chunk in data.chunks(256) {
+            let batch = OutBatch {
+                seq,
+                weights_version: 1,
+                transitions: chunk,
+                episodes: &[],
+            };
+            sink.send(&batch).unwrap();
+            seq += 1;
+        }
+    }
+}
+
 fn names(tag: &str) -> ShmNames {
     let run = format!("bench-{tag}-{}", std::process::id());
     ShmNames {
@@ -111,19 +129,7 @@ fn shm_one_actor(b: divan::Bencher) {
     let (go_tx, go_rx) = std::sync::mpsc::sync_channel::<bool>(1);
     let actor = std::thread::spawn(move || {
         let mut sink = ShmSink::open(&reg, Arc::new(PolicyCell::default())).unwrap();
-        let mut seq = 0;
-        while go_rx.recv().unwrap_or(false) {
-            for chunk in data.chunks(256) {
-                let batch = OutBatch {
-                    seq,
-                    weights_version: 1,
-                    transitions: chunk,
-                    episodes: &[],
-                };
-                sink.send(&batch).unwrap();
-                seq += 1;
-            }
-        }
+        send_on_request(&mut sink, &data, &go_rx);
     });
     let mut replay = warm_replay();
     b.counter(ItemsCount::new(PER_ITER)).bench_local(|| {
@@ -168,19 +174,7 @@ fn grpc_one_actor(b: divan::Bencher) {
             .unwrap();
         let client = v1::learner_client::LearnerClient::new(channel);
         let mut sink = GrpcSink::open(&rt, client, id);
-        let mut seq = 0;
-        while go_rx.recv().unwrap_or(false) {
-            for chunk in data.chunks(256) {
-                let batch = OutBatch {
-                    seq,
-                    weights_version: 1,
-                    transitions: chunk,
-                    episodes: &[],
-                };
-                sink.send(&batch).unwrap();
-                seq += 1;
-            }
-        }
+        send_on_request(&mut sink, &data, &go_rx);
         drop(sink);
     });
     let mut replay = warm_replay();

@@ -164,30 +164,9 @@ impl Supervisor {
     /// over), then closes their stdin (they stop), then kills what is left.
     pub fn stop(&mut self, grace: Duration) {
         let deadline = Instant::now() + grace;
-        let mut closed = false;
-        loop {
-            let mut running = 0;
-            for slot in &mut self.slots {
-                if let Some(child) = slot.child.as_mut() {
-                    match child.try_wait() {
-                        Ok(Some(_)) | Err(_) => slot.child = None,
-                        Ok(None) => running += 1,
-                    }
-                }
-            }
-            if running == 0 {
-                self.slots.iter_mut().for_each(Slot::join_reader);
-                return;
-            }
-            if !closed && Instant::now() + grace / 2 >= deadline {
-                for slot in &mut self.slots {
-                    if let Some(child) = slot.child.as_mut() {
-                        drop(child.stdin.take());
-                    }
-                }
-                closed = true;
-            }
-            if Instant::now() >= deadline {
+        while self.running() > 0 {
+            let now = Instant::now();
+            if now >= deadline {
                 for slot in &mut self.slots {
                     if let Some(mut child) = slot.child.take() {
                         tracing::warn!(pid = child.id(), "actor did not stop; killing it");
@@ -195,11 +174,15 @@ impl Supervisor {
                         let _ = child.wait();
                     }
                 }
-                self.slots.iter_mut().for_each(Slot::join_reader);
-                return;
+                break;
+            }
+            if now + grace / 2 >= deadline {
+                // Closing an already closed stdin does nothing.
+                self.ask_to_stop();
             }
             std::thread::sleep(Duration::from_millis(10));
         }
+        self.slots.iter_mut().for_each(Slot::join_reader);
     }
 
     /// Closes every actor's stdin at once: they flush and stop.

@@ -95,26 +95,17 @@ impl Transition {
     }
 
     fn unpack(b: &[u8], index: usize) -> Result<Transition, DecodeError> {
-        let bad = |field, value: String, expected| DecodeError::Field {
-            index,
-            field,
-            value,
-            expected,
-        };
-        let cells = |at: usize, field| -> Result<[i8; WINDOW_CELLS], DecodeError> {
+        let cells = |at: usize| -> [i8; WINDOW_CELLS] {
             let mut w = [0i8; WINDOW_CELLS];
             for (dst, &src) in w.iter_mut().zip(&b[at..at + WINDOW_CELLS]) {
                 *dst = src as i8;
-                if !(-1..=2).contains(dst) {
-                    return Err(bad(field, dst.to_string(), "expected a cell in -1..=2"));
-                }
             }
-            Ok(w)
+            w
         };
         let f32_at = |at: usize| f32::from_le_bytes([b[at], b[at + 1], b[at + 2], b[at + 3]]);
         let t = Transition {
-            window: cells(0, "window")?,
-            next_window: cells(WINDOW_CELLS, "next_window")?,
+            window: cells(0),
+            next_window: cells(WINDOW_CELLS),
             action: b[162],
             flags: b[163],
             time: f32_at(164),

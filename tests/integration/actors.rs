@@ -1,21 +1,12 @@
 //! Actor processes feeding one learner over shared memory and gRPC: every
 //! transition is accounted for, weights reach the actors, and training works.
 
-use crate::{path_str, sweep_ok};
+use crate::{coverage, path_str, sweep_ok};
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-fn coverage(checkpoint: &Path, rooms: &str) -> f64 {
-    let agent = format!("dqn:{}", checkpoint.display());
-    let out = sweep_ok(&[
-        "eval", "--agent", &agent, "--rooms", rooms, "--format", "json",
-    ]);
-    let v: Value = serde_json::from_str(&out).unwrap();
-    v["coverage_mean"].as_f64().unwrap()
-}
 
 fn metrics(run: &Path) -> Vec<Value> {
     std::fs::read_to_string(run.join("metrics.jsonl"))

@@ -29,6 +29,16 @@ pub fn sweep_ok(args: &[&str]) -> String {
     String::from_utf8(out.stdout).expect("utf-8 output")
 }
 
+/// Greedy mean coverage (%) of the checkpoint in `checkpoint` on `rooms`.
+pub fn coverage(checkpoint: &Path, rooms: &str) -> f64 {
+    let agent = format!("dqn:{}", checkpoint.display());
+    let out = sweep_ok(&[
+        "eval", "--agent", &agent, "--rooms", rooms, "--format", "json",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    v["coverage_mean"].as_f64().unwrap()
+}
+
 pub fn path_str(p: &Path) -> &str {
     p.to_str().expect("a UTF-8 temp path")
 }

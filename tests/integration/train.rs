@@ -1,16 +1,7 @@
 //! `sweep train` end to end: it learns, and a stopped run resumes exactly.
 
-use crate::{path_str, sweep, sweep_ok};
+use crate::{coverage, path_str, sweep, sweep_ok};
 use std::path::Path;
-
-fn coverage(checkpoint: &Path, rooms: &str) -> f64 {
-    let agent = format!("dqn:{}", checkpoint.display());
-    let out = sweep_ok(&[
-        "eval", "--agent", &agent, "--rooms", rooms, "--format", "json",
-    ]);
-    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
-    v["coverage_mean"].as_f64().unwrap()
-}
 
 #[test]
 fn a_short_run_learns_to_cover() {

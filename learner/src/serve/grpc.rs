@@ -199,17 +199,16 @@ impl Learner for LearnerService {
                 Ok(None) => break Ok(()),
                 Err(s) => break Err(s),
             };
-            if actor.is_none() && hub.is_registered(b.actor_id) {
-                actor = Some(b.actor_id);
-                hub.set_connected(b.actor_id, true);
-            }
             let n = u64::from(b.count);
-            hub.received(b.actor_id, b.seq, n);
             summary.received += n;
-            if !hub.is_registered(b.actor_id) {
+            if !hub.received(b.actor_id, b.seq, n) {
                 hub.dropped(b.actor_id, DropReason::UnknownActor, n);
                 summary.dropped += n;
                 continue;
+            }
+            if actor.is_none() {
+                actor = Some(b.actor_id);
+                hub.set_connected(b.actor_id, true);
             }
             match unpack(&b) {
                 Ok(ingress) => {
@@ -251,13 +250,17 @@ impl Learner for LearnerService {
             )));
         }
         let mut rx = self.hub.weights.subscribe();
-        let have = r.have_version;
+        let (have, control_only) = (r.have_version, r.control_only);
         let stream = async_stream(move |tx| async move {
             let mut first = true;
             loop {
                 let p = rx.borrow_and_update().clone();
                 let wanted = !first || have == 0 || p.version > have || p.run_over;
-                if wanted && (tx.send(Ok(p.to_wire())).await.is_err() || p.run_over) {
+                let mut msg = p.to_wire();
+                if control_only {
+                    msg.weights = bytes::Bytes::new();
+                }
+                if wanted && (tx.send(Ok(msg)).await.is_err() || p.run_over) {
                     return;
                 }
                 first = false;

@@ -20,9 +20,6 @@ pub enum DropReason {
     UnknownActor,
     /// The batch arrived after training ended.
     RunOver,
-    /// A shared-memory record overwritten before it was read (never expected:
-    /// safe overflow is off; counted to prove it).
-    Overwritten,
 }
 
 impl DropReason {
@@ -31,7 +28,6 @@ impl DropReason {
             DropReason::Malformed => "malformed",
             DropReason::UnknownActor => "unknown_actor",
             DropReason::RunOver => "run_over",
-            DropReason::Overwritten => "overwritten",
         }
     }
 }
@@ -39,6 +35,8 @@ impl DropReason {
 /// One actor's counters.
 #[derive(Debug, Clone, Default)]
 pub struct Account {
+    /// False for an id no actor registered (its batches are dropped).
+    pub registered: bool,
     pub name: String,
     pub transport: &'static str,
     pub connected: bool,
@@ -157,6 +155,7 @@ impl Hub {
         self.accounts().insert(
             id,
             Account {
+                registered: true,
                 name: name.into(),
                 transport,
                 connected: true,
@@ -167,12 +166,12 @@ impl Hub {
     }
 
     pub fn is_registered(&self, actor_id: u32) -> bool {
-        self.accounts().contains_key(&actor_id)
+        self.accounts().get(&actor_id).is_some_and(|a| a.registered)
     }
 
-    /// Counts a batch as received; notes a gap in its sequence numbers.
-    /// Batches from unknown actors are counted under id 0.
-    pub fn received(&self, actor_id: u32, seq: u64, n: u64) {
+    /// Counts a batch as received and notes a gap in its sequence numbers;
+    /// returns whether its actor registered (if not, the caller drops it).
+    pub fn received(&self, actor_id: u32, seq: u64, n: u64) -> bool {
         let mut accounts = self.accounts();
         let a = accounts.entry(actor_id).or_insert_with(|| Account {
             name: "unregistered".into(),
@@ -184,6 +183,7 @@ impl Hub {
             tracing::warn!(actor_id, seq, expected = a.next_seq, "batches went missing");
         }
         a.next_seq = seq + 1;
+        a.registered
     }
 
     pub fn dropped(&self, actor_id: u32, reason: DropReason, n: u64) {
@@ -215,7 +215,7 @@ impl Hub {
     }
 
     pub fn set_connected(&self, actor_id: u32, connected: bool) {
-        if let Some(a) = self.accounts().get_mut(&actor_id) {
+        if let Some(a) = self.accounts().get_mut(&actor_id).filter(|a| a.registered) {
             a.connected = connected;
         }
     }
@@ -272,6 +272,7 @@ impl Hub {
                     },
                     staleness_max: a.staleness_max,
                     episodes: a.episodes,
+                    lost_batches: a.lost_batches,
                 })
                 .collect(),
         }
@@ -295,6 +296,7 @@ pub fn accounting_json(stats: &v1::StatsResponse) -> serde_json::Value {
                 "staleness_mean": a.staleness_mean,
                 "staleness_max": a.staleness_max,
                 "episodes": a.episodes,
+                "lost_batches": a.lost_batches,
             })
         })
         .collect();
@@ -304,4 +306,43 @@ pub fn accounting_json(stats: &v1::StatsResponse) -> serde_json::Value {
         "updates": stats.updates,
         "actors": actors,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn hub() -> Arc<Hub> {
+        let info = RunInfo {
+            run_id: "t".into(),
+            seed: 0,
+            view: View::Egocentric,
+            envs: 8,
+            max_steps: 1800,
+            grpc_batch: 256,
+            shm: None,
+        };
+        Hub::new(info, Published::default()).0
+    }
+
+    #[test]
+    fn an_unregistered_actor_stays_unregistered_and_gaps_are_counted() {
+        let hub = hub();
+        assert!(!hub.received(7, 0, 64), "nobody registered 7");
+        assert!(!hub.is_registered(7), "counting it must not register it");
+        assert!(!hub.received(7, 1, 64));
+        hub.dropped(7, DropReason::UnknownActor, 128);
+        let id = hub.register("a", "grpc");
+        assert!(hub.received(id, 0, 10));
+        assert!(hub.received(id, 3, 10), "seq 1 and 2 went missing");
+        hub.inserted(id, 20, 1, 5, 9);
+        let stats = hub.stats();
+        let a = stats.actors.iter().find(|a| a.actor_id == id).unwrap();
+        assert_eq!((a.received, a.inserted, a.lost_batches), (20, 20, 2));
+        assert_eq!((a.staleness_mean, a.staleness_max), (4.0, 4));
+        let stranger = stats.actors.iter().find(|a| a.actor_id == 7).unwrap();
+        assert_eq!(stranger.received, 128);
+        assert_eq!(stranger.dropped["unknown_actor"], 128);
+        assert!(!stranger.connected);
+    }
 }

@@ -55,8 +55,7 @@ fn take_record(hub: &Hub, r: &ShmRecord) -> Option<Ingress> {
         r.actor_id,
         u64::from(r.count.min(RECORD_TRANSITIONS as u32)),
     );
-    hub.received(id, r.seq, n);
-    if !hub.is_registered(id) {
+    if !hub.received(id, r.seq, n) {
         hub.dropped(id, DropReason::UnknownActor, n);
         return None;
     }
@@ -96,32 +95,24 @@ impl ShmIngest {
                         .subscriber_builder()
                         .buffer_size(limits.buffer)
                         .create()
-                        .map_err(|e| shm::ShmError::Iceoryx {
-                            what: "subscriber",
-                            detail: format!("{e:?}"),
-                        })?;
+                        .map_err(shm::ice("subscriber"))?;
                     let weights = services
                         .weights
                         .publisher_builder()
                         .initial_max_slice_len(64 << 10)
                         .allocation_strategy(AllocationStrategy::PowerOfTwo)
                         .create()
-                        .map_err(|e| shm::ShmError::Iceoryx {
-                            what: "weights publisher",
-                            detail: format!("{e:?}"),
-                        })?;
-                    let sent = services.sent.listener_builder().create().map_err(|e| {
-                        shm::ShmError::Iceoryx {
-                            what: "listener",
-                            detail: format!("{e:?}"),
-                        }
-                    })?;
-                    let drained = services.drained.notifier_builder().create().map_err(|e| {
-                        shm::ShmError::Iceoryx {
-                            what: "notifier",
-                            detail: format!("{e:?}"),
-                        }
-                    })?;
+                        .map_err(shm::ice("weights publisher"))?;
+                    let sent = services
+                        .sent
+                        .listener_builder()
+                        .create()
+                        .map_err(shm::ice("listener"))?;
+                    let drained = services
+                        .drained
+                        .notifier_builder()
+                        .create()
+                        .map_err(shm::ice("notifier"))?;
                     Ok((node, services, subscriber, weights, sent, drained))
                 })();
                 let (node, _services, subscriber, weights, sent, drained) = match setup {

@@ -26,11 +26,17 @@ const GRPC_BATCH: u32 = 256;
 /// How long actors get to finish after the run is over.
 const DRAIN: Duration = Duration::from_secs(10);
 
-fn published(run: &Run) -> Published {
+/// What the learner publishes now; the weights are encoded again only when
+/// their version moved on (ε changes every episode, the weights less often).
+fn published(run: &Run, last: Option<&Published>) -> Published {
+    let weights = match last {
+        Some(p) if p.version == run.published_version => p.weights.clone(),
+        _ => encode(&run.published, run.layout, run.published_version).into(),
+    };
     Published {
         version: run.published_version,
         epsilon: run.config.epsilon.epsilon(run.counters.episodes),
-        weights: encode(&run.published, run.layout, run.published_version).into(),
+        weights,
         run_over: false,
     }
 }
@@ -66,7 +72,7 @@ pub(super) fn with_actor_processes(
         grpc_batch: GRPC_BATCH,
         shm: shm.clone(),
     };
-    let (hub, mut ingress) = Hub::new(info, published(run));
+    let (hub, mut ingress) = Hub::new(info, published(run, None));
     // Shared memory first: an actor may register the moment gRPC serves.
     let shm_ingest = match &shm {
         Some(names) => Some(crate::serve::shm::ShmIngest::start(
@@ -94,7 +100,6 @@ pub(super) fn with_actor_processes(
     } else {
         None
     };
-    let mut last_eps = f64::NAN;
     let mut last_accounting = Instant::now();
     let mut stopped = false;
     let outcome: anyhow::Result<()> = (|| {
@@ -106,16 +111,23 @@ pub(super) fn with_actor_processes(
             if let Some(s) = supervisor.as_mut() {
                 s.check()?;
             }
-            let next = rt.block_on(async {
-                tokio::time::timeout(Duration::from_millis(200), ingress.recv()).await
-            });
-            let Ok(Some(batch)) = next else { continue };
+            // Most batches are already waiting; block (with a timeout, to
+            // notice signals and dead actors) only when none is.
+            let batch = match ingress.try_recv() {
+                Ok(b) => b,
+                Err(_) => {
+                    let next = rt.block_on(async {
+                        tokio::time::timeout(Duration::from_millis(200), ingress.recv()).await
+                    });
+                    let Ok(Some(b)) = next else { continue };
+                    b
+                }
+            };
             take(run, lp, &hub, batch)?;
+            let last = hub.weights.borrow().clone();
             let eps = run.config.epsilon.epsilon(run.counters.episodes);
-            let current = hub.weights.borrow().version;
-            if current != run.published_version || (eps - last_eps).abs() > 1e-4 {
-                hub.publish(published(run));
-                last_eps = eps;
+            if last.version != run.published_version || (eps - last.epsilon).abs() > 1e-4 {
+                hub.publish(published(run, Some(&last)));
             }
             if last_accounting.elapsed() > Duration::from_secs(2) {
                 hub.set_progress(progress(run));
@@ -127,9 +139,10 @@ pub(super) fn with_actor_processes(
     })();
     // Tell the actors (they stop at once), then count what is still coming.
     if !stopped {
+        let last = hub.weights.borrow().clone();
         hub.publish(Published {
             run_over: true,
-            ..published(run)
+            ..published(run, Some(&last))
         });
     } else if let Some(s) = supervisor.as_mut() {
         s.ask_to_stop();
@@ -174,13 +187,9 @@ pub(super) fn with_actor_processes(
     outcome.map(|()| stopped)
 }
 
-/// Inserts one batch (or counts it as dropped if the run is already over).
+/// Inserts one batch (the loop stops taking batches once the run is over).
 fn take(run: &mut Run, lp: &mut Loop, hub: &Hub, b: Ingress) -> anyhow::Result<()> {
     let n = b.transitions.len() as u64;
-    if run.counters.episodes >= run.config.episodes {
-        hub.dropped(b.actor_id, DropReason::RunOver, n);
-        return Ok(());
-    }
     hub.inserted(
         b.actor_id,
         n,

@@ -7,7 +7,7 @@
 use crate::dqn::{Dqn, DqnConfig};
 use crate::replay::Replay;
 use shared::model::{ObsLayout, PaperMlp, decode, encode};
-use shared::transition::Transition;
+use shared::transition::{PACKED_SIZE, Transition};
 use thiserror::Error;
 
 const MAGIC: &[u8; 8] = b"SWEEPRUN";
@@ -59,39 +59,6 @@ fn put_bytes(out: &mut Vec<u8>, b: &[u8]) {
     out.extend_from_slice(b);
 }
 
-fn put_transition(out: &mut Vec<u8>, t: &Transition) {
-    out.extend(t.window.iter().map(|&v| v as u8));
-    out.extend(t.next_window.iter().map(|&v| v as u8));
-    out.push(t.action);
-    out.push(t.flags);
-    out.extend_from_slice(&t.time.to_le_bytes());
-    out.extend_from_slice(&t.next_time.to_le_bytes());
-    out.extend_from_slice(&t.reward.to_le_bytes());
-}
-
-const TRANSITION_BYTES: usize = 81 + 81 + 2 + 12;
-
-fn get_transition(b: &[u8]) -> Transition {
-    let mut window = [0i8; 81];
-    let mut next_window = [0i8; 81];
-    for (w, &v) in window.iter_mut().zip(&b[..81]) {
-        *w = v as i8;
-    }
-    for (w, &v) in next_window.iter_mut().zip(&b[81..162]) {
-        *w = v as i8;
-    }
-    let f = |at: usize| f32::from_le_bytes(b[at..at + 4].try_into().expect("4 bytes"));
-    Transition {
-        window,
-        next_window,
-        action: b[162],
-        flags: b[163],
-        time: f(164),
-        next_time: f(168),
-        reward: f(172),
-    }
-}
-
 /// The parts of a running training, borrowed, to save them.
 #[derive(Debug)]
 pub struct StateRef<'a> {
@@ -134,7 +101,7 @@ impl StateRef<'_> {
         out.extend_from_slice(&self.replay.inserted().to_le_bytes());
         out.extend_from_slice(&(self.replay.len() as u64).to_le_bytes());
         for t in self.replay.oldest_first() {
-            put_transition(&mut out, t);
+            t.pack_into(&mut out);
         }
         let crc = crc32fast::hash(&out);
         out.extend_from_slice(&crc.to_le_bytes());
@@ -195,10 +162,13 @@ impl RunState {
         if capacity == 0 || stored > capacity {
             return Err(damaged("replay sizes"));
         }
+        let bytes = take(
+            stored
+                .checked_mul(PACKED_SIZE)
+                .ok_or_else(|| damaged("replay sizes"))?,
+        )?;
         let mut items = Vec::with_capacity(stored);
-        for _ in 0..stored {
-            items.push(get_transition(take(TRANSITION_BYTES)?));
-        }
+        Transition::unpack_all(bytes, &mut items).map_err(|e| damaged(&e.to_string()))?;
         Ok(RunState {
             counters: Counters {
                 episodes,
