@@ -58,7 +58,8 @@ pub struct TrainArgs {
     /// Seed of everything random in the run.
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Where the run writes config.toml, metrics.jsonl and checkpoints/ [default: runs/PRESET].
+    /// Where the run writes config.toml, metrics.jsonl and checkpoints/ [default:
+    /// runs/PRESET, or runs/PRESET-2, -3, … if that holds a run].
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
     /// Observation orientation [paper preset: egocentric].

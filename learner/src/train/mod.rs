@@ -201,6 +201,20 @@ impl Run {
     }
 }
 
+/// `BASE/PRESET`, or the first of `BASE/PRESET-2`, `-3`, … that holds no run:
+/// a run without `--run-dir` never collides with an earlier one.
+fn fresh_run_dir(base: &Path, preset: &str) -> PathBuf {
+    let taken = |d: &Path| d.join(CONFIG_FILE).exists();
+    let first = base.join(preset);
+    if !taken(&first) {
+        return first;
+    }
+    (2..)
+        .map(|n| base.join(format!("{preset}-{n}")))
+        .find(|d| !taken(d))
+        .expect("some number is free")
+}
+
 /// `sweep learner` flags: training flags, for actors started elsewhere.
 #[derive(Debug, Clone, clap::Args)]
 pub struct LearnerArgs {
@@ -221,10 +235,14 @@ pub fn run_learner(args: &LearnerArgs) -> anyhow::Result<()> {
 
 /// `sweep train`.
 pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
-    let dir = args
-        .run_dir
-        .clone()
-        .unwrap_or_else(|| PathBuf::from(format!("runs/{}", args.preset)));
+    let dir = match &args.run_dir {
+        Some(d) => d.clone(),
+        None => {
+            let d = fresh_run_dir(Path::new("runs"), &args.preset);
+            eprintln!("writing the run to {}", d.display());
+            d
+        }
+    };
     let mut run = if args.resume {
         Run::resume(dir)?
     } else {
@@ -570,4 +588,23 @@ pub fn check_resume_args(args: &TrainArgs) -> anyhow::Result<()> {
         bail!("--resume needs the --run-dir of the run to continue");
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod run_dir_tests {
+    use super::*;
+
+    #[test]
+    fn runs_without_a_run_dir_do_not_collide() {
+        let base = tempfile::tempdir().unwrap();
+        let b = base.path();
+        assert_eq!(fresh_run_dir(b, "paper"), b.join("paper"));
+        for d in ["paper", "paper-2"] {
+            std::fs::create_dir_all(b.join(d)).unwrap();
+            std::fs::write(b.join(d).join(CONFIG_FILE), "").unwrap();
+        }
+        // An empty directory (no run in it) is used as it is.
+        std::fs::create_dir_all(b.join("paper-3")).unwrap();
+        assert_eq!(fresh_run_dir(b, "paper"), b.join("paper-3"));
+    }
 }
