@@ -75,6 +75,23 @@ fn warm_replay() -> Replay {
     r
 }
 
+/// Times the actor thread's sending of PER_ITER transitions into a replay
+/// buffer, then stops it.
+fn measure(
+    b: divan::Bencher,
+    go: &std::sync::mpsc::SyncSender<bool>,
+    rx: &mut tokio::sync::mpsc::Receiver<learner::serve::hub::Ingress>,
+    actor: std::thread::JoinHandle<()>,
+) {
+    let mut replay = warm_replay();
+    b.counter(ItemsCount::new(PER_ITER)).bench_local(|| {
+        go.send(true).unwrap();
+        drain(rx, &mut replay, PER_ITER);
+    });
+    go.send(false).unwrap();
+    actor.join().unwrap();
+}
+
 /// Plays an actor: sends all of `data`, in batches of 256, each time it is
 /// told to go; returns when told to stop.
 fn send_on_request(sink: &mut dyn Sink, data: &[Transition], go: &std::sync::mpsc::Receiver<bool>) {
@@ -131,13 +148,7 @@ fn shm_one_actor(b: divan::Bencher) {
         let mut sink = ShmSink::open(&reg, Arc::new(PolicyCell::default())).unwrap();
         send_on_request(&mut sink, &data, &go_rx);
     });
-    let mut replay = warm_replay();
-    b.counter(ItemsCount::new(PER_ITER)).bench_local(|| {
-        go_tx.send(true).unwrap();
-        drain(&mut rx, &mut replay, PER_ITER);
-    });
-    go_tx.send(false).unwrap();
-    actor.join().unwrap();
+    measure(b, &go_tx, &mut rx, actor);
     ingest.stop();
     cleanup(&names);
 }
@@ -177,13 +188,7 @@ fn grpc_one_actor(b: divan::Bencher) {
         send_on_request(&mut sink, &data, &go_rx);
         drop(sink);
     });
-    let mut replay = warm_replay();
-    b.counter(ItemsCount::new(PER_ITER)).bench_local(|| {
-        go_tx.send(true).unwrap();
-        drain(&mut rx, &mut replay, PER_ITER);
-    });
-    go_tx.send(false).unwrap();
-    actor.join().unwrap();
+    measure(b, &go_tx, &mut rx, actor);
 }
 
 /// One publication of the paper network's weights until all 8 actors have
