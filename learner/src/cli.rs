@@ -36,6 +36,8 @@ pub enum Command {
     Actor(actor::ActorArgs),
     /// Print a learner's counters, per actor, live.
     Status(crate::status::StatusArgs),
+    /// Answer policy queries (Act, ActBatch, Drive) over gRPC for a checkpoint.
+    Serve(crate::serve::command::ServeArgs),
 }
 
 /// Exit status for bad configuration or arguments (sysexits' EX_USAGE).
@@ -94,6 +96,7 @@ pub fn main() -> ExitCode {
             actor::process::run(args, &stop).map_err(anyhow::Error::from)
         }
         Command::Status(args) => crate::status::run(args),
+        Command::Serve(args) => crate::serve::command::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

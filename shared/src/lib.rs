@@ -17,6 +17,7 @@ pub mod room;
 pub mod room_file;
 pub mod room_set;
 pub mod stats;
+pub mod tracker;
 pub mod transition;
 
 #[cfg(test)]

@@ -305,20 +305,8 @@ pub fn incoming(
     })
 }
 
-/// Serves the learner (and `extra`, such as the Policy service) on
-/// `listener` until `shutdown` resolves.
-pub async fn serve(
-    hub: Arc<Hub>,
-    listener: tokio::net::TcpListener,
-    shutdown: impl Future<Output = ()> + Send + 'static,
-) -> Result<(), tonic::transport::Error> {
-    let (health, health_service) = tonic_health::server::health_reporter();
-    health.set_serving::<LearnerServer<LearnerService>>().await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()
-        .expect("the embedded descriptor sets are valid");
+/// A server with the settings every sweep server shares.
+pub fn builder() -> tonic::transport::Server {
     tonic::transport::Server::builder()
         .tcp_nodelay(true)
         // Big enough for full speed on a fast link, small enough that a
@@ -327,9 +315,61 @@ pub async fn serve(
         // 0.4 M transitions/s; 256 KiB is about six batches).
         .initial_stream_window_size(STREAM_WINDOW)
         .initial_connection_window_size(STREAM_WINDOW * 4)
-        .add_service(health_service)
+        // A peer that vanished without closing (a robot out of range, a cut
+        // link) is noticed, and its streams and Drive sessions freed.
+        .http2_keepalive_interval(Some(std::time::Duration::from_secs(30)))
+        .http2_keepalive_timeout(Some(std::time::Duration::from_secs(10)))
+}
+
+/// Health and reflection for `services`, all reported serving.
+pub async fn health_and_reflection(
+    services: &[&str],
+) -> (
+    tonic_health::pb::health_server::HealthServer<impl tonic_health::pb::health_server::Health>,
+    tonic_reflection::server::v1::ServerReflectionServer<
+        impl tonic_reflection::server::v1::ServerReflection,
+    >,
+) {
+    let (health, health_service) = tonic_health::server::health_reporter();
+    for s in services {
+        health
+            .set_service_status(*s, tonic_health::ServingStatus::Serving)
+            .await;
+    }
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .expect("the embedded descriptor sets are valid");
+    (health_service, reflection)
+}
+
+/// Serves the learner and, with its live weights, the Policy service on
+/// `listener` until `shutdown` resolves.
+pub async fn serve(
+    hub: Arc<Hub>,
+    listener: tokio::net::TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), tonic::transport::Error> {
+    use tonic::server::NamedService;
+    let served = super::live::follow_training(hub.weights.subscribe(), hub.info.view);
+    let (stop_tx, stopping) = tokio::sync::watch::channel(false);
+    let policy = super::policy::PolicyService::new(served, Default::default(), stopping);
+    let (health, reflection) = health_and_reflection(&[
+        "",
+        LearnerServer::<LearnerService>::NAME,
+        v1::policy_server::PolicyServer::<super::policy::PolicyService>::NAME,
+    ])
+    .await;
+    builder()
+        .add_service(health)
         .add_service(reflection)
         .add_service(LearnerService::server(hub))
-        .serve_with_incoming_shutdown(incoming(listener), shutdown)
+        .add_service(policy.server())
+        .serve_with_incoming_shutdown(incoming(listener), async move {
+            shutdown.await;
+            // Drive sessions would hold the graceful shutdown open.
+            let _ = stop_tx.send(true);
+        })
         .await
 }

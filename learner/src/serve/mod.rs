@@ -1,6 +1,11 @@
 //! The learner's network side: the state its transports share, the gRPC
-//! services and the shared-memory ingest.
+//! services (Learner, Policy) and the shared-memory ingest.
 
+pub mod command;
+pub mod drive;
 pub mod grpc;
 pub mod hub;
+pub mod live;
+pub mod observation;
+pub mod policy;
 pub mod shm;

@@ -1,0 +1,142 @@
+#!/usr/bin/env python3
+"""Drive a whole episode through sweep's Policy.Drive, with a simulated robot.
+
+The robot lives in a `.room` file, simulated here; the server sees only what
+the robot reports after each command (moved, bumped or turned), keeps the
+belief map and pose, and answers with the next command. At the end both
+sides' counts are printed, and they must agree.
+
+    python3 sweep_drive.py --server 127.0.0.1:50061 kitchen.room
+"""
+
+import argparse
+import atexit
+import importlib
+import json
+import os
+import queue
+import shutil
+import sys
+import tempfile
+
+import grpc
+
+from room import Room, RoomError, Robot, HEADINGS
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+PROTO_ROOT = os.path.normpath(os.path.join(HERE, "..", "..", "..", "proto", "proto"))
+
+
+def load_stubs(proto_root):
+    """Generates the sweep.v1 stubs from the .proto files and imports them."""
+    from grpc_tools import protoc
+
+    out = tempfile.mkdtemp(prefix="sweep-stubs-")
+    atexit.register(shutil.rmtree, out, ignore_errors=True)
+    files = [os.path.join(proto_root, "sweep", "v1", f) for f in ("policy.proto",)]
+    include = os.path.join(os.path.dirname(protoc.__file__), "_proto")
+    rc = protoc.main(
+        ["protoc", f"-I{proto_root}", f"-I{include}", f"--python_out={out}",
+         f"--grpc_python_out={out}", *files]
+    )
+    if rc != 0:
+        sys.exit(f"error: cannot compile the stubs from {proto_root}")
+    sys.path.insert(0, out)
+    pb = importlib.import_module("sweep.v1.policy_pb2")
+    rpc = importlib.import_module("sweep.v1.policy_pb2_grpc")
+    return pb, rpc
+
+
+def drive(stub, pb, room, max_steps, timeout):
+    """Runs one episode; returns the robot and the server's DriveEnd."""
+    robot = Robot(room)
+    outbox = queue.Queue()
+    outbox.put(pb.DriveRequest(start=pb.DriveStart(
+        max_steps=max_steps,
+        start_heading=room.heading,
+        free_cells=room.free_cells,
+    )))
+
+    def requests():
+        while True:
+            msg = outbox.get()
+            if msg is None:
+                return
+            yield msg
+
+    outcomes = {
+        "moved": pb.OUTCOME_MOVED,
+        "bumped": pb.OUTCOME_BUMPED,
+        "turned": pb.OUTCOME_TURNED,
+    }
+    end = None
+    try:
+        for resp in stub.Drive(requests(), timeout=timeout):
+            kind = resp.WhichOneof("kind")
+            if kind == "command":
+                c = resp.command
+                what = robot.act(c.action)
+                outbox.put(pb.DriveRequest(report=pb.DriveReport(step=c.step, outcome=outcomes[what])))
+            elif kind == "end":
+                end = resp.end
+                break
+    finally:
+        outbox.put(None)
+    if end is None:
+        sys.exit("error: the server closed the session without an end")
+    return robot, end
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("room", help="the .room file the simulated robot drives in")
+    ap.add_argument("--server", default="127.0.0.1:50061", help="host:port of sweep serve")
+    ap.add_argument("--max-steps", type=int, default=1800, help="episode length (default 1800)")
+    ap.add_argument("--timeout", type=float, default=600, help="deadline of the whole episode, seconds")
+    ap.add_argument("--proto", default=PROTO_ROOT, help="the directory holding sweep/v1/*.proto")
+    ap.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    args = ap.parse_args()
+
+    try:
+        room = Room.read(args.room)
+    except (OSError, RoomError) as e:
+        sys.exit(f"error: {e}")
+    pb, rpc = load_stubs(args.proto)
+    with grpc.insecure_channel(args.server) as channel:
+        stub = rpc.PolicyStub(channel)
+        try:
+            robot, end = drive(stub, pb, room, args.max_steps, args.timeout)
+        except grpc.RpcError as e:
+            sys.exit(f"error: {args.server}: {e.code().name}: {e.details()}")
+
+    server = (end.steps, end.visited_cells, end.collisions)
+    mine = (robot.steps, len(robot.visited), robot.collisions)
+    result = {
+        "room": room.name,
+        "free_cells": room.free_cells,
+        "steps": robot.steps,
+        "visited_cells": len(robot.visited),
+        "coverage_percent": robot.coverage_percent,
+        "collisions": robot.collisions,
+        "complete": robot.complete,
+        "end_reason": pb.EndReason.Name(end.reason),
+        "weights_version": end.weights_version,
+        "server_agrees": server == mine,
+    }
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"room        {room.name}: {room.rows}x{room.cols}, {room.free_cells} free cells, "
+              f"base {room.base} facing {HEADINGS[room.heading]}")
+        print(f"coverage    {robot.coverage_percent:.2f} % ({len(robot.visited)} of {room.free_cells} cells)")
+        print(f"collisions  {robot.collisions}")
+        print(f"steps       {robot.steps} ({'complete' if robot.complete else 'not complete'}, "
+              f"{result['end_reason']})")
+        print(f"weights     version {end.weights_version}")
+        print(f"server      {'agrees' if server == mine else f'DISAGREES: steps, cells, collisions = {server}'}")
+    if server != mine:
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,277 @@
+//! One `Drive` session: a robot with no simulator reports what each command
+//! did, and the server keeps its belief map and pose, builds the observation
+//! and answers with the next command, until the episode is over.
+
+use super::live::ServedRx;
+use super::policy::Counters;
+use proto::v1;
+use proto::v1::drive_request::Kind as In;
+use proto::v1::drive_response::Kind as Out;
+use shared::env::{DEFAULT_MAX_STEPS, OBS_LEN};
+use shared::geometry::{Action, Heading};
+use shared::model::argmax;
+use shared::tracker::{Outcome, Tracker};
+use shared::{Status as Episode, View};
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::{mpsc, watch};
+use tokio::time::Instant;
+use tonic::metadata::MetadataMap;
+use tonic::{Status, Streaming};
+
+/// The longest episode a session may ask for. The belief map grows with the
+/// cells the robot learns, at most one a step, so this bounds its memory.
+pub const MAX_STEPS: u32 = 1_000_000;
+
+type Tx = mpsc::Sender<Result<v1::DriveResponse, Status>>;
+
+/// A session's settings, fixed when the call arrives.
+#[derive(Debug)]
+pub struct Session {
+    pub served: ServedRx,
+    pub idle: Duration,
+    /// The call's deadline (`grpc-timeout`), which covers the whole stream.
+    pub deadline: Option<Instant>,
+    pub stopping: watch::Receiver<bool>,
+    pub counters: Arc<Counters>,
+}
+
+/// When a call with these headers must be over: the `grpc-timeout` header,
+/// up to 8 digits and a unit (H, M, S, m, u, n).
+pub fn deadline(metadata: &MetadataMap) -> Option<Instant> {
+    let v = metadata.get("grpc-timeout")?.to_str().ok()?;
+    let (digits, unit) = v.split_at(v.len().checked_sub(1)?);
+    if digits.is_empty() || digits.len() > 8 {
+        return None;
+    }
+    let n: u64 = digits.parse().ok()?;
+    let d = match unit {
+        "H" => Duration::from_secs(n * 3600),
+        "M" => Duration::from_secs(n * 60),
+        "S" => Duration::from_secs(n),
+        "m" => Duration::from_millis(n),
+        "u" => Duration::from_micros(n),
+        "n" => Duration::from_nanos(n),
+        _ => return None,
+    };
+    Some(Instant::now() + d)
+}
+
+fn heading(h: v1::Heading) -> Heading {
+    match h {
+        v1::Heading::N => Heading::N,
+        v1::Heading::E => Heading::E,
+        v1::Heading::S => Heading::S,
+        v1::Heading::W => Heading::W,
+    }
+}
+
+/// Resolves once `stopping` turns true (never, if its sender is gone).
+async fn stopped(rx: &mut watch::Receiver<bool>) {
+    while !*rx.borrow_and_update() {
+        if rx.changed().await.is_err() {
+            std::future::pending::<()>().await;
+        }
+    }
+}
+
+impl Session {
+    /// Runs the session to its end; what goes wrong goes to the client as a
+    /// status, and a client that has gone just ends it.
+    pub async fn run(mut self, mut requests: Streaming<v1::DriveRequest>, tx: Tx) {
+        let last = match self.drive(&mut requests, &tx).await {
+            Ok(Some(end)) => Ok(v1::DriveResponse {
+                kind: Some(Out::End(end)),
+            }),
+            Ok(None) => return,
+            Err(status) => Err(status),
+        };
+        let _ = tx.send(last).await;
+    }
+
+    fn invalid(&self, why: String) -> Status {
+        self.counters.count_invalid(&why);
+        Status::invalid_argument(why)
+    }
+
+    /// The next message; `None` when the client has closed its side.
+    async fn next(
+        &mut self,
+        requests: &mut Streaming<v1::DriveRequest>,
+    ) -> Result<Option<v1::DriveRequest>, Status> {
+        let deadline = self.deadline;
+        let past_deadline = async move {
+            match deadline {
+                Some(d) => tokio::time::sleep_until(d).await,
+                None => std::future::pending().await,
+            }
+        };
+        tokio::select! {
+            m = requests.message() => m,
+            () = tokio::time::sleep(self.idle) => Err(Status::deadline_exceeded(format!(
+                "no message for {} s: the session is closed",
+                self.idle.as_secs_f64()
+            ))),
+            () = past_deadline => Err(Status::deadline_exceeded("the call's deadline has passed")),
+            () = stopped(&mut self.stopping) => Err(Status::unavailable("the server is shutting down")),
+        }
+    }
+
+    async fn drive(
+        &mut self,
+        requests: &mut Streaming<v1::DriveRequest>,
+        tx: &Tx,
+    ) -> Result<Option<v1::DriveEnd>, Status> {
+        let start = match self.next(requests).await? {
+            None => return Ok(None),
+            Some(v1::DriveRequest {
+                kind: Some(In::Start(s)),
+            }) => s,
+            Some(_) => return Err(self.invalid("the first message must be start".into())),
+        };
+        // The network of the session's start answers the whole session, so
+        // that an episode is one policy's.
+        let served = self.served.borrow().clone();
+        let view = match start.view.as_str() {
+            "" => served.view,
+            v => v
+                .parse::<View>()
+                .map_err(|e| self.invalid(format!("start.view: {e}")))?,
+        };
+        if view != served.view {
+            return Err(Status::failed_precondition(format!(
+                "start.view: {}, but the served network ({}) takes {} observations",
+                view.name(),
+                served.source,
+                served.view.name()
+            )));
+        }
+        let max_steps = match start.max_steps {
+            0 => DEFAULT_MAX_STEPS,
+            m if m > MAX_STEPS => {
+                return Err(self.invalid(format!("start.max_steps: {m}, at most {MAX_STEPS}")));
+            }
+            m => m,
+        };
+        let h = v1::Heading::try_from(start.start_heading).map_err(|_| {
+            self.invalid(format!(
+                "start.start_heading: {} is not a heading (0 N, 1 E, 2 S, 3 W)",
+                start.start_heading
+            ))
+        })?;
+        let free = (start.free_cells > 0).then_some(start.free_cells);
+        let mut tracker = Tracker::new(heading(h), max_steps, free);
+        let mut x = [0f32; OBS_LEN];
+        loop {
+            let reason = match tracker.status() {
+                Episode::Running => None,
+                Episode::Complete => Some(v1::EndReason::Complete),
+                Episode::TimedOut => Some(v1::EndReason::MaxSteps),
+            };
+            if let Some(reason) = reason {
+                return Ok(Some(end(&tracker, reason, served.version)));
+            }
+            tracker.observe(view, &mut x);
+            let q = served.net.q_values(&x);
+            let a = argmax(&q);
+            let action = Action::from_index(a).expect("three actions");
+            let step = tracker.t() + 1;
+            let command = v1::DriveResponse {
+                kind: Some(Out::Command(v1::DriveCommand {
+                    step,
+                    action: a as u32,
+                    q_values: q.to_vec(),
+                    weights_version: served.version,
+                })),
+            };
+            if tx.send(Ok(command)).await.is_err() {
+                return Ok(None);
+            }
+            let report = match self.next(requests).await? {
+                None => {
+                    return Ok(Some(end(&tracker, v1::EndReason::Stopped, served.version)));
+                }
+                Some(v1::DriveRequest { kind }) => kind,
+            };
+            let r = match report {
+                Some(In::Report(r)) => r,
+                Some(In::Stop(_)) => {
+                    return Ok(Some(end(&tracker, v1::EndReason::Stopped, served.version)));
+                }
+                Some(In::Start(_)) => {
+                    return Err(self.invalid("start: the session has already started".into()));
+                }
+                None => {
+                    return Err(self.invalid("a message with none of start, report or stop".into()));
+                }
+            };
+            if r.step != step {
+                return Err(self.invalid(format!(
+                    "report.step: {}, but the command to report on is step {step}",
+                    r.step
+                )));
+            }
+            let outcome =
+                match v1::Outcome::try_from(r.outcome) {
+                    Ok(v1::Outcome::Moved) => Outcome::Moved,
+                    Ok(v1::Outcome::Bumped) => Outcome::Bumped,
+                    Ok(v1::Outcome::Turned) => Outcome::Turned,
+                    Ok(v1::Outcome::Unspecified) => {
+                        return Err(self
+                            .invalid("report.outcome: missing (moved, bumped or turned)".into()));
+                    }
+                    Err(_) => {
+                        return Err(self
+                            .invalid(format!("report.outcome: {} is not an outcome", r.outcome)));
+                    }
+                };
+            tracker
+                .apply(action, outcome)
+                .map_err(|e| self.invalid(format!("report.outcome at step {step}: {e}")))?;
+        }
+    }
+}
+
+fn end(t: &Tracker, reason: v1::EndReason, version: u64) -> v1::DriveEnd {
+    v1::DriveEnd {
+        reason: reason as i32,
+        steps: t.t(),
+        visited_cells: t.covered(),
+        collisions: t.collisions(),
+        coverage_percent: t.coverage().map_or(0.0, |c| 100.0 * c),
+        weights_version: version,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn with_timeout(v: &str) -> MetadataMap {
+        let mut m = MetadataMap::new();
+        m.insert("grpc-timeout", v.parse().unwrap());
+        m
+    }
+
+    #[tokio::test]
+    async fn reads_grpc_timeouts() {
+        let now = Instant::now();
+        let d = |v: &str| deadline(&with_timeout(v)).map(|d| d - now);
+        let near = |got: Option<Duration>, want: Duration| {
+            let got = got.expect("a deadline");
+            assert!(
+                got >= want && got < want + Duration::from_millis(50),
+                "{got:?}"
+            );
+        };
+        near(d("3S"), Duration::from_secs(3));
+        near(d("250m"), Duration::from_millis(250));
+        near(d("2M"), Duration::from_secs(120));
+        near(d("1H"), Duration::from_secs(3600));
+        near(d("5000u"), Duration::from_millis(5));
+        assert_eq!(d("123456789S"), None, "more than 8 digits");
+        assert_eq!(d("S"), None);
+        assert_eq!(d("10x"), None);
+        assert_eq!(deadline(&MetadataMap::new()), None);
+    }
+}

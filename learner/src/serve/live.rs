@@ -1,0 +1,218 @@
+//! The network the Policy service answers with, kept current: reloaded when
+//! its checkpoint file is replaced, or taken from a training learner's
+//! publications.
+
+use super::hub::Published;
+use crate::agent_spec::WEIGHTS_FILE;
+use shared::View;
+use shared::model::{PaperMlp, decode};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, SystemTime};
+use tokio::sync::watch;
+
+/// A network ready to answer, with what it is.
+#[derive(Debug)]
+pub struct Served {
+    pub net: PaperMlp,
+    pub view: View,
+    pub version: u64,
+    /// A checkpoint path, or "training".
+    pub source: String,
+}
+
+/// The current network; every call reads it once, at its start.
+pub type ServedRx = watch::Receiver<Arc<Served>>;
+
+/// The weights file of a checkpoint directory, or the file itself.
+pub fn weights_file(path: &Path) -> PathBuf {
+    if path.is_dir() {
+        path.join(WEIGHTS_FILE)
+    } else {
+        path.to_path_buf()
+    }
+}
+
+/// Reads and decodes a checkpoint; the error names the file.
+pub fn load(path: &Path) -> anyhow::Result<Served> {
+    let file = weights_file(path);
+    let bytes = std::fs::read(&file)
+        .map_err(|e| anyhow::anyhow!("{}: cannot read the checkpoint: {e}", file.display()))?;
+    let (header, net) = decode(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+    Ok(Served {
+        net,
+        view: header.layout.view(),
+        version: header.version,
+        source: path.display().to_string(),
+    })
+}
+
+/// What tells a replaced file apart: a rename gives a new inode, a copy
+/// over it a new length or modification time.
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct Stamp {
+    modified: Option<SystemTime>,
+    len: u64,
+    inode: u64,
+}
+
+fn stamp(file: &Path) -> Option<Stamp> {
+    let m = std::fs::metadata(file).ok()?;
+    #[cfg(unix)]
+    let inode = std::os::unix::fs::MetadataExt::ino(&m);
+    #[cfg(not(unix))]
+    let inode = 0;
+    Some(Stamp {
+        modified: m.modified().ok(),
+        len: m.len(),
+        inode,
+    })
+}
+
+/// Serves the checkpoint at `path`, checking it for a replacement every
+/// `every`. A replacement that does not decode (half copied, corrupt) is
+/// logged and the current network kept; it is tried again until it does.
+pub fn watch_checkpoint(path: &Path, every: Duration) -> anyhow::Result<ServedRx> {
+    let file = weights_file(path);
+    let mut seen = stamp(&file);
+    let first = load(path)?;
+    tracing::info!(path = %file.display(), version = first.version, view = first.view.name(), "serving");
+    let (tx, rx) = watch::channel(Arc::new(first));
+    let path = path.to_path_buf();
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(every);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let mut last_error = String::new();
+        loop {
+            tick.tick().await;
+            if tx.is_closed() {
+                return;
+            }
+            let now = stamp(&file);
+            if now.is_none() || now == seen {
+                continue;
+            }
+            match load(&path) {
+                Ok(s) => {
+                    tracing::info!(path = %file.display(), version = s.version, "reloaded the checkpoint");
+                    seen = now;
+                    last_error.clear();
+                    tx.send_replace(Arc::new(s));
+                }
+                Err(e) => {
+                    let e = format!("{e:#}");
+                    if e != last_error {
+                        tracing::warn!("keeping the current weights: {e}");
+                        last_error = e;
+                    }
+                }
+            }
+        }
+    });
+    Ok(rx)
+}
+
+/// Serves what a training learner publishes: each new weights version is
+/// decoded once, when it arrives.
+pub fn follow_training(mut published: watch::Receiver<Published>, view: View) -> ServedRx {
+    let first = to_served(&published.borrow_and_update()).unwrap_or_else(|| Served {
+        net: PaperMlp::init(0),
+        view,
+        version: 0,
+        source: "training".into(),
+    });
+    let (tx, rx) = watch::channel(Arc::new(first));
+    tokio::spawn(async move {
+        while published.changed().await.is_ok() {
+            let version = tx.borrow().version;
+            let next = {
+                let p = published.borrow_and_update();
+                if p.version == version {
+                    continue;
+                }
+                to_served(&p)
+            };
+            if let Some(s) = next {
+                tx.send_replace(Arc::new(s));
+            }
+        }
+    });
+    rx
+}
+
+fn to_served(p: &Published) -> Option<Served> {
+    match decode(&p.weights) {
+        Ok((header, net)) => Some(Served {
+            net,
+            view: header.layout.view(),
+            version: header.version,
+            source: "training".into(),
+        }),
+        Err(e) => {
+            if !p.weights.is_empty() {
+                tracing::error!(version = p.version, "published weights do not decode: {e}");
+            }
+            None
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use shared::model::{ObsLayout, encode};
+
+    fn write(path: &Path, seed: u64, version: u64) {
+        let tmp = path.with_extension("tmp");
+        std::fs::write(
+            &tmp,
+            encode(&PaperMlp::init(seed), ObsLayout::Egocentric9, version),
+        )
+        .unwrap();
+        std::fs::rename(tmp, path).unwrap();
+    }
+
+    async fn version_becomes(rx: &mut ServedRx, v: u64) {
+        tokio::time::timeout(Duration::from_secs(5), rx.wait_for(|s| s.version == v))
+            .await
+            .expect("reloaded in time")
+            .unwrap();
+    }
+
+    #[tokio::test]
+    async fn a_replaced_checkpoint_is_served_and_a_broken_one_is_not() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join(WEIGHTS_FILE);
+        write(&file, 1, 10);
+        let mut rx = watch_checkpoint(dir.path(), Duration::from_millis(20)).unwrap();
+        assert_eq!(rx.borrow().version, 10);
+        write(&file, 2, 11);
+        version_becomes(&mut rx, 11).await;
+        assert_eq!(rx.borrow().net, PaperMlp::init(2));
+        // Half a file: the current weights stay.
+        let good = std::fs::read(&file).unwrap();
+        std::fs::write(&file, &good[..good.len() / 2]).unwrap();
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        assert_eq!(rx.borrow().version, 11);
+        // Finished copying: served.
+        write(&file, 3, 12);
+        version_becomes(&mut rx, 12).await;
+    }
+
+    #[tokio::test]
+    async fn training_publications_are_served_by_version() {
+        let (tx, rx) = watch::channel(Published::default());
+        let mut served = follow_training(rx, View::Allocentric);
+        assert_eq!(served.borrow().view, View::Allocentric);
+        let net = PaperMlp::init(5);
+        tx.send_replace(Published {
+            version: 7,
+            epsilon: 0.5,
+            weights: encode(&net, ObsLayout::Allocentric9, 7).into(),
+            run_over: false,
+        });
+        version_becomes(&mut served, 7).await;
+        assert_eq!(served.borrow().net, net);
+        assert_eq!(served.borrow().source, "training");
+    }
+}

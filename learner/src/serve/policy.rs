@@ -1,0 +1,197 @@
+//! The `Policy` gRPC service: greedy actions for observations (`Act`,
+//! `ActBatch`), whole episodes for robots without a simulator (`Drive`).
+
+use super::drive;
+use super::live::ServedRx;
+use super::observation::fill;
+use proto::v1;
+use proto::v1::policy_server::{Policy, PolicyServer};
+use shared::env::OBS_LEN;
+use shared::model::{ACTIONS, argmax};
+use std::pin::Pin;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
+use tokio::sync::{Semaphore, watch};
+use tokio_stream::Stream;
+use tonic::{Request, Response, Status, Streaming};
+
+/// What a Policy server allows.
+#[derive(Debug, Clone, Copy)]
+pub struct Limits {
+    /// Observations in one `ActBatch`.
+    pub max_batch: usize,
+    /// Drive sessions open at once.
+    pub max_sessions: usize,
+    /// A Drive session whose client says nothing for this long is ended.
+    pub session_idle: Duration,
+}
+
+impl Default for Limits {
+    fn default() -> Limits {
+        Limits {
+            max_batch: MAX_BATCH,
+            max_sessions: 1024,
+            session_idle: Duration::from_secs(300),
+        }
+    }
+}
+
+/// The default and the most of [`Limits::max_batch`].
+pub const MAX_BATCH: usize = 65_536;
+
+/// Largest request: `MAX_BATCH` observations of the paper's size take about
+/// 6 MiB on the wire.
+pub const MAX_MESSAGE: usize = 8 << 20;
+
+/// Calls served and refused, for `Info`.
+#[derive(Debug, Default)]
+pub struct Counters {
+    requests: AtomicU64,
+    invalid: AtomicU64,
+}
+
+impl Counters {
+    pub fn count_invalid(&self, why: &str) {
+        self.invalid.fetch_add(1, Ordering::Relaxed);
+        tracing::debug!("invalid request: {why}");
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct PolicyService {
+    served: ServedRx,
+    limits: Limits,
+    sessions: Arc<Semaphore>,
+    counters: Arc<Counters>,
+    /// Turns true when the server stops: open Drive sessions end.
+    stopping: watch::Receiver<bool>,
+}
+
+impl PolicyService {
+    pub fn new(served: ServedRx, limits: Limits, stopping: watch::Receiver<bool>) -> Self {
+        PolicyService {
+            served,
+            limits,
+            sessions: Arc::new(Semaphore::new(limits.max_sessions)),
+            counters: Arc::default(),
+            stopping,
+        }
+    }
+
+    pub fn server(self) -> PolicyServer<PolicyService> {
+        PolicyServer::new(self)
+            .max_decoding_message_size(MAX_MESSAGE)
+            .max_encoding_message_size(MAX_MESSAGE)
+    }
+
+    fn invalid(&self, why: String) -> Status {
+        self.counters.count_invalid(&why);
+        Status::invalid_argument(why)
+    }
+}
+
+type DriveStream = Pin<Box<dyn Stream<Item = Result<v1::DriveResponse, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Policy for PolicyService {
+    async fn act(
+        &self,
+        request: Request<v1::ActRequest>,
+    ) -> Result<Response<v1::ActResponse>, Status> {
+        self.counters.requests.fetch_add(1, Ordering::Relaxed);
+        let r = request.into_inner();
+        let mut x = [0f32; OBS_LEN];
+        fill(r.observation.as_ref(), "observation", &mut x).map_err(|e| self.invalid(e))?;
+        let served = self.served.borrow().clone();
+        let q = served.net.q_values(&x);
+        Ok(Response::new(v1::ActResponse {
+            action: argmax(&q) as u32,
+            q_values: q.to_vec(),
+            weights_version: served.version,
+        }))
+    }
+
+    async fn act_batch(
+        &self,
+        request: Request<v1::ActBatchRequest>,
+    ) -> Result<Response<v1::ActBatchResponse>, Status> {
+        self.counters.requests.fetch_add(1, Ordering::Relaxed);
+        let r = request.into_inner();
+        let n = r.observations.len();
+        if n > self.limits.max_batch {
+            return Err(self.invalid(format!(
+                "observations: {n} in one call, at most {} (split the batch)",
+                self.limits.max_batch
+            )));
+        }
+        let mut x = vec![0f32; n * OBS_LEN];
+        for (i, (o, dst)) in r
+            .observations
+            .iter()
+            .zip(x.chunks_exact_mut(OBS_LEN))
+            .enumerate()
+        {
+            fill(Some(o), &format!("observations[{i}]"), dst).map_err(|e| self.invalid(e))?;
+        }
+        let served = self.served.borrow().clone();
+        let mut q = vec![0f32; n * ACTIONS];
+        served.net.q_batch(&x, &mut q);
+        Ok(Response::new(v1::ActBatchResponse {
+            actions: q.chunks_exact(ACTIONS).map(|q| argmax(q) as u32).collect(),
+            q_values: q,
+            weights_version: served.version,
+        }))
+    }
+
+    type DriveStream = DriveStream;
+
+    async fn drive(
+        &self,
+        request: Request<Streaming<v1::DriveRequest>>,
+    ) -> Result<Response<DriveStream>, Status> {
+        self.counters.requests.fetch_add(1, Ordering::Relaxed);
+        let permit = self.sessions.clone().try_acquire_owned().map_err(|_| {
+            Status::resource_exhausted(format!(
+                "{} Drive sessions are open, the most this server takes; try again later",
+                self.limits.max_sessions
+            ))
+        })?;
+        let deadline = drive::deadline(request.metadata());
+        let session = drive::Session {
+            served: self.served.clone(),
+            idle: self.limits.session_idle,
+            deadline,
+            stopping: self.stopping.clone(),
+            counters: self.counters.clone(),
+        };
+        let (tx, rx) = tokio::sync::mpsc::channel(4);
+        let requests = request.into_inner();
+        tokio::spawn(async move {
+            session.run(requests, tx).await;
+            drop(permit);
+        });
+        Ok(Response::new(Box::pin(
+            tokio_stream::wrappers::ReceiverStream::new(rx),
+        )))
+    }
+
+    async fn info(
+        &self,
+        _: Request<v1::InfoRequest>,
+    ) -> Result<Response<v1::InfoResponse>, Status> {
+        let served = self.served.borrow().clone();
+        let open = self.limits.max_sessions - self.sessions.available_permits();
+        Ok(Response::new(v1::InfoResponse {
+            model: "paper-mlp".into(),
+            view: served.view.name().into(),
+            weights_version: served.version,
+            source: served.source.clone(),
+            max_batch: self.limits.max_batch as u32,
+            drive_sessions: open as u32,
+            max_drive_sessions: self.limits.max_sessions as u32,
+            requests: self.counters.requests.load(Ordering::Relaxed),
+            invalid_requests: self.counters.invalid.load(Ordering::Relaxed),
+        }))
+    }
+}

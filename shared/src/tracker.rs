@@ -1,0 +1,351 @@
+//! The belief map and pose of a real robot, rebuilt from what it reports.
+//!
+//! A robot that has no simulator tells us, after each command, whether it
+//! moved or bumped. That is all the [`Env`](crate::Env) lets an agent know,
+//! so the tracker can build the very observation the simulator would have
+//! built, without knowing the room: positions are relative to the base, and
+//! a cell nobody has stood on or bumped into is unknown, just as a cell
+//! outside the grid is in the simulator.
+//!
+//! The map is sparse (a hash map of known cells): a client can drive the
+//! robot anywhere, and memory must grow with the cells it learns, not with
+//! the area it could reach.
+
+use crate::env::{Belief, OBS_LEN, Status, StepResult, View, WINDOW, WINDOW_CELLS};
+use crate::geometry::{Action, Heading};
+use std::collections::HashMap;
+use thiserror::Error;
+
+/// What the robot reports after a command.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Outcome {
+    /// `forward`, and it moved one cell.
+    Moved,
+    /// `forward`, and the bumper fired: it did not move.
+    Bumped,
+    /// A turn, done.
+    Turned,
+}
+
+impl Outcome {
+    pub fn name(self) -> &'static str {
+        match self {
+            Outcome::Moved => "moved",
+            Outcome::Bumped => "bumped",
+            Outcome::Turned => "turned",
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Error)]
+pub enum TrackError {
+    #[error("the episode has ended ({0:?})")]
+    Finished(Status),
+    #[error("{action:?} cannot have {}: a forward moves or bumps, a turn turns", outcome.name())]
+    Mismatch { action: Action, outcome: Outcome },
+}
+
+/// One known cell.
+#[derive(Debug, Clone, Copy)]
+struct Cell {
+    belief: Belief,
+    visited: bool,
+}
+
+/// Pose, clock and belief map of one episode on a real robot.
+#[derive(Debug, Clone)]
+pub struct Tracker {
+    /// Known cells by (row, col) relative to the base; north is row - 1.
+    cells: HashMap<(i64, i64), Cell>,
+    row: i64,
+    col: i64,
+    heading: Heading,
+    t: u32,
+    max_steps: u32,
+    covered: u32,
+    collisions: u32,
+    free_cells: Option<u32>,
+    status: Status,
+}
+
+impl Tracker {
+    /// A robot on its base facing `heading`, for `max_steps` steps. With
+    /// `free_cells`, the episode completes when that many cells are visited.
+    pub fn new(heading: Heading, max_steps: u32, free_cells: Option<u32>) -> Tracker {
+        let mut cells = HashMap::new();
+        cells.insert(
+            (0, 0),
+            Cell {
+                belief: Belief::Base,
+                visited: true,
+            },
+        );
+        let mut t = Tracker {
+            cells,
+            row: 0,
+            col: 0,
+            heading,
+            t: 0,
+            max_steps,
+            covered: 1,
+            collisions: 0,
+            free_cells,
+            status: Status::Running,
+        };
+        t.update_status();
+        t
+    }
+
+    /// Applies what the robot reports after `action`.
+    ///
+    /// The world may change under a real robot (a door closes, a chair
+    /// moves), so a report against the map wins: a bump into a visited cell
+    /// makes it an obstacle, a move onto a bumped cell makes it free. The
+    /// coverage still counts each cell once.
+    pub fn apply(&mut self, action: Action, outcome: Outcome) -> Result<StepResult, TrackError> {
+        if self.status != Status::Running {
+            return Err(TrackError::Finished(self.status));
+        }
+        let ok = matches!(
+            (action, outcome),
+            (Action::Forward, Outcome::Moved | Outcome::Bumped)
+                | (Action::Left | Action::Right, Outcome::Turned)
+        );
+        if !ok {
+            return Err(TrackError::Mismatch { action, outcome });
+        }
+        self.t += 1;
+        let mut result = StepResult {
+            reward: 0.0,
+            collided: false,
+            new_cell: false,
+            done: false,
+        };
+        let (dr, dc) = self.heading.delta();
+        let ahead = (self.row + dr as i64, self.col + dc as i64);
+        match (action, outcome) {
+            (Action::Left, _) => self.heading = self.heading.left(),
+            (Action::Right, _) => self.heading = self.heading.right(),
+            (_, Outcome::Bumped) => {
+                result.collided = true;
+                result.reward = -1.0;
+                self.collisions += 1;
+                let cell = self.cells.entry(ahead).or_insert(Cell {
+                    belief: Belief::Obstacle,
+                    visited: false,
+                });
+                cell.belief = Belief::Obstacle;
+            }
+            _ => {
+                (self.row, self.col) = ahead;
+                let cell = self.cells.entry(ahead).or_insert(Cell {
+                    belief: Belief::Free,
+                    visited: false,
+                });
+                if cell.belief == Belief::Obstacle {
+                    cell.belief = Belief::Free;
+                }
+                if !cell.visited {
+                    cell.visited = true;
+                    self.covered += 1;
+                    result.new_cell = true;
+                    result.reward = 1.0;
+                }
+            }
+        }
+        self.update_status();
+        result.done = self.status != Status::Running;
+        Ok(result)
+    }
+
+    fn update_status(&mut self) {
+        self.status = if self.free_cells.is_some_and(|f| self.covered >= f) {
+            Status::Complete
+        } else if self.t >= self.max_steps {
+            Status::TimedOut
+        } else {
+            Status::Running
+        };
+    }
+
+    fn belief_at(&self, row: i64, col: i64) -> Belief {
+        self.cells
+            .get(&(row, col))
+            .map_or(Belief::Unknown, |c| c.belief)
+    }
+
+    /// The 9x9 window, as [`Env::window`](crate::Env::window) builds it.
+    pub fn window(&self, view: View, out: &mut [i8; WINDOW_CELLS]) {
+        let h = match view {
+            View::Egocentric => self.heading,
+            View::Allocentric => Heading::N,
+        };
+        let (ar, ac) = h.delta();
+        let (rr, rc) = h.right().delta();
+        let half = (WINDOW / 2) as i64;
+        for (i, dst) in out.iter_mut().enumerate() {
+            let du = (i / WINDOW) as i64 - half;
+            let dv = (i % WINDOW) as i64 - half;
+            let r = self.row - du * ar as i64 + dv * rr as i64;
+            let c = self.col - du * ac as i64 + dv * rc as i64;
+            *dst = self.belief_at(r, c) as i8;
+        }
+    }
+
+    /// The flat observation, as [`Env::observe`](crate::Env::observe) builds it.
+    pub fn observe(&self, view: View, out: &mut [f32]) {
+        let mut w = [0i8; WINDOW_CELLS];
+        self.window(view, &mut w);
+        let out = &mut out[..OBS_LEN];
+        for (d, s) in out.iter_mut().zip(w) {
+            *d = f32::from(s);
+        }
+        out[WINDOW_CELLS] = if self.max_steps == 0 {
+            1.0
+        } else {
+            self.t as f32 / self.max_steps as f32
+        };
+    }
+
+    pub fn t(&self) -> u32 {
+        self.t
+    }
+
+    pub fn max_steps(&self) -> u32 {
+        self.max_steps
+    }
+
+    pub fn heading(&self) -> Heading {
+        self.heading
+    }
+
+    /// Visited cells, base included.
+    pub fn covered(&self) -> u32 {
+        self.covered
+    }
+
+    pub fn collisions(&self) -> u32 {
+        self.collisions
+    }
+
+    pub fn free_cells(&self) -> Option<u32> {
+        self.free_cells
+    }
+
+    pub fn status(&self) -> Status {
+        self.status
+    }
+
+    /// Visited over free cells, in `[0, 1]`, when the free cells are known.
+    pub fn coverage(&self) -> Option<f64> {
+        self.free_cells
+            .filter(|&f| f > 0)
+            .map(|f| f64::from(self.covered) / f64::from(f))
+    }
+
+    /// Cells the map holds: what a session costs in memory.
+    pub fn known_cells(&self) -> usize {
+        self.cells.len()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::Env;
+    use crate::generator;
+    use crate::rng::SweepRng;
+
+    fn outcome(action: Action, r: &StepResult) -> Outcome {
+        match action {
+            Action::Forward if r.collided => Outcome::Bumped,
+            Action::Forward => Outcome::Moved,
+            _ => Outcome::Turned,
+        }
+    }
+
+    /// Driven by nothing but the simulator's reports, the tracker must see
+    /// exactly what the simulator shows, in both views, at every step.
+    #[test]
+    fn reports_alone_rebuild_the_simulators_observations() {
+        let mut rng = SweepRng::new(11);
+        for seed in 0..40 {
+            let room = generator::generate(5, seed).room;
+            let max_steps = 400;
+            let mut env = Env::new(&room, max_steps);
+            let free = room.free_cells() as u32;
+            let mut tr = Tracker::new(room.heading(), max_steps, Some(free));
+            let (mut a, mut b) = ([0f32; OBS_LEN], [0f32; OBS_LEN]);
+            loop {
+                for view in [View::Egocentric, View::Allocentric] {
+                    env.observe(view, &mut a);
+                    tr.observe(view, &mut b);
+                    assert_eq!(a, b, "room {seed}, t={}, {view:?}", env.t());
+                }
+                assert_eq!(env.status(), tr.status());
+                if env.is_done() {
+                    break;
+                }
+                // Mostly forward, so that the robot gets around and bumps.
+                let action = match rng.index(6) {
+                    0 => Action::Left,
+                    1 => Action::Right,
+                    _ => Action::Forward,
+                };
+                let r = env.step(action).unwrap();
+                let s = tr.apply(action, outcome(action, &r)).unwrap();
+                assert_eq!(r, s);
+            }
+            assert_eq!(
+                (env.covered(), env.collisions(), env.t()),
+                (tr.covered(), tr.collisions(), tr.t())
+            );
+            assert_eq!(tr.coverage(), Some(env.coverage()));
+        }
+    }
+
+    #[test]
+    fn refuses_reports_that_do_not_fit_the_command() {
+        let mut tr = Tracker::new(Heading::E, 3, None);
+        assert_eq!(
+            tr.apply(Action::Left, Outcome::Moved),
+            Err(TrackError::Mismatch {
+                action: Action::Left,
+                outcome: Outcome::Moved
+            })
+        );
+        assert!(tr.apply(Action::Forward, Outcome::Turned).is_err());
+        assert_eq!(tr.t(), 0, "a refused report takes no step");
+        tr.apply(Action::Forward, Outcome::Moved).unwrap();
+        tr.apply(Action::Forward, Outcome::Bumped).unwrap();
+        let last = tr.apply(Action::Right, Outcome::Turned).unwrap();
+        assert!(last.done);
+        assert_eq!(tr.status(), Status::TimedOut);
+        assert_eq!(tr.coverage(), None);
+        assert_eq!(
+            tr.apply(Action::Left, Outcome::Turned),
+            Err(TrackError::Finished(Status::TimedOut))
+        );
+        assert_eq!((tr.covered(), tr.collisions()), (2, 1));
+    }
+
+    #[test]
+    fn a_changed_world_follows_the_latest_report() {
+        let mut tr = Tracker::new(Heading::N, 100, None);
+        tr.apply(Action::Forward, Outcome::Bumped).unwrap();
+        let mut w = [0i8; WINDOW_CELLS];
+        tr.window(View::Allocentric, &mut w);
+        assert_eq!(w[3 * WINDOW + 4], Belief::Obstacle as i8);
+        // The chair has gone: the robot drives where it bumped.
+        let r = tr.apply(Action::Forward, Outcome::Moved).unwrap();
+        assert!(r.new_cell);
+        tr.window(View::Allocentric, &mut w);
+        assert_eq!(w[4 * WINDOW + 4], Belief::Free as i8);
+        assert_eq!(w[5 * WINDOW + 4], Belief::Base as i8);
+        // Back on the base, it is not a new cell.
+        tr.apply(Action::Left, Outcome::Turned).unwrap();
+        tr.apply(Action::Left, Outcome::Turned).unwrap();
+        assert!(!tr.apply(Action::Forward, Outcome::Moved).unwrap().new_cell);
+        assert_eq!((tr.covered(), tr.known_cells()), (2, 2));
+    }
+}
