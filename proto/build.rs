@@ -19,6 +19,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     tonic_prost_build::configure()
         .bytes(".sweep.v1.TransitionBatch.transitions")
         .bytes(".sweep.v1.Weights.weights")
+        .bytes(".sweep.v1.PackedObservations.cells")
         .compile_fds(fds)?;
     Ok(())
 }

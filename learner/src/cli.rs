@@ -38,6 +38,8 @@ pub enum Command {
     Status(crate::status::StatusArgs),
     /// Answer policy queries (Act, ActBatch, Drive) over gRPC for a checkpoint.
     Serve(crate::serve::command::ServeArgs),
+    /// Measure a Policy server: calls/s and latency percentiles from concurrent clients.
+    LoadTest(crate::load::LoadArgs),
 }
 
 /// Exit status for bad configuration or arguments (sysexits' EX_USAGE).
@@ -97,6 +99,7 @@ pub fn main() -> ExitCode {
         }
         Command::Status(args) => crate::status::run(args),
         Command::Serve(args) => crate::serve::command::run(args),
+        Command::LoadTest(args) => crate::load::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

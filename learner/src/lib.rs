@@ -1,7 +1,8 @@
 //! The learner and the `sweep` command line.
 //!
-//! For now: evaluation of agents on room sets, room generation and pictures of
-//! episodes. Training, the replay buffer and the services arrive with their issues.
+//! Training (the DQN, the replay buffer, the ε schedule, actor supervision),
+//! the gRPC services (Learner for actors, Policy for robots and tools) and the
+//! user-facing commands: eval, room, render, plot, serve, load-test, status.
 
 pub mod agent_spec;
 pub mod atomic;
@@ -9,6 +10,7 @@ pub mod cli;
 pub mod config;
 pub mod dqn;
 pub mod eval;
+pub mod load;
 pub mod plot;
 pub mod progress;
 pub mod render;

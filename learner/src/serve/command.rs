@@ -35,6 +35,11 @@ pub struct ServeArgs {
     /// Threads answering calls [default: the machine's cores].
     #[arg(long)]
     pub workers: Option<usize>,
+    /// Milliseconds to keep a core awake after each call, so that the next
+    /// one does not wait for an idle CPU to wake (about 80 µs on a VM); the
+    /// spinning thread yields to any other work. 0 turns it off [default: 2].
+    #[arg(long)]
+    pub spin_ms: Option<f64>,
     /// A TOML file with any of the settings above (flags win).
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -51,6 +56,7 @@ pub struct ServeConfig {
     pub max_sessions: usize,
     pub session_idle: f64,
     pub workers: usize,
+    pub spin_ms: f64,
 }
 
 impl Default for ServeConfig {
@@ -64,6 +70,7 @@ impl Default for ServeConfig {
             max_sessions: limits.max_sessions,
             session_idle: limits.session_idle.as_secs_f64(),
             workers: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            spin_ms: 2.0,
         }
     }
 }
@@ -94,6 +101,13 @@ impl ServeArgs {
         c.max_sessions = self.max_sessions.unwrap_or(c.max_sessions);
         c.session_idle = self.session_idle.unwrap_or(c.session_idle);
         c.workers = self.workers.unwrap_or(c.workers);
+        c.spin_ms = self.spin_ms.unwrap_or(c.spin_ms);
+        if !(c.spin_ms.is_finite() && c.spin_ms >= 0.0) {
+            return Err(ConfigError::Value(format!(
+                "spin_ms: {} is not a number of milliseconds, 0 or more",
+                c.spin_ms
+            )));
+        }
         if c.checkpoint.as_os_str().is_empty() {
             return Err(ConfigError::Value(
                 "checkpoint: none given (--checkpoint PATH, a checkpoint directory or its weights file)"
@@ -142,11 +156,17 @@ async fn stop_signal() {
 /// `sweep serve`.
 pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
     let c = args.resolve()?;
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(c.workers)
-        .thread_name("policy")
-        .enable_all()
-        .build()?;
+    let rt = if c.workers == 1 {
+        tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()?
+    } else {
+        tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(c.workers)
+            .thread_name("policy")
+            .enable_all()
+            .build()?
+    };
     rt.block_on(serve(c))
 }
 
@@ -163,7 +183,11 @@ async fn serve(c: ServeConfig) -> anyhow::Result<()> {
         session_idle: seconds("session_idle", c.session_idle)?,
     };
     let (stop_tx, stopping) = tokio::sync::watch::channel(false);
-    let policy = PolicyService::new(served.clone(), limits, stopping);
+    let mut policy = PolicyService::new(served.clone(), limits, stopping);
+    if c.spin_ms > 0.0 {
+        let window = Duration::from_secs_f64(c.spin_ms / 1e3);
+        policy = policy.with_spinner(super::spin::Spinner::start(window)?);
+    }
     let (health, reflection) = health_and_reflection(&[
         "",
         proto::v1::policy_server::PolicyServer::<PolicyService>::NAME,

@@ -34,6 +34,7 @@ pub struct Session {
     pub deadline: Option<Instant>,
     pub stopping: watch::Receiver<bool>,
     pub counters: Arc<Counters>,
+    pub spinner: Option<Arc<super::spin::Spinner>>,
 }
 
 /// When a call with these headers must be over: the `grpc-timeout` header,
@@ -106,7 +107,7 @@ impl Session {
                 None => std::future::pending().await,
             }
         };
-        tokio::select! {
+        let m = tokio::select! {
             m = requests.message() => m,
             () = tokio::time::sleep(self.idle) => Err(Status::deadline_exceeded(format!(
                 "no message for {} s: the session is closed",
@@ -114,7 +115,11 @@ impl Session {
             ))),
             () = past_deadline => Err(Status::deadline_exceeded("the call's deadline has passed")),
             () = stopped(&mut self.stopping) => Err(Status::unavailable("the server is shutting down")),
+        };
+        if let Some(s) = &self.spinner {
+            s.poke();
         }
+        m
     }
 
     async fn drive(

@@ -9,3 +9,4 @@ pub mod live;
 pub mod observation;
 pub mod policy;
 pub mod shm;
+pub mod spin;

@@ -3,7 +3,8 @@
 
 use super::drive;
 use super::live::ServedRx;
-use super::observation::fill;
+use super::observation::{fill, fill_packed, packed_len};
+use super::spin::Spinner;
 use proto::v1;
 use proto::v1::policy_server::{Policy, PolicyServer};
 use shared::env::OBS_LEN;
@@ -66,6 +67,7 @@ pub struct PolicyService {
     counters: Arc<Counters>,
     /// Turns true when the server stops: open Drive sessions end.
     stopping: watch::Receiver<bool>,
+    spinner: Option<Arc<Spinner>>,
 }
 
 impl PolicyService {
@@ -76,6 +78,20 @@ impl PolicyService {
             sessions: Arc::new(Semaphore::new(limits.max_sessions)),
             counters: Arc::default(),
             stopping,
+            spinner: None,
+        }
+    }
+
+    /// Keeps a core awake while calls keep coming (see [`Spinner`]).
+    pub fn with_spinner(mut self, spinner: Arc<Spinner>) -> Self {
+        self.spinner = Some(spinner);
+        self
+    }
+
+    fn arrived(&self) {
+        self.counters.requests.fetch_add(1, Ordering::Relaxed);
+        if let Some(s) = &self.spinner {
+            s.poke();
         }
     }
 
@@ -99,10 +115,10 @@ impl Policy for PolicyService {
         &self,
         request: Request<v1::ActRequest>,
     ) -> Result<Response<v1::ActResponse>, Status> {
-        self.counters.requests.fetch_add(1, Ordering::Relaxed);
+        self.arrived();
         let r = request.into_inner();
         let mut x = [0f32; OBS_LEN];
-        fill(r.observation.as_ref(), "observation", &mut x).map_err(|e| self.invalid(e))?;
+        fill(r.observation.as_ref(), || "observation", &mut x).map_err(|e| self.invalid(e))?;
         let served = self.served.borrow().clone();
         let q = served.net.q_values(&x);
         Ok(Response::new(v1::ActResponse {
@@ -116,9 +132,18 @@ impl Policy for PolicyService {
         &self,
         request: Request<v1::ActBatchRequest>,
     ) -> Result<Response<v1::ActBatchResponse>, Status> {
-        self.counters.requests.fetch_add(1, Ordering::Relaxed);
+        self.arrived();
         let r = request.into_inner();
-        let n = r.observations.len();
+        let n = match &r.packed {
+            Some(p) if !r.observations.is_empty() => {
+                let _ = p;
+                return Err(
+                    self.invalid("observations and packed: both given, give one of them".into())
+                );
+            }
+            Some(p) => packed_len(p).map_err(|e| self.invalid(e))?,
+            None => r.observations.len(),
+        };
         if n > self.limits.max_batch {
             return Err(self.invalid(format!(
                 "observations: {n} in one call, at most {} (split the batch)",
@@ -126,13 +151,19 @@ impl Policy for PolicyService {
             )));
         }
         let mut x = vec![0f32; n * OBS_LEN];
-        for (i, (o, dst)) in r
-            .observations
-            .iter()
-            .zip(x.chunks_exact_mut(OBS_LEN))
-            .enumerate()
-        {
-            fill(Some(o), &format!("observations[{i}]"), dst).map_err(|e| self.invalid(e))?;
+        match &r.packed {
+            Some(p) => fill_packed(p, &mut x).map_err(|e| self.invalid(e))?,
+            None => {
+                for (i, (o, dst)) in r
+                    .observations
+                    .iter()
+                    .zip(x.chunks_exact_mut(OBS_LEN))
+                    .enumerate()
+                {
+                    fill(Some(o), || format!("observations[{i}]"), dst)
+                        .map_err(|e| self.invalid(e))?;
+                }
+            }
         }
         let served = self.served.borrow().clone();
         let mut q = vec![0f32; n * ACTIONS];
@@ -150,7 +181,7 @@ impl Policy for PolicyService {
         &self,
         request: Request<Streaming<v1::DriveRequest>>,
     ) -> Result<Response<DriveStream>, Status> {
-        self.counters.requests.fetch_add(1, Ordering::Relaxed);
+        self.arrived();
         let permit = self.sessions.clone().try_acquire_owned().map_err(|_| {
             Status::resource_exhausted(format!(
                 "{} Drive sessions are open, the most this server takes; try again later",
@@ -164,6 +195,7 @@ impl Policy for PolicyService {
             deadline,
             stopping: self.stopping.clone(),
             counters: self.counters.clone(),
+            spinner: self.spinner.clone(),
         };
         let (tx, rx) = tokio::sync::mpsc::channel(4);
         let requests = request.into_inner();

@@ -1,0 +1,309 @@
+//! `sweep load-test`: drives a Policy server with concurrent clients and
+//! reports throughput and latency percentiles.
+
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+use proto::v1;
+use proto::v1::policy_client::PolicyClient;
+use serde::Serialize;
+use shared::SweepRng;
+use shared::env::WINDOW_CELLS;
+use std::time::{Duration, Instant};
+use tonic::transport::{Channel, Endpoint};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Rpc {
+    /// One observation a call.
+    Act,
+    /// `--batch` observations a call.
+    ActBatch,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct LoadArgs {
+    /// The server: host:port or http://host:port.
+    pub server: String,
+    /// Which call to make.
+    #[arg(long, value_enum, default_value = "act")]
+    pub rpc: Rpc,
+    /// Clients calling at once, each waiting for its answer before the next call.
+    #[arg(long, default_value_t = 16)]
+    pub clients: usize,
+    /// HTTP/2 connections the clients share [default: one per client].
+    #[arg(long)]
+    pub connections: Option<usize>,
+    /// ActBatch with the packed form of the observations.
+    #[arg(long)]
+    pub packed: bool,
+    /// Observations per ActBatch call.
+    #[arg(long, default_value_t = 1024)]
+    pub batch: usize,
+    /// Seconds to measure, after a one-second warm-up.
+    #[arg(long, default_value_t = 5.0)]
+    pub seconds: f64,
+    /// Threads for the clients [default: the machine's cores].
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Seed of the observations sent.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Keep a core of the client awake during the test (as `sweep serve
+    /// --spin-ms` does), to see the call's cost without the wake-up of an
+    /// idle CPU.
+    #[arg(long)]
+    pub spin: bool,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// What a load test measured.
+#[derive(Debug, Clone, Serialize)]
+pub struct LoadReport {
+    pub rpc: &'static str,
+    pub clients: usize,
+    pub connections: usize,
+    pub batch: usize,
+    pub seconds: f64,
+    pub requests: u64,
+    pub errors: u64,
+    pub requests_per_s: f64,
+    pub observations_per_s: f64,
+    pub p50_us: f64,
+    pub p90_us: f64,
+    pub p99_us: f64,
+    pub p999_us: f64,
+    pub max_us: f64,
+}
+
+/// Random observations of the paper's shape, as clients send them.
+pub fn observations(seed: u64, n: usize) -> Vec<v1::Observation> {
+    let mut rng = SweepRng::new(seed);
+    (0..n)
+        .map(|_| v1::Observation {
+            cells: (0..WINDOW_CELLS).map(|_| rng.index(4) as i32 - 1).collect(),
+            time: rng.unit_f64() as f32,
+        })
+        .collect()
+}
+
+/// The packed form of `obs`, as a client builds it for every call.
+pub fn pack(obs: &[v1::Observation]) -> v1::PackedObservations {
+    v1::PackedObservations {
+        cells: obs
+            .iter()
+            .flat_map(|o| o.cells.iter().map(|&c| c as i8 as u8))
+            .collect::<Vec<u8>>()
+            .into(),
+        times: obs.iter().map(|o| o.time).collect(),
+    }
+}
+
+fn endpoint(server: &str) -> anyhow::Result<Endpoint> {
+    let uri = if server.contains("://") {
+        server.to_string()
+    } else {
+        format!("http://{server}")
+    };
+    Ok(Endpoint::from_shared(uri.clone())
+        .with_context(|| format!("{server}: not an address"))?
+        .tcp_nodelay(true)
+        .connect_timeout(Duration::from_secs(5)))
+}
+
+/// One client's loop: calls until `until`, recording latencies after `from`.
+async fn client(
+    mut c: PolicyClient<Channel>,
+    rpc: Rpc,
+    packed: bool,
+    obs: Vec<v1::Observation>,
+    from: Instant,
+    until: Instant,
+) -> (Vec<u32>, u64) {
+    let mut lat = Vec::with_capacity(1 << 16);
+    let mut errors = 0;
+    let mut i = 0;
+    loop {
+        let t0 = Instant::now();
+        if t0 >= until {
+            return (lat, errors);
+        }
+        let ok = match rpc {
+            Rpc::Act => {
+                i = (i + 1) % obs.len();
+                let r = v1::ActRequest {
+                    observation: Some(obs[i].clone()),
+                };
+                c.act(r).await.is_ok()
+            }
+            Rpc::ActBatch if packed => {
+                let r = v1::ActBatchRequest {
+                    observations: Vec::new(),
+                    packed: Some(pack(&obs)),
+                };
+                c.act_batch(r).await.is_ok()
+            }
+            Rpc::ActBatch => {
+                let r = v1::ActBatchRequest {
+                    observations: obs.clone(),
+                    packed: None,
+                };
+                c.act_batch(r).await.is_ok()
+            }
+        };
+        if t0 >= from {
+            if ok {
+                lat.push(t0.elapsed().as_nanos().min(u128::from(u32::MAX)) as u32);
+            } else {
+                errors += 1;
+            }
+        }
+    }
+}
+
+fn percentile(sorted: &[u32], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
+    f64::from(sorted[i]) / 1e3
+}
+
+/// Runs the load test.
+pub async fn measure(args: &LoadArgs) -> anyhow::Result<LoadReport> {
+    anyhow::ensure!(args.clients > 0, "--clients: at least 1");
+    anyhow::ensure!(args.batch > 0, "--batch: at least 1");
+    anyhow::ensure!(
+        args.seconds.is_finite() && args.seconds > 0.0,
+        "--seconds: a positive number"
+    );
+    let connections = args
+        .connections
+        .unwrap_or(args.clients)
+        .clamp(1, args.clients);
+    let ep = endpoint(&args.server)?;
+    let mut channels = Vec::new();
+    for _ in 0..connections {
+        channels.push(
+            ep.connect()
+                .await
+                .with_context(|| format!("cannot connect to {}", args.server))?,
+        );
+    }
+    let per_call = match args.rpc {
+        Rpc::Act => 256,
+        Rpc::ActBatch => args.batch,
+    };
+    let spinner = if args.spin {
+        let s = crate::serve::spin::Spinner::start(Duration::from_secs(3600))?;
+        s.poke();
+        Some(s)
+    } else {
+        None
+    };
+    let from = Instant::now() + Duration::from_secs(1);
+    let until = from + Duration::from_secs_f64(args.seconds);
+    let tasks: Vec<_> = (0..args.clients)
+        .map(|k| {
+            let c = PolicyClient::new(channels[k % connections].clone())
+                .max_decoding_message_size(64 << 20)
+                .max_encoding_message_size(64 << 20);
+            let obs = observations(args.seed.wrapping_add(k as u64), per_call);
+            tokio::spawn(client(c, args.rpc, args.packed, obs, from, until))
+        })
+        .collect();
+    let mut all = Vec::new();
+    let mut errors = 0;
+    for t in tasks {
+        let (lat, e) = t.await?;
+        all.extend(lat);
+        errors += e;
+    }
+    drop(spinner);
+    all.sort_unstable();
+    let requests = all.len() as u64;
+    let obs_per_call = match args.rpc {
+        Rpc::Act => 1,
+        Rpc::ActBatch => args.batch,
+    };
+    Ok(LoadReport {
+        rpc: match args.rpc {
+            Rpc::Act => "act",
+            Rpc::ActBatch => "act-batch",
+        },
+        clients: args.clients,
+        connections,
+        batch: obs_per_call,
+        seconds: args.seconds,
+        requests,
+        errors,
+        requests_per_s: requests as f64 / args.seconds,
+        observations_per_s: (requests * obs_per_call as u64) as f64 / args.seconds,
+        p50_us: percentile(&all, 0.5),
+        p90_us: percentile(&all, 0.9),
+        p99_us: percentile(&all, 0.99),
+        p999_us: percentile(&all, 0.999),
+        max_us: all.last().map_or(f64::NAN, |&m| f64::from(m) / 1e3),
+    })
+}
+
+/// `sweep load-test`.
+pub fn run(args: &LoadArgs) -> anyhow::Result<()> {
+    let threads = args
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    // One thread: no hand-offs between threads on the way to the socket.
+    let rt = if threads <= 1 {
+        tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()?
+    } else {
+        tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(threads)
+            .enable_all()
+            .build()?
+    };
+    let r = rt.block_on(measure(args))?;
+    if args.json {
+        println!("{}", serde_json::to_string(&r)?);
+    } else {
+        println!(
+            "{} x {} clients on {} connections, {} s: {} calls, {} errors",
+            r.rpc, r.clients, r.connections, r.seconds, r.requests, r.errors
+        );
+        println!(
+            "throughput  {:.0} calls/s, {:.0} observations/s",
+            r.requests_per_s, r.observations_per_s
+        );
+        println!(
+            "latency µs  p50 {:.1}  p90 {:.1}  p99 {:.1}  p99.9 {:.1}  max {:.1}",
+            r.p50_us, r.p90_us, r.p99_us, r.p999_us, r.max_us
+        );
+    }
+    anyhow::ensure!(r.errors == 0, "{} calls failed", r.errors);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn percentiles_pick_the_ranked_sample() {
+        let v: Vec<u32> = (1..=1000).map(|i| i * 1000).collect();
+        assert_eq!(percentile(&v, 0.5), 501.0);
+        assert_eq!(percentile(&v, 0.99), 990.0);
+        assert_eq!(percentile(&v, 0.0), 1.0);
+        assert!(percentile(&[], 0.5).is_nan());
+    }
+
+    #[test]
+    fn observations_are_valid_and_seeded() {
+        let a = observations(3, 50);
+        assert_eq!(a, observations(3, 50));
+        for o in &a {
+            let mut x = [0f32; 82];
+            crate::serve::observation::fill(Some(o), || "o", &mut x).unwrap();
+        }
+    }
+}
