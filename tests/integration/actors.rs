@@ -1,12 +1,12 @@
 //! Actor processes feeding one learner over shared memory and gRPC: every
 //! transition is accounted for, weights reach the actors, and training works.
 
-use crate::{coverage, path_str, sweep_ok};
+use crate::{coverage, free_port, path_str, sweep_ok, wait};
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 fn metrics(run: &Path) -> Vec<Value> {
     std::fs::read_to_string(run.join("metrics.jsonl"))
@@ -114,28 +114,6 @@ fn three_actor_processes_over_grpc() {
     three_actors("grpc");
 }
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-fn wait(child: &mut std::process::Child, limit: Duration) -> std::process::ExitStatus {
-    let start = Instant::now();
-    loop {
-        if let Some(status) = child.try_wait().unwrap() {
-            return status;
-        }
-        if start.elapsed() > limit {
-            let _ = child.kill();
-            panic!("process {} did not finish in {limit:?}", child.id());
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
 #[test]
 fn a_learner_and_an_actor_started_apart_train_together() {
     let dir = tempfile::tempdir().unwrap();
@@ -181,8 +159,22 @@ fn a_learner_and_an_actor_started_apart_train_together() {
     let actor = Command::new(exe)
         .args(["actor", "--learner", &url, "--retry-for", "60"])
         .env("RUST_LOG", "warn")
-        .output()
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
         .unwrap();
+    // While it trains, the learner answers policy queries with live weights.
+    let versions = crate::policy::versions_while(&addr, || learner.try_wait().unwrap().is_none());
+    let actor = actor.wait_with_output().unwrap();
+    eprintln!("served weights versions: {versions:?}");
+    assert!(
+        versions.windows(2).all(|w| w[0] <= w[1]) && versions.iter().any(|&v| v > 0),
+        "weights versions seen: {versions:?}"
+    );
+    assert!(
+        versions.first() < versions.last(),
+        "the served weights did not move on: {versions:?}"
+    );
     assert!(
         actor.status.success(),
         "{}",

@@ -3,10 +3,12 @@
 mod actors;
 mod eval;
 mod pictures;
+mod policy;
 mod train;
 
 use std::path::Path;
 use std::process::{Command, Output};
+use std::time::{Duration, Instant};
 
 /// Runs `sweep` with `args` and returns its output.
 pub fn sweep(args: &[&str]) -> Output {
@@ -41,4 +43,28 @@ pub fn coverage(checkpoint: &Path, rooms: &str) -> f64 {
 
 pub fn path_str(p: &Path) -> &str {
     p.to_str().expect("a UTF-8 temp path")
+}
+
+/// A port nobody listens on now.
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// Waits for `child` to exit, killing it (and failing) after `limit`.
+pub fn wait(child: &mut std::process::Child, limit: Duration) -> std::process::ExitStatus {
+    let start = Instant::now();
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status;
+        }
+        if start.elapsed() > limit {
+            let _ = child.kill();
+            panic!("process {} did not finish in {limit:?}", child.id());
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }

@@ -1,0 +1,588 @@
+//! `sweep serve` and the Policy service from outside: answers, refusals,
+//! hot reload, Drive sessions, and a Python client of our protocol.
+
+use crate::{free_port, path_str, sweep_ok, wait};
+use proto::v1;
+use proto::v1::policy_client::PolicyClient;
+use shared::model::{ObsLayout, PaperMlp, argmax, encode};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+use tonic::Code;
+use tonic::transport::Channel;
+
+/// A `sweep serve` process, stopped when dropped.
+struct Served {
+    child: Child,
+    addr: String,
+}
+
+impl Drop for Served {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn write_checkpoint(dir: &Path, seed: u64, version: u64) {
+    std::fs::create_dir_all(dir).unwrap();
+    let tmp = dir.join("weights.sweepnet.tmp");
+    std::fs::write(
+        &tmp,
+        encode(&PaperMlp::init(seed), ObsLayout::Egocentric9, version),
+    )
+    .unwrap();
+    std::fs::rename(tmp, dir.join("weights.sweepnet")).unwrap();
+}
+
+/// A hand-made network that drives until it bumps, then turns: right in the
+/// first half of the episode, left in the second. Every outcome a robot can
+/// report happens, and the time input matters.
+fn write_bouncer(dir: &Path, version: u64) {
+    use shared::model::{ACTIONS, HIDDEN, INPUTS};
+    const AHEAD: usize = 3 * 9 + 4;
+    let mut p = vec![0f32; PaperMlp::PARAMS];
+    let (w1, rest) = p.split_at_mut(INPUTS * HIDDEN);
+    let (b1, rest) = rest.split_at_mut(HIDDEN);
+    let (w2, b2) = rest.split_at_mut(HIDDEN * ACTIONS);
+    // h0 = relu(1 - ahead): 0 once the cell ahead is a known obstacle.
+    w1[AHEAD * HIDDEN] = -1.0;
+    b1[0] = 1.0;
+    // h1 = relu(time).
+    w1[81 * HIDDEN + 1] = 1.0;
+    w2[0] = 1.0; // forward = h0
+    w2[ACTIONS + 1] = 0.2; // left = 0.4 + 0.2 h1
+    b2.copy_from_slice(&[0.0, 0.4, 0.5]);
+    let net = PaperMlp::from_flat(&p).unwrap();
+    std::fs::create_dir_all(dir).unwrap();
+    std::fs::write(
+        dir.join("weights.sweepnet"),
+        encode(&net, ObsLayout::Egocentric9, version),
+    )
+    .unwrap();
+}
+
+fn serve(checkpoint: &Path, extra: &[&str]) -> Served {
+    let addr = format!("127.0.0.1:{}", free_port());
+    let child = Command::new(env!("CARGO_BIN_EXE_sweep-under-test"))
+        .args([
+            "serve",
+            "--checkpoint",
+            path_str(checkpoint),
+            "--listen",
+            &addr,
+        ])
+        .args(["--reload-every", "0.05"])
+        .args(extra)
+        .env("RUST_LOG", "warn")
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    Served { child, addr }
+}
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+async fn connect(addr: &str) -> Channel {
+    let start = Instant::now();
+    loop {
+        match Channel::from_shared(format!("http://{addr}"))
+            .unwrap()
+            .connect()
+            .await
+        {
+            Ok(c) => return c,
+            Err(e) if start.elapsed() < Duration::from_secs(20) => {
+                let _ = e;
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+            Err(e) => panic!("{addr} does not serve: {e}"),
+        }
+    }
+}
+
+/// The weights versions that Act answers with at `addr`, asked every 20 ms
+/// while `running` says so.
+pub fn versions_while(addr: &str, mut running: impl FnMut() -> bool) -> Vec<u64> {
+    runtime().block_on(async {
+        let mut c = PolicyClient::new(connect(addr).await);
+        let mut seen = Vec::new();
+        while running() {
+            match act(&mut c, observation(0)).await {
+                Ok(r) if seen.last() != Some(&r.weights_version) => seen.push(r.weights_version),
+                Ok(_) => {}
+                // The learner is finishing.
+                Err(_) => break,
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        seen
+    })
+}
+
+fn observation(seed: u64) -> v1::Observation {
+    let mut rng = shared::SweepRng::new(seed);
+    v1::Observation {
+        cells: (0..81).map(|_| rng.index(4) as i32 - 1).collect(),
+        time: 0.25,
+    }
+}
+
+fn inputs(o: &v1::Observation) -> Vec<f32> {
+    o.cells.iter().map(|&c| c as f32).chain([o.time]).collect()
+}
+
+async fn act(
+    c: &mut PolicyClient<Channel>,
+    o: v1::Observation,
+) -> Result<v1::ActResponse, tonic::Status> {
+    c.act(v1::ActRequest {
+        observation: Some(o),
+    })
+    .await
+    .map(|r| r.into_inner())
+}
+
+#[test]
+fn serve_answers_refuses_bad_input_and_reloads() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("ckpt");
+    write_checkpoint(&ckpt, 3, 41);
+    let mut server = serve(&ckpt, &[]);
+    runtime().block_on(async {
+        let ch = connect(&server.addr).await;
+        let mut c = PolicyClient::new(ch.clone());
+        let net = PaperMlp::init(3);
+
+        // The network's own answer, with its version.
+        let o = observation(1);
+        let r = act(&mut c, o.clone()).await.unwrap();
+        let q = net.q_values(&inputs(&o));
+        assert_eq!(r.q_values, q.to_vec());
+        assert_eq!(r.action as usize, argmax(&q));
+        assert_eq!(r.weights_version, 41);
+
+        // The three malformed calls of the issue, each refused by name.
+        let mut short = o.clone();
+        short.cells.pop();
+        let mut seven = o.clone();
+        seven.cells[40] = 7;
+        let mut nan = o.clone();
+        nan.time = f32::NAN;
+        for (bad, field) in [
+            (short, "observation.cells: 80 values"),
+            (seven, "observation.cells[40]: 7 is not a cell value"),
+            (nan, "observation.time: NaN is not finite"),
+        ] {
+            let e = act(&mut c, bad).await.unwrap_err();
+            assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+            assert!(e.message().starts_with(field), "{}", e.message());
+        }
+        let e = c
+            .act(v1::ActRequest { observation: None })
+            .await
+            .unwrap_err();
+        assert_eq!(
+            (e.code(), e.message()),
+            (Code::InvalidArgument, "observation: missing")
+        );
+        // Still serving, the same answer.
+        assert_eq!(act(&mut c, o.clone()).await.unwrap(), r);
+
+        // A batch, in both forms, agrees with single calls.
+        let batch: Vec<_> = (10..40).map(observation).collect();
+        let plain = c
+            .act_batch(v1::ActBatchRequest {
+                observations: batch.clone(),
+                packed: None,
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let packed = c
+            .act_batch(v1::ActBatchRequest {
+                observations: vec![],
+                packed: Some(learner::load::pack(&batch)),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(plain, packed);
+        for (k, o) in batch.iter().enumerate() {
+            let one = act(&mut c, o.clone()).await.unwrap();
+            assert_eq!(plain.actions[k], one.action);
+            assert_eq!(plain.q_values[3 * k..3 * k + 3], one.q_values[..]);
+        }
+        let mut bad = batch.clone();
+        bad[7].cells[0] = -2;
+        let e = c
+            .act_batch(v1::ActBatchRequest {
+                observations: bad,
+                packed: None,
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument);
+        assert!(
+            e.message().starts_with("observations[7].cells[0]: -2"),
+            "{}",
+            e.message()
+        );
+
+        // Too many observations, and too many bytes: refused, not decoded.
+        let many = v1::PackedObservations {
+            cells: vec![0u8; 81 * 65_537].into(),
+            times: vec![0.5; 65_537],
+        };
+        let e = c
+            .act_batch(v1::ActBatchRequest {
+                observations: vec![],
+                packed: Some(many),
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument);
+        assert!(e.message().contains("at most 65536"), "{}", e.message());
+        let huge = v1::PackedObservations {
+            cells: vec![0u8; 9 << 20].into(),
+            times: vec![],
+        };
+        let e = c
+            .act_batch(v1::ActBatchRequest {
+                observations: vec![],
+                packed: Some(huge),
+            })
+            .await
+            .unwrap_err();
+        // tonic's code for a message over the limit.
+        assert_eq!(e.code(), Code::OutOfRange, "{e:?}");
+        assert!(e.message().contains("the limit is: 8388608 bytes"), "{e:?}");
+
+        let info = c.info(v1::InfoRequest {}).await.unwrap().into_inner();
+        assert_eq!(
+            (info.view.as_str(), info.weights_version),
+            ("egocentric", 41)
+        );
+        assert_eq!(info.invalid_requests, 6);
+
+        // Health and reflection answer too.
+        let mut health = tonic_health::pb::health_client::HealthClient::new(ch.clone());
+        let h = health
+            .check(tonic_health::pb::HealthCheckRequest {
+                service: "sweep.v1.Policy".into(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(
+            h.status,
+            tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+        );
+
+        // The checkpoint is replaced: new calls use the new weights.
+        write_checkpoint(&ckpt, 4, 42);
+        let start = Instant::now();
+        loop {
+            let r = act(&mut c, o.clone()).await.unwrap();
+            if r.weights_version == 42 {
+                let q = PaperMlp::init(4).q_values(&inputs(&o));
+                assert_eq!(r.q_values, q.to_vec());
+                break;
+            }
+            assert!(start.elapsed() < Duration::from_secs(10), "not reloaded");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        // A broken replacement is not served.
+        std::fs::write(ckpt.join("weights.sweepnet"), b"SWEEPNET broken").unwrap();
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        assert_eq!(act(&mut c, o).await.unwrap().weights_version, 42);
+    });
+    // SIGTERM: a clean exit.
+    let kill = Command::new("kill")
+        .args(["-TERM", &server.child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    assert!(wait(&mut server.child, Duration::from_secs(10)).success());
+}
+
+type Outbox = tokio::sync::mpsc::Sender<v1::DriveRequest>;
+
+async fn open_drive(
+    c: &mut PolicyClient<Channel>,
+    start: v1::DriveStart,
+    timeout: Option<Duration>,
+) -> (Outbox, tonic::Streaming<v1::DriveResponse>) {
+    try_drive(c, start, timeout).await.unwrap()
+}
+
+async fn try_drive(
+    c: &mut PolicyClient<Channel>,
+    start: v1::DriveStart,
+    timeout: Option<Duration>,
+) -> Result<(Outbox, tonic::Streaming<v1::DriveResponse>), tonic::Status> {
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    tx.send(v1::DriveRequest {
+        kind: Some(v1::drive_request::Kind::Start(start)),
+    })
+    .await
+    .unwrap();
+    let mut req = tonic::Request::new(tokio_stream::wrappers::ReceiverStream::new(rx));
+    if let Some(t) = timeout {
+        req.set_timeout(t);
+    }
+    let stream = c.drive(req).await?.into_inner();
+    Ok((tx, stream))
+}
+
+fn report(step: u32, outcome: v1::Outcome) -> v1::DriveRequest {
+    v1::DriveRequest {
+        kind: Some(v1::drive_request::Kind::Report(v1::DriveReport {
+            step,
+            outcome: outcome as i32,
+        })),
+    }
+}
+
+async fn next_command(s: &mut tonic::Streaming<v1::DriveResponse>) -> v1::DriveCommand {
+    match s.message().await.unwrap().unwrap().kind {
+        Some(v1::drive_response::Kind::Command(c)) => c,
+        other => panic!("expected a command, got {other:?}"),
+    }
+}
+
+#[test]
+fn drive_sessions_are_checked_bounded_and_freed() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("ckpt");
+    write_checkpoint(&ckpt, 5, 1);
+    let server = serve(&ckpt, &["--max-sessions", "1", "--session-idle", "30"]);
+    runtime().block_on(async {
+        let mut c = PolicyClient::new(connect(&server.addr).await);
+        let start = v1::DriveStart {
+            max_steps: 3,
+            ..Default::default()
+        };
+        // A whole short episode: the server counts what the robot reports.
+        let (tx, mut s) = open_drive(&mut c, start.clone(), None).await;
+        for step in 1..=3 {
+            let cmd = next_command(&mut s).await;
+            assert_eq!((cmd.step, cmd.weights_version), (step, 1));
+            let outcome = match (cmd.action, step) {
+                (0, 2) => v1::Outcome::Bumped,
+                (0, _) => v1::Outcome::Moved,
+                _ => v1::Outcome::Turned,
+            };
+            tx.send(report(step, outcome)).await.unwrap();
+        }
+        let end = match s.message().await.unwrap().unwrap().kind {
+            Some(v1::drive_response::Kind::End(e)) => e,
+            other => panic!("{other:?}"),
+        };
+        assert_eq!(end.reason, v1::EndReason::MaxSteps as i32);
+        assert_eq!((end.steps, end.coverage_percent), (3, 0.0));
+        assert!(s.message().await.unwrap().is_none(), "the stream ends");
+        drop(tx);
+
+        // One session at most: a second is refused while the first is open,
+        // and admitted once its client has gone away.
+        let (tx, mut s) = open_drive(&mut c, start.clone(), None).await;
+        next_command(&mut s).await;
+        let e = try_drive(&mut c, start.clone(), None).await.unwrap_err();
+        assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+        drop((tx, s));
+        let t = Instant::now();
+        loop {
+            // Too many observations, and too many bytes: refused, not decoded.
+        let many = v1::PackedObservations {
+            cells: vec![0u8; 81 * 65_537].into(),
+            times: vec![0.5; 65_537],
+        };
+        let e = c
+            .act_batch(v1::ActBatchRequest {
+                observations: vec![],
+                packed: Some(many),
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument);
+        assert!(e.message().contains("at most 65536"), "{}", e.message());
+        let huge = v1::PackedObservations {
+            cells: vec![0u8; 9 << 20].into(),
+            times: vec![],
+        };
+        let e = c
+            .act_batch(v1::ActBatchRequest {
+                observations: vec![],
+                packed: Some(huge),
+            })
+            .await
+            .unwrap_err();
+        // tonic's code for a message over the limit.
+        assert_eq!(e.code(), Code::OutOfRange, "{e:?}");
+        assert!(e.message().contains("the limit is: 8388608 bytes"), "{e:?}");
+
+        let info = c.info(v1::InfoRequest {}).await.unwrap().into_inner();
+            if info.drive_sessions == 0 {
+                break;
+            }
+            assert!(
+                t.elapsed() < Duration::from_secs(10),
+                "the session was not freed"
+            );
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+
+        // Reports that do not fit are refused by field.
+        let cases: [(v1::DriveRequest, Code, &str); 3] = [
+            (
+                report(9, v1::Outcome::Moved),
+                Code::InvalidArgument,
+                "report.step: 9",
+            ),
+            (
+                report(1, v1::Outcome::Unspecified),
+                Code::InvalidArgument,
+                "report.outcome: missing",
+            ),
+            (
+                v1::DriveRequest {
+                    kind: Some(v1::drive_request::Kind::Start(start.clone())),
+                },
+                Code::InvalidArgument,
+                "start: the session has already started",
+            ),
+        ];
+        for (bad, code, msg) in cases {
+            let (tx, mut s) = open_drive(&mut c, start.clone(), None).await;
+            next_command(&mut s).await;
+            tx.send(bad).await.unwrap();
+            let e = s.message().await.unwrap_err();
+            assert_eq!(e.code(), code, "{e:?}");
+            assert!(e.message().starts_with(msg), "{}", e.message());
+        }
+        let (_tx, mut s) = open_drive(
+            &mut c,
+            v1::DriveStart {
+                view: "allocentric".into(),
+                ..start.clone()
+            },
+            None,
+        )
+        .await;
+        let e = s.message().await.unwrap_err();
+        assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
+        assert!(
+            e.message().contains("takes egocentric observations"),
+            "{}",
+            e.message()
+        );
+
+        // The call's deadline covers the whole session.
+        let (_tx, mut s) = open_drive(&mut c, start, Some(Duration::from_millis(300))).await;
+        next_command(&mut s).await;
+        let e = s.message().await.unwrap_err();
+        assert_eq!(e.code(), Code::DeadlineExceeded, "{e:?}");
+    });
+}
+
+/// `python3` with grpcio and grpcio-tools, or why not.
+fn python() -> Result<PathBuf, String> {
+    let py = PathBuf::from(std::env::var_os("SWEEP_PYTHON").unwrap_or_else(|| "python3".into()));
+    match Command::new(&py)
+        .args(["-c", "import grpc, grpc_tools"])
+        .output()
+    {
+        Ok(o) if o.status.success() => Ok(py),
+        Ok(o) => Err(String::from_utf8_lossy(&o.stderr).trim().to_string()),
+        Err(e) => Err(format!("{}: {e}", py.display())),
+    }
+}
+
+#[test]
+fn the_python_client_drives_episodes_as_eval_counts_them() {
+    let py = match python() {
+        Ok(p) => p,
+        Err(why) if std::env::var_os("SWEEP_REQUIRE_PYTHON").is_none() => {
+            eprintln!(
+                "SKIPPED: no Python with grpcio ({why}); \
+                 pip install -r deploy/clients/python/requirements.txt"
+            );
+            return;
+        }
+        Err(why) => panic!("SWEEP_REQUIRE_PYTHON is set, but: {why}"),
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("ckpt");
+    write_bouncer(&ckpt, 3);
+    let server = serve(&ckpt, &[]);
+    let client =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/clients/python/sweep_drive.py");
+    let agent = format!("dqn:{}", ckpt.display());
+    // Three generated rooms, and one the robot completes.
+    let corridor = dir.path().join("corridor.room");
+    std::fs::write(&corridor, "; a corridor\n######\n#>...#\n######\n").unwrap();
+    for seed in [11, 12, 13, 0] {
+        let room = if seed == 0 {
+            corridor.clone()
+        } else {
+            let room = dir.path().join(format!("r{seed}.room"));
+            let seed = seed.to_string();
+            sweep_ok(&["room", "--seed", &seed, "--out", path_str(&room)]);
+            room
+        };
+        let start = Instant::now();
+        let out = loop {
+            let out = Command::new(&py)
+                .arg(&client)
+                .args(["--server", &server.addr, "--json", path_str(&room)])
+                .output()
+                .unwrap();
+            let err = String::from_utf8_lossy(&out.stderr);
+            // The server may still be starting.
+            if out.status.success()
+                || !err.contains("UNAVAILABLE")
+                || start.elapsed() > Duration::from_secs(20)
+            {
+                break out;
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        };
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{err}");
+        let got: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(got["server_agrees"], true, "{got}");
+        let eval: serde_json::Value = serde_json::from_str(&sweep_ok(&[
+            "eval",
+            "--agent",
+            &agent,
+            "--rooms",
+            path_str(&room),
+            "--format",
+            "json",
+        ]))
+        .unwrap();
+        let number = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap();
+        let cov = number(&got, "coverage_percent");
+        assert!(
+            (cov - number(&eval, "coverage_mean")).abs() < 1e-9,
+            "{got} vs {eval}"
+        );
+        let col = number(&got, "collisions");
+        assert_eq!(col, number(&eval, "collisions_mean"), "{got} vs {eval}");
+        assert_eq!(number(&got, "steps"), number(&eval, "steps_mean"));
+        if seed == 0 {
+            assert_eq!(got["end_reason"], "END_REASON_COMPLETE", "{got}");
+            assert_eq!(got["complete"], true, "{got}");
+            assert_eq!(number(&got, "steps"), 3.0, "{got}");
+        } else {
+            // Every outcome a robot reports happened.
+            assert!(col > 0.0 && number(&got, "visited_cells") > 10.0, "{got}");
+        }
+    }
+}
