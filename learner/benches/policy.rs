@@ -1,0 +1,171 @@
+//! Policy queries over loopback gRPC, as `sweep serve` answers them: one
+//! `Act` (decode, validation, inference, encode, both ways through HTTP/2),
+//! a packed `ActBatch` of 4096 observations, and one step of a `Drive`
+//! session. Percentiles under concurrent load: `sweep load-test`.
+
+use divan::counter::ItemsCount;
+use learner::load::{observations, pack};
+use learner::serve::grpc::{builder, incoming};
+use learner::serve::live::Served;
+use learner::serve::policy::{Limits, PolicyService};
+use learner::serve::spin::Spinner;
+use proto::v1;
+use proto::v1::policy_client::PolicyClient;
+use shared::View;
+use shared::model::PaperMlp;
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::runtime::Runtime;
+use tonic::transport::Channel;
+
+fn main() {
+    divan::main();
+}
+
+/// A server on its own runtime (two workers and the spinning core, as
+/// `sweep serve` runs by default) and a single-threaded client.
+struct Loopback {
+    _server: Runtime,
+    client: Runtime,
+    policy: PolicyClient<Channel>,
+}
+
+fn loopback() -> Loopback {
+    let server = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let served = Served {
+        net: PaperMlp::init(1),
+        view: View::Egocentric,
+        version: 1,
+        source: "bench".into(),
+    };
+    let (_keep, served) = tokio::sync::watch::channel(Arc::new(served));
+    let (_stop, stopping) = tokio::sync::watch::channel(false);
+    let listener = server
+        .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
+        .unwrap();
+    let addr = listener.local_addr().unwrap();
+    let spinner = Spinner::start(Duration::from_millis(2)).unwrap();
+    server.spawn(async move {
+        let _keep = (_keep, _stop);
+        let policy = PolicyService::new(served, Limits::default(), stopping).with_spinner(spinner);
+        builder()
+            .add_service(policy.server())
+            .serve_with_incoming(incoming(listener))
+            .await
+            .unwrap();
+    });
+    let client = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let policy = client.block_on(async {
+        let ch = Channel::from_shared(format!("http://{addr}"))
+            .unwrap()
+            .tcp_nodelay(true)
+            .connect()
+            .await
+            .unwrap();
+        PolicyClient::new(ch)
+            .max_decoding_message_size(64 << 20)
+            .max_encoding_message_size(64 << 20)
+    });
+    Loopback {
+        _server: server,
+        client,
+        policy,
+    }
+}
+
+/// One call per sample, so the median is the median call.
+#[divan::bench(sample_count = 3000, sample_size = 1)]
+fn act(bencher: divan::Bencher) {
+    let mut lb = loopback();
+    let obs = observations(1, 64);
+    let mut i = 0;
+    bencher.bench_local(|| {
+        i = (i + 1) % obs.len();
+        let r = v1::ActRequest {
+            observation: Some(obs[i].clone()),
+        };
+        lb.client.block_on(lb.policy.act(r)).unwrap()
+    });
+}
+
+const BATCH: usize = 4096;
+
+#[divan::bench(sample_count = 100, sample_size = 1)]
+fn act_batch_packed(bencher: divan::Bencher) {
+    let mut lb = loopback();
+    let packed = pack(&observations(2, BATCH));
+    bencher.counter(ItemsCount::new(BATCH)).bench_local(|| {
+        let r = v1::ActBatchRequest {
+            observations: Vec::new(),
+            packed: Some(packed.clone()),
+        };
+        lb.client.block_on(lb.policy.act_batch(r)).unwrap()
+    });
+}
+
+#[divan::bench(sample_count = 100, sample_size = 1)]
+fn act_batch_messages(bencher: divan::Bencher) {
+    let mut lb = loopback();
+    let obs = observations(2, BATCH);
+    bencher.counter(ItemsCount::new(BATCH)).bench_local(|| {
+        let r = v1::ActBatchRequest {
+            observations: obs.clone(),
+            packed: None,
+        };
+        lb.client.block_on(lb.policy.act_batch(r)).unwrap()
+    });
+}
+
+/// One report and the next command in an open Drive session.
+#[divan::bench(sample_count = 3000, sample_size = 1)]
+fn drive_step(bencher: divan::Bencher) {
+    use proto::v1::drive_request::Kind as In;
+    use proto::v1::drive_response::Kind as Out;
+    let mut lb = loopback();
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    let start = v1::DriveStart {
+        max_steps: 1_000_000,
+        ..Default::default()
+    };
+    let mut stream = lb.client.block_on(async {
+        tx.send(v1::DriveRequest {
+            kind: Some(In::Start(start)),
+        })
+        .await
+        .unwrap();
+        let rx = tokio_stream::wrappers::ReceiverStream::new(rx);
+        lb.policy.drive(rx).await.unwrap().into_inner()
+    });
+    let next = |s: &mut tonic::Streaming<v1::DriveResponse>| match lb
+        .client
+        .block_on(s.message())
+        .unwrap()
+        .and_then(|m| m.kind)
+    {
+        Some(Out::Command(c)) => c,
+        other => panic!("{other:?}"),
+    };
+    let mut cmd = next(&mut stream);
+    bencher.bench_local(|| {
+        // Every forward bumps: the robot stays, the session goes on.
+        let outcome = match cmd.action {
+            0 => v1::Outcome::Bumped,
+            _ => v1::Outcome::Turned,
+        };
+        let report = v1::DriveRequest {
+            kind: Some(In::Report(v1::DriveReport {
+                step: cmd.step,
+                outcome: outcome as i32,
+            })),
+        };
+        tx.try_send(report).unwrap();
+        cmd = next(&mut stream);
+    });
+}
