@@ -585,4 +585,36 @@ fn the_python_client_drives_episodes_as_eval_counts_them() {
             assert!(col > 0.0 && number(&got, "visited_cells") > 10.0, "{got}");
         }
     }
+    // Malformed single calls from Python (the server is up by now): refused
+    // by name, and the server goes on serving.
+    let act = client.with_file_name("sweep_act.py");
+    for (args, says) in [
+        (
+            &["--cells", "80"][..],
+            "INVALID_ARGUMENT: observation.cells: 80 values",
+        ),
+        (
+            &["--set", "12=7"][..],
+            "INVALID_ARGUMENT: observation.cells[12]: 7 is not",
+        ),
+        (
+            &["--time", "nan"][..],
+            "INVALID_ARGUMENT: observation.time: NaN is not finite",
+        ),
+        (&["--time", "0.5"][..], "(Q: forward"),
+    ] {
+        let out = Command::new(&py)
+            .arg(&act)
+            .args(["--server", &server.addr])
+            .args(args)
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(if out.status.success() {
+            &out.stdout
+        } else {
+            &out.stderr
+        })
+        .to_string();
+        assert!(text.contains(says), "{args:?}: {text}");
+    }
 }

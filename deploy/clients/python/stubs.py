@@ -1,0 +1,31 @@
+"""The sweep.v1 stubs, generated from the checkout's .proto files at start."""
+
+import atexit
+import importlib
+import os
+import shutil
+import sys
+import tempfile
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+PROTO_ROOT = os.path.normpath(os.path.join(HERE, "..", "..", "..", "proto", "proto"))
+
+
+def load_stubs(proto_root):
+    """Generates the sweep.v1 stubs from the .proto files and imports them."""
+    from grpc_tools import protoc
+
+    out = tempfile.mkdtemp(prefix="sweep-stubs-")
+    atexit.register(shutil.rmtree, out, ignore_errors=True)
+    files = [os.path.join(proto_root, "sweep", "v1", f) for f in ("policy.proto",)]
+    include = os.path.join(os.path.dirname(protoc.__file__), "_proto")
+    rc = protoc.main(
+        ["protoc", f"-I{proto_root}", f"-I{include}", f"--python_out={out}",
+         f"--grpc_python_out={out}", *files]
+    )
+    if rc != 0:
+        sys.exit(f"error: cannot compile the stubs from {proto_root}")
+    sys.path.insert(0, out)
+    pb = importlib.import_module("sweep.v1.policy_pb2")
+    rpc = importlib.import_module("sweep.v1.policy_pb2_grpc")
+    return pb, rpc
