@@ -13,6 +13,6 @@ pub mod shm;
 pub mod sink;
 pub mod wire;
 
-pub use pool::{EpisodeJob, run_pool};
+pub use pool::{EpisodeJob, Pool, run_pool};
 pub use process::{ActorArgs, ActorError, ActorTransport};
 pub use rollout::{EpisodeReport, RolloutConfig, VecRollout};

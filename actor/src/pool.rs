@@ -2,7 +2,7 @@
 
 use shared::agents::Agent;
 use shared::env::Env;
-use shared::episode::{EpisodeStats, run_episode};
+use shared::episode::{EpisodeStats, Trace, run_episode};
 use shared::rng::derive_seed;
 use shared::room::Room;
 use std::sync::Mutex;
@@ -51,34 +51,75 @@ where
     F: Fn() -> Box<dyn Agent> + Sync,
     P: Fn(usize) + Sync,
 {
-    let results: Vec<Mutex<Option<EpisodeStats>>> = jobs.iter().map(|_| Mutex::new(None)).collect();
-    let next = AtomicUsize::new(0);
-    let done = AtomicUsize::new(0);
-    let threads = threads.clamp(1, jobs.len().max(1));
-    std::thread::scope(|scope| {
-        for _ in 0..threads {
-            scope.spawn(|| {
-                let mut agent = make_agent();
-                let mut env: Option<Env> = None;
-                loop {
-                    if cancel.load(Ordering::Relaxed) {
-                        break;
+    let pool = Pool {
+        rooms,
+        jobs,
+        max_steps,
+        threads,
+    };
+    pool.run(make_agent, progress, cancel, false, |stats, _| stats)
+}
+
+/// Episodes to run on a pool of threads, with what [`run_pool`] takes.
+#[derive(Debug, Clone, Copy)]
+pub struct Pool<'a> {
+    pub rooms: &'a [Room],
+    pub jobs: &'a [EpisodeJob],
+    pub max_steps: u32,
+    pub threads: usize,
+}
+
+impl Pool<'_> {
+    /// As [`run_pool`], but each result is `record(stats, trace)`, where the
+    /// trace of the episode is recorded when `traced` (and empty otherwise).
+    pub fn run<F, P, R, T>(
+        &self,
+        make_agent: F,
+        progress: P,
+        cancel: &AtomicBool,
+        traced: bool,
+        record: R,
+    ) -> Vec<Option<T>>
+    where
+        F: Fn() -> Box<dyn Agent> + Sync,
+        P: Fn(usize) + Sync,
+        R: Fn(EpisodeStats, &Trace) -> T + Sync,
+        T: Send,
+    {
+        let jobs = self.jobs;
+        let results: Vec<Mutex<Option<T>>> = jobs.iter().map(|_| Mutex::new(None)).collect();
+        let next = AtomicUsize::new(0);
+        let done = AtomicUsize::new(0);
+        let threads = self.threads.clamp(1, jobs.len().max(1));
+        std::thread::scope(|scope| {
+            for _ in 0..threads {
+                scope.spawn(|| {
+                    let mut agent = make_agent();
+                    let mut env: Option<Env> = None;
+                    let mut trace = Trace::default();
+                    loop {
+                        if cancel.load(Ordering::Relaxed) {
+                            break;
+                        }
+                        let i = next.fetch_add(1, Ordering::Relaxed);
+                        let Some(job) = jobs.get(i) else { break };
+                        let room = &self.rooms[job.room];
+                        let env = env.get_or_insert_with(|| Env::new(room, self.max_steps));
+                        let tr = traced.then_some(&mut trace);
+                        let stats =
+                            run_episode(env, room, self.max_steps, agent.as_mut(), job.seed, tr);
+                        let r = record(stats, &trace);
+                        *results[i].lock().unwrap_or_else(|e| e.into_inner()) = Some(r);
+                        progress(done.fetch_add(1, Ordering::Relaxed) + 1);
                     }
-                    let i = next.fetch_add(1, Ordering::Relaxed);
-                    let Some(job) = jobs.get(i) else { break };
-                    let room = &rooms[job.room];
-                    let env = env.get_or_insert_with(|| Env::new(room, max_steps));
-                    let stats = run_episode(env, room, max_steps, agent.as_mut(), job.seed, None);
-                    *results[i].lock().unwrap_or_else(|e| e.into_inner()) = Some(stats);
-                    progress(done.fetch_add(1, Ordering::Relaxed) + 1);
-                }
-            });
-        }
-    });
-    results
-        .into_iter()
-        .map(|m| m.into_inner().unwrap_or_else(|e| e.into_inner()))
-        .collect()
+                });
+            }
+        });
+        results
+            .into_iter()
+            .map(|m| m.into_inner().unwrap_or_else(|e| e.into_inner()))
+            .collect()
+    }
 }
 
 #[cfg(test)]
@@ -106,6 +147,25 @@ mod tests {
         let one = run(1);
         assert!(one.iter().all(Option::is_some));
         assert_eq!(one, run(3));
+        // Traced, the same episodes, and their coverage curves end where they do.
+        let pool = Pool {
+            rooms: &rooms,
+            jobs: &jobs,
+            max_steps: 400,
+            threads: 2,
+        };
+        let traced = pool.run(
+            || ClassicalAgent::Roomba.build(),
+            |_| {},
+            &cancel,
+            true,
+            |s, t| (s, t.covered.len() as u32 - 1, *t.covered.last().unwrap()),
+        );
+        for (a, b) in one.iter().zip(&traced) {
+            let (s, steps, covered) = b.unwrap();
+            assert_eq!(a.unwrap(), s);
+            assert_eq!((steps, covered), (s.steps, s.covered));
+        }
         // Episodes of one room differ (their seeds do).
         assert!(one[..4].iter().any(|e| *e != one[0]), "{:?}", &one[..4]);
     }

@@ -38,6 +38,8 @@ pub enum Command {
     Status(crate::status::StatusArgs),
     /// Answer policy queries (Act, ActBatch, Drive) over gRPC for a checkpoint.
     Serve(crate::serve::command::ServeArgs),
+    /// Run a benchmark campaign: agents × room sets (after training, if asked) → tables and plots.
+    Campaign(crate::campaign::CampaignArgs),
     /// Measure a Policy server: calls/s and latency percentiles from concurrent clients.
     LoadTest(crate::load::LoadArgs),
 }
@@ -55,8 +57,23 @@ fn init_logging() {
         .try_init();
 }
 
+/// Exit status of a command stopped by SIGINT or SIGTERM (128 + SIGINT).
+pub const EXIT_INTERRUPTED: u8 = 130;
+
 fn exit_code(err: &anyhow::Error) -> u8 {
     for cause in err.chain() {
+        if cause
+            .downcast_ref::<crate::campaign::Interrupted>()
+            .is_some()
+        {
+            return EXIT_INTERRUPTED;
+        }
+        if cause
+            .downcast_ref::<crate::campaign::journal::JournalError>()
+            .is_some()
+        {
+            return EXIT_DATA;
+        }
         if cause.downcast_ref::<ConfigError>().is_some() {
             return EXIT_USAGE;
         }
@@ -100,6 +117,7 @@ pub fn main() -> ExitCode {
         Command::Status(args) => crate::status::run(args),
         Command::Serve(args) => crate::serve::command::run(args),
         Command::LoadTest(args) => crate::load::run(args),
+        Command::Campaign(args) => crate::campaign::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

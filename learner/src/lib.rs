@@ -6,6 +6,7 @@
 
 pub mod agent_spec;
 pub mod atomic;
+pub mod campaign;
 pub mod cli;
 pub mod config;
 pub mod dqn;
@@ -18,6 +19,7 @@ pub mod replay;
 pub mod report;
 pub mod room_cmd;
 pub mod serve;
+pub mod signals;
 pub mod status;
 pub mod supervise;
 pub mod train;

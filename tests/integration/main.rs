@@ -1,6 +1,7 @@
 //! Process-spanning tests: they run the real `sweep` binary.
 
 mod actors;
+mod campaign;
 mod eval;
 mod pictures;
 mod policy;

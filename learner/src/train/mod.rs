@@ -259,14 +259,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         run.checkpoint("initial")?;
         run
     };
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let stop = stop.clone();
-        // A second signal while saving is ignored; the save is atomic anyway.
-        if let Err(e) = ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst)) {
-            tracing::warn!("cannot catch SIGINT/SIGTERM: {e}");
-        }
-    }
+    let stop = crate::signals::stop_flag();
     let remote = remote::Remote {
         listen: args
             .listen

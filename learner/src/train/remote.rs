@@ -173,11 +173,13 @@ pub(super) fn with_actor_processes(
             writeln!(run.metrics, "{session}")?;
         }
     }
+    // Whatever is left in the queue now will never be trained on. Closed
+    // first: the shm thread may be blocked on a full queue, and would never
+    // see its stop flag.
+    ingress.close();
     if let Some(shm) = shm_ingest {
         shm.stop();
     }
-    // Whatever is left in the queue now will never be trained on.
-    ingress.close();
     while let Ok(b) = ingress.try_recv() {
         hub.dropped(b.actor_id, DropReason::RunOver, b.transitions.len() as u64);
     }

@@ -1,0 +1,233 @@
+//! The campaign's journal: one JSON line per finished chunk of episodes,
+//! appended and synced as it finishes, so that an interrupted campaign
+//! (SIGINT, a crash, a full disk) restarts with only the chunks not done.
+
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::fs::{File, OpenOptions};
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use thiserror::Error;
+
+pub const JOURNAL_FILE: &str = "journal.jsonl";
+
+/// One episode's result, as the journal keeps it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Episode {
+    /// Index of the room in its room set.
+    pub room: usize,
+    pub episode: u32,
+    pub free: u32,
+    pub covered: u32,
+    pub collisions: u32,
+    pub steps: u32,
+    pub complete: bool,
+}
+
+/// A finished chunk of one (agent, room set) cell.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Chunk {
+    pub agent: String,
+    pub rooms: String,
+    pub chunk: usize,
+    pub episodes: Vec<Episode>,
+    /// Sum over the chunk's episodes of the coverage fraction at steps 0,
+    /// curve_every, 2 curve_every, … max_steps.
+    pub curve: Vec<f64>,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct Header {
+    kind: String,
+    fingerprint: String,
+}
+
+#[derive(Debug, Error)]
+pub enum JournalError {
+    #[error("{path}: {message}")]
+    Io { path: String, message: String },
+    #[error(
+        "{path} holds results of another campaign (fingerprint {found}, this one {expected}): \
+         use another --out, or remove the directory"
+    )]
+    Foreign {
+        path: String,
+        found: String,
+        expected: String,
+    },
+    #[error("{path}:{line}: {message}")]
+    Corrupt {
+        path: String,
+        line: usize,
+        message: String,
+    },
+}
+
+/// The journal of one output directory.
+#[derive(Debug)]
+pub struct Journal {
+    path: PathBuf,
+    file: File,
+    /// Finished chunks by (agent, rooms, chunk).
+    pub done: BTreeMap<(String, String, usize), Chunk>,
+}
+
+fn io(path: &Path, e: impl std::fmt::Display) -> JournalError {
+    JournalError::Io {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    }
+}
+
+impl Journal {
+    /// Opens (or starts) the journal in `dir` for a campaign with this
+    /// fingerprint. A last line cut short by a crash is dropped; any other
+    /// bad line is an error that names it, and nothing is overwritten.
+    pub fn open(dir: &Path, fingerprint: &str) -> Result<Journal, JournalError> {
+        let path = dir.join(JOURNAL_FILE);
+        let mut done = BTreeMap::new();
+        let mut keep = 0u64;
+        if path.exists() {
+            let f = File::open(&path).map_err(|e| io(&path, e))?;
+            let mut lines = BufReader::new(f).lines().enumerate().peekable();
+            let mut offset = 0u64;
+            while let Some((i, line)) = lines.next() {
+                let line = line.map_err(|e| io(&path, e))?;
+                let last = lines.peek().is_none();
+                let end = offset + line.len() as u64 + 1;
+                if i == 0 {
+                    let h: Header =
+                        serde_json::from_str(&line).map_err(|e| JournalError::Corrupt {
+                            path: path.display().to_string(),
+                            line: 1,
+                            message: format!("not a campaign journal: {e}"),
+                        })?;
+                    if h.fingerprint != fingerprint {
+                        return Err(JournalError::Foreign {
+                            path: path.display().to_string(),
+                            found: h.fingerprint,
+                            expected: fingerprint.to_string(),
+                        });
+                    }
+                } else {
+                    match serde_json::from_str::<Chunk>(&line) {
+                        Ok(c) => {
+                            done.insert((c.agent.clone(), c.rooms.clone(), c.chunk), c);
+                        }
+                        // Cut short while it was written: that chunk runs again.
+                        Err(_) if last => break,
+                        Err(e) => {
+                            return Err(JournalError::Corrupt {
+                                path: path.display().to_string(),
+                                line: i + 1,
+                                message: e.to_string(),
+                            });
+                        }
+                    }
+                }
+                offset = end;
+                keep = end;
+            }
+        }
+        let mut file = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(|e| io(&path, e))?;
+        let len = file.metadata().map_err(|e| io(&path, e))?.len();
+        if keep < len {
+            // Only a torn last line goes; whole lines stay as they are.
+            file.set_len(keep).map_err(|e| io(&path, e))?;
+        }
+        if keep == 0 {
+            let h = Header {
+                kind: "campaign".into(),
+                fingerprint: fingerprint.into(),
+            };
+            writeln!(
+                file,
+                "{}",
+                serde_json::to_string(&h).expect("a header serialises")
+            )
+            .and_then(|()| file.sync_data())
+            .map_err(|e| io(&path, e))?;
+        }
+        Ok(Journal { path, file, done })
+    }
+
+    pub fn has(&self, agent: &str, rooms: &str, chunk: usize) -> bool {
+        self.done
+            .contains_key(&(agent.to_string(), rooms.to_string(), chunk))
+    }
+
+    /// Appends a finished chunk and makes it durable before returning.
+    pub fn record(&mut self, c: Chunk) -> Result<(), JournalError> {
+        let line = serde_json::to_string(&c).expect("a chunk serialises");
+        writeln!(self.file, "{line}")
+            .and_then(|()| self.file.sync_data())
+            .map_err(|e| io(&self.path, e))?;
+        self.done
+            .insert((c.agent.clone(), c.rooms.clone(), c.chunk), c);
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn chunk(agent: &str, k: usize) -> Chunk {
+        Chunk {
+            agent: agent.into(),
+            rooms: "generated:2@1".into(),
+            chunk: k,
+            episodes: vec![Episode {
+                room: k,
+                episode: 0,
+                free: 10,
+                covered: 5,
+                collisions: 1,
+                steps: 9,
+                complete: false,
+            }],
+            curve: vec![0.1, 0.5],
+        }
+    }
+
+    #[test]
+    fn resumes_drops_a_torn_line_and_refuses_other_campaigns() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut j = Journal::open(dir.path(), "abc").unwrap();
+        j.record(chunk("roomba", 0)).unwrap();
+        j.record(chunk("roomba", 1)).unwrap();
+        drop(j);
+        // A crash in the middle of the next line.
+        let path = dir.path().join(JOURNAL_FILE);
+        let mut text = std::fs::read_to_string(&path).unwrap();
+        text.push_str("{\"agent\":\"frontier\",\"roo");
+        std::fs::write(&path, &text).unwrap();
+        let mut j = Journal::open(dir.path(), "abc").unwrap();
+        assert!(j.has("roomba", "generated:2@1", 1) && !j.has("frontier", "generated:2@1", 0));
+        j.record(chunk("frontier", 0)).unwrap();
+        drop(j);
+        let j = Journal::open(dir.path(), "abc").unwrap();
+        assert_eq!(j.done.len(), 3);
+        assert_eq!(
+            j.done[&("roomba".into(), "generated:2@1".into(), 1)],
+            chunk("roomba", 1)
+        );
+        let e = Journal::open(dir.path(), "xyz").unwrap_err().to_string();
+        assert!(e.contains("another campaign"), "{e}");
+        // A bad line that is not the last is corruption, named, and kept.
+        let mut lines: Vec<String> = std::fs::read_to_string(&path)
+            .unwrap()
+            .lines()
+            .map(String::from)
+            .collect();
+        lines[1] = "garbage".into();
+        std::fs::write(&path, lines.join("\n") + "\n").unwrap();
+        let e = Journal::open(dir.path(), "abc").unwrap_err().to_string();
+        assert!(e.contains("journal.jsonl:2:"), "{e}");
+        assert!(std::fs::read_to_string(&path).unwrap().contains("garbage"));
+    }
+}

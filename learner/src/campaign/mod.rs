@@ -1,0 +1,323 @@
+//! `sweep campaign FILE --out DIR`: agents × room sets, optionally after a
+//! training run, evaluated on the very same rooms and seeds, journaled so
+//! that an interrupted campaign resumes, then reported as tables and plots.
+
+pub mod journal;
+pub mod plots;
+pub mod report;
+pub mod spec;
+pub mod stats;
+
+use crate::agent_spec::{AgentSpec, WEIGHTS_FILE};
+use crate::atomic::write_atomic;
+use crate::config::ConfigError;
+use crate::train::{CONFIG_FILE, RESUME_FILE, TrainArgs};
+use actor::{EpisodeJob, Pool};
+use clap::Args;
+use journal::{Chunk, Episode, Journal};
+use shared::room_set::{NamedRoom, RoomSpec};
+use spec::{AgentEntry, Campaign, TrainSpec, expand_agents};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+use thiserror::Error;
+
+#[derive(Debug, Clone, Args)]
+pub struct CampaignArgs {
+    /// The campaign file (TOML): agents, rooms, settings, reports, [train].
+    pub file: PathBuf,
+    /// Where the results go; a second run with the same campaign resumes there.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Worker threads [default: all cores]. Results do not depend on it.
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+/// A campaign stopped by SIGINT or SIGTERM before it finished.
+#[derive(Debug, Error)]
+#[error("interrupted {0}; run the same command again to continue")]
+pub struct Interrupted(pub String);
+
+/// A room set, loaded, with the episodes every agent runs on it.
+#[derive(Debug)]
+pub struct RoomSet {
+    pub spec: String,
+    pub rooms: Vec<NamedRoom>,
+    pub jobs: Vec<EpisodeJob>,
+}
+
+/// What `report` needs of a finished campaign.
+#[derive(Debug)]
+pub struct Finished<'a> {
+    pub campaign: &'a Campaign,
+    pub agents: &'a [AgentEntry],
+    pub sets: &'a [RoomSet],
+    pub journal: &'a Journal,
+    pub meta: serde_json::Value,
+    pub trained: Option<PathBuf>,
+}
+
+/// Runs (or finishes) the campaign's training run in `dir`.
+fn train_step(t: &TrainSpec, dir: &Path, stop: &AtomicBool) -> anyhow::Result<()> {
+    if dir.join("checkpoints/final").join(WEIGHTS_FILE).exists() {
+        eprintln!("training: done in an earlier run ({})", dir.display());
+        return Ok(());
+    }
+    let resume = dir.join("checkpoints").join(RESUME_FILE).exists();
+    if !resume && dir.join(CONFIG_FILE).exists() {
+        // Started, but stopped before it saved a state to continue from
+        // (killed): it starts again.
+        eprintln!(
+            "training: {} has no state to continue from; starting it again",
+            dir.display()
+        );
+        std::fs::remove_dir_all(dir)?;
+    }
+    let args = TrainArgs {
+        preset: t.preset.clone(),
+        episodes: (!resume).then_some(t.episodes).flatten(),
+        seed: (!resume).then_some(t.seed),
+        view: if resume { None } else { t.view },
+        deterministic: t.deterministic && !resume,
+        resume,
+        run_dir: Some(dir.to_path_buf()),
+        ..TrainArgs::default()
+    };
+    crate::train::check_resume_args(&args)?;
+    crate::train::run(&args)?;
+    if stop.load(Ordering::SeqCst) {
+        return Err(Interrupted(format!(
+            "while training (its state is saved in {})",
+            dir.display()
+        ))
+        .into());
+    }
+    Ok(())
+}
+
+fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|m| m.trim().to_string())
+        })
+        .unwrap_or_else(|| std::env::consts::ARCH.to_string())
+}
+
+fn git_commit(dir: &Path) -> String {
+    std::process::Command::new("git")
+        .args(["rev-parse", "HEAD"])
+        .current_dir(dir)
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_else(|| "unknown".into())
+}
+
+/// The coverage fraction at steps 0, every, 2 every, … max_steps, from
+/// the covered count after each step (an episode that ended early stays
+/// where it ended).
+fn curve(covered: &[u32], free: u32, every: u32, max_steps: u32) -> Vec<f64> {
+    (0..=max_steps / every)
+        .map(|k| {
+            let t = (k * every) as usize;
+            let c = covered.get(t).or(covered.last()).copied().unwrap_or(1);
+            f64::from(c) / f64::from(free)
+        })
+        .collect()
+}
+
+/// `sweep campaign`.
+pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let campaign = Campaign::load(&args.file)?;
+    let out = &args.out;
+    std::fs::create_dir_all(out).map_err(|e| {
+        anyhow::anyhow!("{}: cannot create the output directory: {e}", out.display())
+    })?;
+    let mut journal = Journal::open(out, &campaign.fingerprint())?;
+    write_atomic(
+        &out.join("campaign.toml"),
+        toml::to_string(&campaign)?.as_bytes(),
+    )?;
+    // The wall time adds up over the runs that made the results.
+    let meta_path = out.join("meta.json");
+    let (mut wall, mut runs) = (0.0, 0u64);
+    if let Ok(prev) = std::fs::read_to_string(&meta_path)
+        && let Ok(v) = serde_json::from_str::<serde_json::Value>(&prev)
+    {
+        wall = v["wall_s"].as_f64().unwrap_or(0.0);
+        runs = v["runs"].as_u64().unwrap_or(0);
+    }
+    let unfinished = |e: anyhow::Error| -> anyhow::Error {
+        let meta = serde_json::json!({
+            "wall_s": wall + started.elapsed().as_secs_f64(),
+            "runs": runs + 1,
+            "finished": false,
+        });
+        if let Err(w) = write_atomic(&meta_path, meta.to_string().as_bytes()) {
+            tracing::warn!("{}: {w}", meta_path.display());
+        }
+        e
+    };
+    let stop = crate::signals::stop_flag();
+    let train_dir = out.join("train");
+    if let Some(t) = &campaign.train {
+        train_step(t, &train_dir, &stop).map_err(unfinished)?;
+    }
+    let agents = expand_agents(&campaign.agents, &train_dir).map_err(ConfigError::Value)?;
+    let specs = agents
+        .iter()
+        .map(|a| AgentSpec::parse(&a.spec))
+        .collect::<Result<Vec<_>, _>>()?;
+    let sets = campaign
+        .rooms
+        .iter()
+        .map(|r| {
+            let rooms = r.parse::<RoomSpec>()?.load()?;
+            let jobs = EpisodeJob::grid(rooms.len(), campaign.episodes_per_room, campaign.seed);
+            Ok(RoomSet {
+                spec: r.clone(),
+                rooms,
+                jobs,
+            })
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let total: usize = sets.iter().map(|s| s.jobs.len()).sum::<usize>() * agents.len();
+    let done_before: usize = journal.done.values().map(|c| c.episodes.len()).sum();
+    let threads = args.threads.unwrap_or_else(crate::eval::default_threads);
+    let bar = crate::progress::bar(total as u64, &campaign.name);
+    bar.set_position(done_before as u64);
+    tracing::info!(
+        agents = agents.len(),
+        sets = sets.len(),
+        total,
+        done_before,
+        threads,
+        "campaign"
+    );
+    let mut done = done_before;
+    'cells: for set in &sets {
+        let rooms: Vec<_> = set.rooms.iter().map(|n| n.room.clone()).collect();
+        for (agent, spec) in agents.iter().zip(&specs) {
+            for (k, jobs) in set.jobs.chunks(campaign.chunk).enumerate() {
+                if journal.has(&agent.label, &set.spec, k) {
+                    continue;
+                }
+                if stop.load(Ordering::SeqCst) {
+                    break 'cells;
+                }
+                bar.set_message(format!("{} on {}", agent.label, set.spec));
+                let pool = Pool {
+                    rooms: &rooms,
+                    jobs,
+                    max_steps: campaign.max_steps,
+                    threads,
+                };
+                let at = done;
+                let results = pool.run(
+                    || spec.build(0.0),
+                    |n| bar.set_position((at + n) as u64),
+                    &stop,
+                    true,
+                    |s, t| {
+                        let c = curve(&t.covered, s.free, campaign.curve_every, campaign.max_steps);
+                        (s, c)
+                    },
+                );
+                if results.iter().any(Option::is_none) {
+                    break 'cells;
+                }
+                let mut curve_sum =
+                    vec![0.0; (campaign.max_steps / campaign.curve_every + 1) as usize];
+                let episodes = jobs
+                    .iter()
+                    .zip(results.into_iter().flatten())
+                    .map(|(job, (s, c))| {
+                        for (sum, v) in curve_sum.iter_mut().zip(c) {
+                            *sum += v;
+                        }
+                        Episode {
+                            room: job.room,
+                            episode: job.episode,
+                            free: s.free,
+                            covered: s.covered,
+                            collisions: s.collisions,
+                            steps: s.steps,
+                            complete: s.complete,
+                        }
+                    })
+                    .collect::<Vec<_>>();
+                done += episodes.len();
+                journal.record(Chunk {
+                    agent: agent.label.clone(),
+                    rooms: set.spec.clone(),
+                    chunk: k,
+                    episodes,
+                    curve: curve_sum,
+                })?;
+            }
+        }
+    }
+    bar.finish_and_clear();
+    if done < total {
+        return Err(unfinished(
+            Interrupted(format!(
+                "after {done} of {total} episodes (saved in {})",
+                out.join(journal::JOURNAL_FILE).display()
+            ))
+            .into(),
+        ));
+    }
+    let meta = serde_json::json!({
+        "campaign": campaign.name,
+        "fingerprint": campaign.fingerprint(),
+        "git_commit": git_commit(Path::new(".")),
+        "sweep_version": env!("CARGO_PKG_VERSION"),
+        "cpu": cpu_model(),
+        "cores": std::thread::available_parallelism().map_or(1, |n| n.get()),
+        "threads": threads,
+        "wall_s": wall + started.elapsed().as_secs_f64(),
+        "runs": runs + 1,
+        "finished": true,
+        "episodes": total,
+        "episodes_this_run": total - done_before,
+    });
+    let finished = Finished {
+        campaign: &campaign,
+        agents: &agents,
+        sets: &sets,
+        journal: &journal,
+        meta,
+        trained: campaign.train.as_ref().map(|_| train_dir.clone()),
+    };
+    report::write_all(&finished, out)?;
+    write_atomic(
+        &meta_path,
+        serde_json::to_string_pretty(&finished.meta)?.as_bytes(),
+    )?;
+    eprintln!(
+        "campaign {}: {} episodes; results in {}",
+        campaign.name,
+        total,
+        out.display()
+    );
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn curves_hold_their_last_value() {
+        // Covered after each step; the episode completed at t = 3.
+        let c = curve(&[1, 2, 2, 4], 4, 2, 8);
+        assert_eq!(c, [0.25, 0.5, 1.0, 1.0, 1.0]);
+    }
+}

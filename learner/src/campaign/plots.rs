@@ -1,0 +1,264 @@
+//! The campaign's SVG figures: coverage and collision distributions per
+//! agent (box plots), mean coverage against the step (one line per agent),
+//! and the training curves when the campaign trained.
+
+use super::Finished;
+use super::report::Cell;
+use super::stats::five_numbers;
+use crate::atomic::write_atomic;
+use std::fmt::Write;
+use std::path::Path;
+
+const COLOURS: [&str; 10] = [
+    "#1f6feb", "#d1242f", "#1a7f37", "#9a6700", "#8250df", "#bf3989", "#0a7d8c", "#57606a",
+    "#fb8500", "#2da44e",
+];
+
+/// Escapes text for SVG.
+fn esc(s: &str) -> String {
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+}
+
+struct Frame {
+    w: f64,
+    h: f64,
+    left: f64,
+    right: f64,
+    top: f64,
+    bottom: f64,
+    y0: f64,
+    y1: f64,
+}
+
+impl Frame {
+    fn py(&self, y: f64) -> f64 {
+        self.h
+            - self.bottom
+            - (y - self.y0) / (self.y1 - self.y0) * (self.h - self.bottom - self.top)
+    }
+
+    /// The canvas, title, y grid and axis labels.
+    fn open(&self, title: &str, ylabel: &str) -> String {
+        let (w, h) = (self.w, self.h);
+        let mut svg = String::new();
+        let _ = writeln!(
+            svg,
+            r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" viewBox="0 0 {w} {h}" font-family="sans-serif" font-size="12">"#
+        );
+        let _ = writeln!(svg, r##"<rect width="{w}" height="{h}" fill="#ffffff"/>"##);
+        let _ = writeln!(
+            svg,
+            r#"<text x="{}" y="22" font-size="15" text-anchor="middle">{}</text>"#,
+            w / 2.0,
+            esc(title)
+        );
+        for k in 0..=5 {
+            let yv = self.y0 + (self.y1 - self.y0) * f64::from(k) / 5.0;
+            let y = self.py(yv);
+            let _ = writeln!(
+                svg,
+                r##"<line x1="{}" y1="{y:.1}" x2="{}" y2="{y:.1}" stroke="#e4e4e4"/><text x="{}" y="{:.1}" text-anchor="end">{yv:.0}</text>"##,
+                self.left,
+                w - self.right,
+                self.left - 6.0,
+                y + 4.0
+            );
+        }
+        let mid = (self.top + h - self.bottom) / 2.0;
+        let _ = writeln!(
+            svg,
+            r#"<text x="16" y="{mid:.1}" text-anchor="middle" transform="rotate(-90 16 {mid:.1})">{}</text>"#,
+            esc(ylabel)
+        );
+        svg
+    }
+}
+
+fn range(values: impl Iterator<Item = f64>) -> (f64, f64) {
+    let (mut lo, mut hi) = (0.0f64, f64::NEG_INFINITY);
+    for v in values.filter(|v| v.is_finite()) {
+        lo = lo.min(v);
+        hi = hi.max(v);
+    }
+    if hi <= lo {
+        (lo, lo + 1.0)
+    } else {
+        (lo, hi * 1.05)
+    }
+}
+
+/// Box plots (whiskers at the extremes) of `value` per cell.
+fn boxes(
+    title: &str,
+    ylabel: &str,
+    cells: &[&Cell<'_>],
+    value: impl Fn(&super::journal::Episode) -> f64,
+) -> String {
+    let data: Vec<Vec<f64>> = cells
+        .iter()
+        .map(|c| c.episodes.iter().map(&value).collect())
+        .collect();
+    let (y0, y1) = range(data.iter().flatten().copied());
+    let n = cells.len().max(1) as f64;
+    let f = Frame {
+        w: (160.0 + 90.0 * n).max(480.0),
+        h: 400.0,
+        left: 70.0,
+        right: 20.0,
+        top: 40.0,
+        bottom: 90.0,
+        y0,
+        y1,
+    };
+    let mut svg = f.open(title, ylabel);
+    let slot = (f.w - f.left - f.right) / n;
+    for (i, (c, d)) in cells.iter().zip(&data).enumerate() {
+        let Some([mn, q1, med, q3, mx]) = five_numbers(d) else {
+            continue;
+        };
+        let x = f.left + slot * (i as f64 + 0.5);
+        let colour = COLOURS[i % COLOURS.len()];
+        let half = (slot * 0.3).min(30.0);
+        let _ = writeln!(
+            svg,
+            r##"<line x1="{x:.1}" y1="{:.1}" x2="{x:.1}" y2="{:.1}" stroke="{colour}"/><rect x="{:.1}" y="{:.1}" width="{:.1}" height="{:.1}" fill="{colour}" fill-opacity="0.25" stroke="{colour}"/><line x1="{:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="{colour}" stroke-width="2"/>"##,
+            f.py(mn),
+            f.py(mx),
+            x - half,
+            f.py(q3),
+            2.0 * half,
+            (f.py(q1) - f.py(q3)).max(0.5),
+            x - half,
+            f.py(med),
+            x + half,
+            f.py(med)
+        );
+        let mean = d.iter().sum::<f64>() / d.len() as f64;
+        let _ = writeln!(
+            svg,
+            r##"<circle cx="{x:.1}" cy="{:.1}" r="3" fill="#ffffff" stroke="{colour}"/>"##,
+            f.py(mean)
+        );
+        let ly = f.h - f.bottom + 14.0;
+        let _ = writeln!(
+            svg,
+            r#"<text x="{x:.1}" y="{ly:.1}" text-anchor="end" transform="rotate(-30 {x:.1} {ly:.1})">{}</text>"#,
+            esc(c.agent)
+        );
+    }
+    let _ = writeln!(
+        svg,
+        r##"<text x="{:.1}" y="{:.1}" text-anchor="end" fill="#57606a">box: quartiles; line: median; circle: mean; whiskers: min and max</text>"##,
+        f.w - f.right,
+        f.h - 8.0
+    );
+    svg.push_str("</svg>\n");
+    svg
+}
+
+/// Mean coverage against the step, one line per cell.
+fn curves(title: &str, cells: &[&Cell<'_>], every: u32, max_steps: u32) -> String {
+    let f = Frame {
+        w: 760.0,
+        h: 420.0,
+        left: 70.0,
+        right: 190.0,
+        top: 40.0,
+        bottom: 50.0,
+        y0: 0.0,
+        y1: 100.0,
+    };
+    let mut svg = f.open(title, "mean coverage %");
+    let px = |t: f64| f.left + t / f64::from(max_steps.max(1)) * (f.w - f.left - f.right);
+    for k in 0..=6 {
+        let t = f64::from(max_steps) * f64::from(k) / 6.0;
+        let _ = writeln!(
+            svg,
+            r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">{t:.0}</text>"#,
+            px(t),
+            f.h - f.bottom + 18.0
+        );
+    }
+    let _ = writeln!(
+        svg,
+        r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">step</text>"#,
+        (f.left + f.w - f.right) / 2.0,
+        f.h - 10.0
+    );
+    for (i, c) in cells.iter().enumerate() {
+        let colour = COLOURS[i % COLOURS.len()];
+        let pts: String = c
+            .curve
+            .iter()
+            .enumerate()
+            .map(|(k, y)| format!("{:.1},{:.1} ", px(f64::from(k as u32 * every)), f.py(*y)))
+            .collect();
+        let _ = writeln!(
+            svg,
+            r##"<polyline points="{}" fill="none" stroke="{colour}" stroke-width="1.6"/>"##,
+            pts.trim_end()
+        );
+        let ly = f.top + 16.0 * i as f64 + 8.0;
+        let lx = f.w - f.right + 12.0;
+        let _ = writeln!(
+            svg,
+            r##"<line x1="{lx:.1}" y1="{ly:.1}" x2="{:.1}" y2="{ly:.1}" stroke="{colour}" stroke-width="2"/><text x="{:.1}" y="{:.1}">{}</text>"##,
+            lx + 18.0,
+            lx + 24.0,
+            ly + 4.0,
+            esc(c.agent)
+        );
+    }
+    svg.push_str("</svg>\n");
+    svg
+}
+
+/// Writes the figures of every room set (and the training curves) into `dir`.
+pub fn write(f: &Finished<'_>, cells: &[Cell<'_>], dir: &Path) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir)?;
+    for (k, set) in f.sets.iter().enumerate() {
+        let here: Vec<&Cell<'_>> = cells.iter().filter(|c| std::ptr::eq(c.set, set)).collect();
+        let name = |what: &str| dir.join(format!("{what}-{}.svg", k + 1));
+        let on = format!("on {}", set.spec);
+        write_atomic(
+            &name("coverage"),
+            boxes(
+                &format!("Coverage per episode {on}"),
+                "coverage %",
+                &here,
+                |e| 100.0 * f64::from(e.covered) / f64::from(e.free),
+            )
+            .as_bytes(),
+        )?;
+        write_atomic(
+            &name("collisions"),
+            boxes(
+                &format!("Collisions per episode {on}"),
+                "collisions",
+                &here,
+                |e| f64::from(e.collisions),
+            )
+            .as_bytes(),
+        )?;
+        write_atomic(
+            &name("coverage-over-time"),
+            curves(
+                &format!("Coverage over the episode {on}"),
+                &here,
+                f.campaign.curve_every,
+                f.campaign.max_steps,
+            )
+            .as_bytes(),
+        )?;
+    }
+    if let Some(run) = &f.trained {
+        crate::plot::run(&crate::plot::PlotArgs {
+            run_dir: run.clone(),
+            out: Some(dir.join("training")),
+            window: 100,
+        })?;
+    }
+    Ok(())
+}

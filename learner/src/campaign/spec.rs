@@ -1,0 +1,348 @@
+//! The campaign file: agents, room sets, episode settings, an optional
+//! training run, and which reports to write; resolved into the exact list
+//! of (agent, room set) cells that the campaign evaluates.
+
+use crate::config::{ConfigError, load_toml};
+use serde::{Deserialize, Serialize};
+use shared::View;
+use shared::env::DEFAULT_MAX_STEPS;
+use std::path::{Path, PathBuf};
+
+/// Reports a campaign can write.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Report {
+    /// `results.csv`: one row per episode.
+    Csv,
+    /// `summary.json`.
+    Json,
+    /// `report.md`.
+    Markdown,
+    /// SVG figures in `plots/`.
+    Plots,
+}
+
+pub const ALL_REPORTS: [Report; 4] = [Report::Csv, Report::Json, Report::Markdown, Report::Plots];
+
+/// "Train this preset first": a run inside the campaign's output.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainSpec {
+    #[serde(default = "paper")]
+    pub preset: String,
+    pub episodes: Option<u64>,
+    #[serde(default)]
+    pub seed: u64,
+    pub view: Option<View>,
+    /// Lock-step training, so that an interrupted campaign resumes to the
+    /// very same checkpoints (and so the same results) [default: true].
+    #[serde(default = "yes")]
+    pub deterministic: bool,
+}
+
+fn paper() -> String {
+    "paper".into()
+}
+
+fn yes() -> bool {
+    true
+}
+
+/// The campaign file as written.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Campaign {
+    #[serde(default)]
+    pub name: String,
+    /// `random`, `roomba`, `roomba-wall`, `frontier`, `dqn:PATH` (the last
+    /// path component may hold `*` and `?`: every match, in natural order),
+    /// or `trained:NAME` (a checkpoint of the campaign's `[train]` run,
+    /// globs allowed: `trained:e*`).
+    pub agents: Vec<String>,
+    /// `generated:N@SEED`, a `.room` file, or a directory of them.
+    pub rooms: Vec<String>,
+    #[serde(default = "max_steps")]
+    pub max_steps: u32,
+    #[serde(default = "one")]
+    pub episodes_per_room: u32,
+    /// Seed of the agents' randomness (the rooms have their own seeds).
+    #[serde(default)]
+    pub seed: u64,
+    /// Episodes per journal entry: the unit of work an interruption may lose.
+    #[serde(default = "chunk")]
+    pub chunk: usize,
+    /// Steps between the points of the coverage-over-time curves.
+    #[serde(default = "curve_every")]
+    pub curve_every: u32,
+    #[serde(default = "all_reports")]
+    pub reports: Vec<Report>,
+    pub train: Option<TrainSpec>,
+}
+
+fn max_steps() -> u32 {
+    DEFAULT_MAX_STEPS
+}
+
+fn one() -> u32 {
+    1
+}
+
+fn chunk() -> usize {
+    100
+}
+
+fn curve_every() -> u32 {
+    10
+}
+
+fn all_reports() -> Vec<Report> {
+    ALL_REPORTS.to_vec()
+}
+
+impl Campaign {
+    /// Reads and checks a campaign file.
+    pub fn load(path: &Path) -> Result<Campaign, ConfigError> {
+        let mut c: Campaign = load_toml(path)?;
+        if c.name.is_empty() {
+            c.name = path
+                .file_stem()
+                .map_or("campaign".into(), |s| s.to_string_lossy().into_owned());
+        }
+        let bad = |message: String| ConfigError::Invalid {
+            path: path.display().to_string(),
+            message,
+        };
+        if c.agents.is_empty() {
+            return Err(bad("agents: none given".into()));
+        }
+        if c.rooms.is_empty() {
+            return Err(bad("rooms: none given".into()));
+        }
+        if c.max_steps == 0 || c.episodes_per_room == 0 || c.chunk == 0 || c.curve_every == 0 {
+            return Err(bad(
+                "max_steps, episodes_per_room, chunk and curve_every must be at least 1".into(),
+            ));
+        }
+        for a in &c.agents {
+            if a.starts_with("trained:") && c.train.is_none() {
+                return Err(bad(format!(
+                    "agents: {a:?} names the campaign's training run, but there is no [train]"
+                )));
+            }
+        }
+        let mut seen = std::collections::HashSet::new();
+        for r in &c.rooms {
+            if !seen.insert(r) {
+                return Err(bad(format!("rooms: {r:?} is listed twice")));
+            }
+        }
+        Ok(c)
+    }
+
+    /// A fingerprint of what the results depend on: the same campaign
+    /// resumes into the same output, a changed one is refused there.
+    pub fn fingerprint(&self) -> String {
+        let mut c = self.clone();
+        // Which files to write changes no result.
+        c.reports = Vec::new();
+        let text = toml::to_string(&c).expect("a campaign serialises");
+        format!(
+            "{:016x}",
+            shared::rng::derive_seed(0x6361_6d70, &[fnv(&text)])
+        )
+    }
+}
+
+fn fnv(s: &str) -> u64 {
+    s.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3)
+    })
+}
+
+/// One agent of the campaign, after globs are expanded.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct AgentEntry {
+    /// As reports name it: the campaign's spelling (`trained:e1`, `dqn:…/e3`).
+    pub label: String,
+    /// What `AgentSpec::parse` takes.
+    pub spec: String,
+}
+
+/// Whether `name` matches `pattern`, where `*` is any run and `?` one character.
+pub fn glob_match(pattern: &str, name: &str) -> bool {
+    fn go(p: &[char], n: &[char]) -> bool {
+        match (p.first(), n.first()) {
+            (None, None) => true,
+            (Some('*'), _) => go(&p[1..], n) || (!n.is_empty() && go(p, &n[1..])),
+            (Some('?'), Some(_)) => go(&p[1..], &n[1..]),
+            (Some(a), Some(b)) if a == b => go(&p[1..], &n[1..]),
+            _ => false,
+        }
+    }
+    let (p, n): (Vec<char>, Vec<char>) = (pattern.chars().collect(), name.chars().collect());
+    go(&p, &n)
+}
+
+/// Orders `e2` before `e10`: digit runs compare as numbers.
+pub fn natural_cmp(a: &str, b: &str) -> std::cmp::Ordering {
+    fn parts(s: &str) -> Vec<(bool, String)> {
+        let mut out: Vec<(bool, String)> = Vec::new();
+        for c in s.chars() {
+            let d = c.is_ascii_digit();
+            match out.last_mut() {
+                Some((kind, run)) if *kind == d => run.push(c),
+                _ => out.push((d, c.to_string())),
+            }
+        }
+        out
+    }
+    let (pa, pb) = (parts(a), parts(b));
+    for (x, y) in pa.iter().zip(&pb) {
+        let o = match (x, y) {
+            ((true, x), (true, y)) => {
+                let (x, y) = (x.trim_start_matches('0'), y.trim_start_matches('0'));
+                x.len().cmp(&y.len()).then_with(|| x.cmp(y))
+            }
+            ((_, x), (_, y)) => x.cmp(y),
+        };
+        if o.is_ne() {
+            return o;
+        }
+    }
+    pa.len().cmp(&pb.len())
+}
+
+/// Expands the agents: `trained:` names point into `trained_run`'s
+/// checkpoints, and a glob in a path's last component becomes every match.
+pub fn expand_agents(agents: &[String], trained_run: &Path) -> Result<Vec<AgentEntry>, String> {
+    let mut out = Vec::new();
+    for a in agents {
+        let (path, label_prefix) = if let Some(name) = a.strip_prefix("trained:") {
+            (trained_run.join("checkpoints").join(name), Some("trained:"))
+        } else if let Some(p) = a.strip_prefix("dqn:") {
+            (PathBuf::from(p), None)
+        } else {
+            out.push(AgentEntry {
+                label: a.clone(),
+                spec: a.clone(),
+            });
+            continue;
+        };
+        let file = path
+            .file_name()
+            .map(|f| f.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let label = |p: &Path| match label_prefix {
+            Some(pre) => format!(
+                "{pre}{}",
+                p.file_name()
+                    .map(|f| f.to_string_lossy())
+                    .unwrap_or_default()
+            ),
+            None => format!("dqn:{}", p.display()),
+        };
+        if !file.contains(['*', '?']) {
+            out.push(AgentEntry {
+                label: label(&path),
+                spec: format!("dqn:{}", path.display()),
+            });
+            continue;
+        }
+        let dir = path.parent().unwrap_or(Path::new("."));
+        let mut found: Vec<String> = std::fs::read_dir(dir)
+            .map_err(|e| format!("agents: {a:?}: cannot list {}: {e}", dir.display()))?
+            .filter_map(Result::ok)
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| glob_match(&file, n))
+            .collect();
+        found.sort_by(|x, y| natural_cmp(x, y));
+        if found.is_empty() {
+            return Err(format!(
+                "agents: {a:?} matches no checkpoint in {}",
+                dir.display()
+            ));
+        }
+        for n in found {
+            let p = dir.join(n);
+            out.push(AgentEntry {
+                label: label(&p),
+                spec: format!("dqn:{}", p.display()),
+            });
+        }
+    }
+    let mut seen = std::collections::HashSet::new();
+    for e in &out {
+        if !seen.insert(&e.label) {
+            return Err(format!("agents: {} is listed twice", e.label));
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn globs_and_natural_order() {
+        assert!(glob_match("e*", "e10") && glob_match("e?", "e1") && !glob_match("e?", "e10"));
+        assert!(glob_match("*", "") && !glob_match("e*", "final"));
+        let mut v = vec!["e10", "e2", "e1", "ep-0000100"];
+        v.sort_by(|a, b| natural_cmp(a, b));
+        assert_eq!(v, ["e1", "e2", "e10", "ep-0000100"]);
+    }
+
+    #[test]
+    fn expands_trained_checkpoints_and_refuses_empty_globs() {
+        let dir = tempfile::tempdir().unwrap();
+        for n in ["e1", "e2", "e10", "final", "ep-0001000"] {
+            std::fs::create_dir_all(dir.path().join("checkpoints").join(n)).unwrap();
+        }
+        let agents = [
+            "roomba".to_string(),
+            "trained:e*".into(),
+            "trained:final".into(),
+        ];
+        let got = expand_agents(&agents, dir.path()).unwrap();
+        let labels: Vec<_> = got.iter().map(|e| e.label.as_str()).collect();
+        assert_eq!(
+            labels,
+            [
+                "roomba",
+                "trained:e1",
+                "trained:e2",
+                "trained:e10",
+                "trained:final"
+            ]
+        );
+        assert!(got[1].spec.ends_with("checkpoints/e1") && got[1].spec.starts_with("dqn:"));
+        let e = expand_agents(&["trained:x*".into()], dir.path()).unwrap_err();
+        assert!(e.contains("matches no checkpoint"), "{e}");
+        let e = expand_agents(&["roomba".into(), "roomba".into()], dir.path()).unwrap_err();
+        assert!(e.contains("listed twice"), "{e}");
+    }
+
+    #[test]
+    fn files_are_checked_and_fingerprinted() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("c.toml");
+        std::fs::write(&f, "agents = [\"roomba\"]\nrooms = [\"generated:3@1\"]\n").unwrap();
+        let c = Campaign::load(&f).unwrap();
+        assert_eq!((c.name.as_str(), c.max_steps, c.chunk), ("c", 1800, 100));
+        let mut d = c.clone();
+        d.reports = vec![Report::Csv];
+        assert_eq!(c.fingerprint(), d.fingerprint());
+        d.seed = 1;
+        assert_ne!(c.fingerprint(), d.fingerprint());
+        std::fs::write(
+            &f,
+            "agents = [\"trained:e1\"]\nrooms = [\"generated:3@1\"]\n",
+        )
+        .unwrap();
+        let e = Campaign::load(&f).unwrap_err().to_string();
+        assert!(e.contains("there is no [train]"), "{e}");
+        std::fs::write(&f, "agents = [\"roomba\"]\nroom = [\"generated:3@1\"]\n").unwrap();
+        let e = Campaign::load(&f).unwrap_err().to_string();
+        assert!(e.contains("c.toml:2:1: unknown field `room`"), "{e}");
+    }
+}

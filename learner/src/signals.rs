@@ -1,0 +1,24 @@
+//! SIGINT and SIGTERM as one flag that every long command of the process
+//! watches (a process may install only one handler, and a campaign runs
+//! training and evaluation in turn).
+
+use std::sync::atomic::AtomicBool;
+use std::sync::{Arc, OnceLock};
+
+/// The process's stop flag, set by SIGINT or SIGTERM; the handler is
+/// installed on the first call.
+pub fn stop_flag() -> Arc<AtomicBool> {
+    static FLAG: OnceLock<Arc<AtomicBool>> = OnceLock::new();
+    FLAG.get_or_init(|| {
+        let flag = Arc::new(AtomicBool::new(false));
+        let f = flag.clone();
+        // A second signal while saving is ignored; saves are atomic anyway.
+        if let Err(e) =
+            ctrlc::set_handler(move || f.store(true, std::sync::atomic::Ordering::SeqCst))
+        {
+            tracing::warn!("cannot catch SIGINT/SIGTERM: {e}");
+        }
+        flag
+    })
+    .clone()
+}

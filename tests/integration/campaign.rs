@@ -1,0 +1,123 @@
+//! `sweep campaign` end to end: a campaign that trains, then evaluates;
+//! interrupted with SIGINT and started again, it ends with the results of an
+//! uninterrupted run, and a lost journal tail is redone, not more.
+
+use crate::{path_str, wait};
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+const CAMPAIGN: &str = r#"
+name = "resume"
+agents = ["roomba", "trained:e*", "frontier"]
+rooms = ["generated:30@7"]
+chunk = 10
+
+[train]
+episodes = 100
+seed = 3
+"#;
+
+fn campaign(file: &Path, out: &Path) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_sweep-under-test"))
+        .args(["campaign", path_str(file), "--out", path_str(out)])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+fn finish(file: &Path, out: &Path) {
+    let o = campaign(file, out).wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+fn read(p: &Path) -> String {
+    std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+/// The summary without what differs between runs (wall time, run count).
+fn results(out: &Path) -> serde_json::Value {
+    let mut v: serde_json::Value = serde_json::from_str(&read(&out.join("summary.json"))).unwrap();
+    v.as_object_mut().unwrap().remove("meta");
+    v
+}
+
+#[test]
+fn an_interrupted_campaign_resumes_to_the_same_results() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("resume.toml");
+    std::fs::write(&file, CAMPAIGN).unwrap();
+    let (whole, parts) = (dir.path().join("whole"), dir.path().join("parts"));
+    finish(&file, &whole);
+    let csv = read(&whole.join("results.csv"));
+    // roomba, trained:e1 … e5, frontier: 7 agents on 30 rooms.
+    assert_eq!(csv.lines().count(), 1 + 7 * 30);
+    let report = read(&whole.join("report.md"));
+    for agent in [
+        "| roomba |",
+        "| trained:e1 |",
+        "| trained:e5 |",
+        "| frontier |",
+    ] {
+        assert!(report.contains(agent), "{agent} missing:\n{report}");
+    }
+    assert!(report.contains("Paired against `roomba`"));
+    for f in [
+        "coverage-1.svg",
+        "collisions-1.svg",
+        "coverage-over-time-1.svg",
+        "training/coverage.svg",
+    ] {
+        assert!(whole.join("plots").join(f).exists(), "{f}");
+    }
+
+    // SIGINT while it trains.
+    let mut child = campaign(&file, &parts);
+    let metrics = parts.join("train/metrics.jsonl");
+    let start = Instant::now();
+    while std::fs::read_to_string(&metrics).map_or(0, |t| t.matches("\"kind\":\"episode\"").count())
+        < 10
+    {
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "training did not start"
+        );
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "finished before the signal"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let kill = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    let status = wait(&mut child, Duration::from_secs(60));
+    assert_eq!(status.code(), Some(130), "interrupted, and says so");
+    assert!(!parts.join("results.csv").exists());
+    finish(&file, &parts);
+    assert_eq!(read(&parts.join("results.csv")), csv);
+    assert_eq!(results(&parts), results(&whole));
+    let meta: serde_json::Value = serde_json::from_str(&read(&parts.join("meta.json"))).unwrap();
+    assert_eq!(meta["runs"], 2);
+
+    // A crash that lost the journal's last two chunks: only those run again.
+    let journal = whole.join("journal.jsonl");
+    let lines: Vec<String> = read(&journal).lines().map(String::from).collect();
+    std::fs::write(&journal, lines[..lines.len() - 2].join("\n") + "\n").unwrap();
+    std::fs::remove_file(whole.join("results.csv")).unwrap();
+    finish(&file, &whole);
+    assert_eq!(read(&whole.join("results.csv")), csv);
+    let meta: serde_json::Value = serde_json::from_str(&read(&whole.join("meta.json"))).unwrap();
+    assert_eq!(meta["episodes_this_run"], 20);
+
+    // Another campaign into the same directory is refused, and harms nothing.
+    std::fs::write(&file, CAMPAIGN.replace("seed = 3", "seed = 4")).unwrap();
+    let o = campaign(&file, &whole).wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(65));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("another campaign"));
+    assert_eq!(read(&whole.join("results.csv")), csv);
+}
