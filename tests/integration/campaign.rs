@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 const CAMPAIGN: &str = r#"
 name = "resume"
-agents = ["roomba", "trained:e*", "frontier"]
+agents = ["roomba", "trained:e?", "frontier"]
 rooms = ["generated:30@7"]
 chunk = 10
 

@@ -298,24 +298,26 @@ mod tests {
         for n in ["e1", "e2", "e10", "final", "ep-0001000"] {
             std::fs::create_dir_all(dir.path().join("checkpoints").join(n)).unwrap();
         }
-        let agents = [
-            "roomba".to_string(),
-            "trained:e*".into(),
-            "trained:final".into(),
-        ];
+        let agents = ["roomba".into(), "trained:e?".into(), "trained:final".into()];
         let got = expand_agents(&agents, dir.path()).unwrap();
         let labels: Vec<_> = got.iter().map(|e| e.label.as_str()).collect();
         assert_eq!(
             labels,
+            ["roomba", "trained:e1", "trained:e2", "trained:final"]
+        );
+        assert!(got[1].spec.ends_with("checkpoints/e1") && got[1].spec.starts_with("dqn:"));
+        // `*` takes the periodic checkpoints too, in natural order.
+        let got = expand_agents(&["trained:e*".into()], dir.path()).unwrap();
+        let labels: Vec<_> = got.iter().map(|e| e.label.as_str()).collect();
+        assert_eq!(
+            labels,
             [
-                "roomba",
                 "trained:e1",
                 "trained:e2",
                 "trained:e10",
-                "trained:final"
+                "trained:ep-0001000"
             ]
         );
-        assert!(got[1].spec.ends_with("checkpoints/e1") && got[1].spec.starts_with("dqn:"));
         let e = expand_agents(&["trained:x*".into()], dir.path()).unwrap_err();
         assert!(e.contains("matches no checkpoint"), "{e}");
         let e = expand_agents(&["roomba".into(), "roomba".into()], dir.path()).unwrap_err();

@@ -15,8 +15,12 @@ pub fn t95(df: usize) -> f64 {
     match df {
         0 => f64::NAN,
         1..=30 => T95[df - 1],
-        // Beyond 30: the normal quantile plus the first correction term.
-        _ => 1.959_964 * (1.0 + 1.0 / (4.0 * df as f64)) + 2.0 / (df as f64 * df as f64),
+        // Beyond 30: the Cornish-Fisher expansion around the normal quantile.
+        _ => {
+            let (z, n) = (1.959_964f64, df as f64);
+            z + (z.powi(3) + z) / (4.0 * n)
+                + (5.0 * z.powi(5) + 16.0 * z.powi(3) + 3.0 * z) / (96.0 * n * n)
+        }
     }
 }
 
@@ -155,7 +159,7 @@ mod tests {
         assert_eq!(Mean::of([5.0]).ci95, 0.0);
         assert!(Mean::of([]).mean.is_nan());
         assert!((t95(1000) - 1.962).abs() < 1e-3);
-        assert!(t95(31) < t95(30) && t95(31) > 2.03);
+        assert!(t95(31) < t95(30) && t95(31) > 2.03, "{}", t95(31));
     }
 
     #[test]
@@ -165,7 +169,7 @@ mod tests {
         assert!((p.high - 0.2775).abs() < 1e-3, "{p:?}");
         let p = Proportion::of(50, 100);
         assert!((p.low - 0.4038).abs() < 1e-3 && (p.high - 0.5962).abs() < 1e-3);
-        assert_eq!(Proportion::of(10, 10).high, 1.0);
+        assert!((Proportion::of(10, 10).high - 1.0).abs() < 1e-12);
     }
 
     #[test]
