@@ -40,6 +40,8 @@ pub enum Command {
     Serve(crate::serve::command::ServeArgs),
     /// Run a benchmark campaign: agents × room sets (after training, if asked) → tables and plots.
     Campaign(crate::campaign::CampaignArgs),
+    /// Measure the project's performance figures on this machine, as one table.
+    BenchSuite(crate::perf::SuiteArgs),
     /// Measure a Policy server: calls/s and latency percentiles from concurrent clients.
     LoadTest(crate::load::LoadArgs),
 }
@@ -118,6 +120,7 @@ pub fn main() -> ExitCode {
         Command::Serve(args) => crate::serve::command::run(args),
         Command::LoadTest(args) => crate::load::run(args),
         Command::Campaign(args) => crate::campaign::run(args),
+        Command::BenchSuite(args) => crate::perf::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -12,6 +12,7 @@ pub mod config;
 pub mod dqn;
 pub mod eval;
 pub mod load;
+pub mod perf;
 pub mod plot;
 pub mod progress;
 pub mod render;

@@ -96,7 +96,7 @@ fn train_step(t: &TrainSpec, dir: &Path, stop: &AtomicBool) -> anyhow::Result<()
     Ok(())
 }
 
-fn cpu_model() -> String {
+pub fn cpu_model() -> String {
     std::fs::read_to_string("/proc/cpuinfo")
         .ok()
         .and_then(|t| {

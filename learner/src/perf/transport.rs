@@ -1,0 +1,211 @@
+//! One actor streaming transitions into a replay buffer over shared memory
+//! or gRPC, the whole path (packing, transport, validation, ingress queue,
+//! insert), as the transport bench and `sweep bench-suite` measure it.
+
+use crate::replay::Replay;
+use crate::serve::hub::{Hub, Ingress, Published, RunInfo, ShmNames};
+use actor::link::PolicyCell;
+use actor::shm::{self, ShmSink};
+use actor::sink::{GrpcSink, OutBatch, Sink};
+use proto::v1;
+use shared::View;
+use shared::model::{ObsLayout, PaperMlp, encode};
+use shared::transition::Transition;
+use std::sync::Arc;
+
+/// Transitions per measured round.
+pub const PER_ROUND: usize = 64 * 256;
+
+pub fn transitions(n: usize) -> Vec<Transition> {
+    Replay::synthetic(n, 1).transitions().to_vec()
+}
+
+fn info(run: &str, shm: Option<ShmNames>) -> RunInfo {
+    RunInfo {
+        run_id: run.into(),
+        seed: 1,
+        view: View::Egocentric,
+        envs: 8,
+        max_steps: 1800,
+        grpc_batch: 256,
+        shm,
+    }
+}
+
+fn first_weights() -> Published {
+    Published {
+        version: 1,
+        epsilon: 0.5,
+        weights: encode(&PaperMlp::init(1), ObsLayout::Egocentric9, 1).into(),
+        run_over: false,
+    }
+}
+
+/// A ring already filled once, as in a running learner (no first-touch page faults).
+fn warm_replay() -> Replay {
+    let mut r = Replay::new(PER_ROUND * 4);
+    for t in transitions(PER_ROUND * 4) {
+        r.push(t);
+    }
+    r
+}
+
+/// Plays an actor: sends all of `data`, in batches of 256, each time it is
+/// told to go; returns when told to stop.
+fn send_on_request(sink: &mut dyn Sink, data: &[Transition], go: &std::sync::mpsc::Receiver<bool>) {
+    let mut seq = 0;
+    while go.recv().unwrap_or(false) {
+        for chunk in data.chunks(256) {
+            let batch = OutBatch {
+                seq,
+                weights_version: 1,
+                transitions: chunk,
+                episodes: &[],
+            };
+            sink.send(&batch).unwrap();
+            seq += 1;
+        }
+    }
+}
+
+/// Names of a run of its own for this process.
+pub fn names(tag: &str) -> ShmNames {
+    let run = format!("bench-{tag}-{}", std::process::id());
+    ShmNames {
+        prefix: shm::prefix_for(&run),
+        root: shm::root_for(&run),
+    }
+}
+
+/// Removes what iceoryx2 left of `names` (its files in /dev/shm and the root).
+pub fn cleanup(names: &ShmNames) {
+    let _ = std::fs::remove_dir_all(&names.root);
+    if let Ok(dir) = std::fs::read_dir("/dev/shm") {
+        for e in dir.flatten() {
+            if e.file_name().to_string_lossy().starts_with(&names.prefix) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+}
+
+/// An actor thread and the learner's end of one transport.
+pub struct Harness {
+    go: std::sync::mpsc::SyncSender<bool>,
+    rx: tokio::sync::mpsc::Receiver<Ingress>,
+    actor: Option<std::thread::JoinHandle<()>>,
+    replay: Replay,
+    stop: Option<Box<dyn FnOnce()>>,
+    // Keeps the gRPC server's runtime alive.
+    _rt: Option<tokio::runtime::Runtime>,
+}
+
+impl std::fmt::Debug for Harness {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Harness").finish_non_exhaustive()
+    }
+}
+
+impl Harness {
+    /// The actor sends [`PER_ROUND`] transitions; returns once all are in the replay.
+    pub fn round(&mut self) {
+        self.go.send(true).expect("the actor runs");
+        let mut got = 0;
+        while got < PER_ROUND {
+            let b = self.rx.blocking_recv().expect("the transport runs");
+            got += b.transitions.len();
+            for t in b.transitions {
+                self.replay.push(t);
+            }
+        }
+    }
+
+    /// Stops the actor and the transport.
+    pub fn finish(mut self) {
+        let _ = self.go.send(false);
+        if let Some(a) = self.actor.take() {
+            let _ = a.join();
+        }
+        if let Some(stop) = self.stop.take() {
+            stop();
+        }
+    }
+}
+
+/// One actor over shared memory, records of 64 transitions.
+pub fn shm_one_actor() -> anyhow::Result<Harness> {
+    let names = names("tx");
+    let (hub, rx) = Hub::new(info("bench-shm", Some(names.clone())), first_weights());
+    let id = hub.register("bench", "shm");
+    let ingest = crate::serve::shm::ShmIngest::start(hub.clone(), &names, 1)?;
+    let reg = v1::RegisterResponse {
+        run_id: "bench-shm".into(),
+        actor_id: id,
+        shm_prefix: names.prefix.clone(),
+        shm_root: names.root.clone(),
+        ..v1::RegisterResponse::default()
+    };
+    let data = transitions(PER_ROUND);
+    let (go, go_rx) = std::sync::mpsc::sync_channel::<bool>(1);
+    let actor = std::thread::spawn(move || {
+        let mut sink = ShmSink::open(&reg, Arc::new(PolicyCell::default())).expect("shm opens");
+        send_on_request(&mut sink, &data, &go_rx);
+    });
+    Ok(Harness {
+        go,
+        rx,
+        actor: Some(actor),
+        replay: warm_replay(),
+        stop: Some(Box::new(move || {
+            ingest.stop();
+            cleanup(&names);
+        })),
+        _rt: None,
+    })
+}
+
+/// One actor over a gRPC client stream, batches of 256.
+pub fn grpc_one_actor() -> anyhow::Result<Harness> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()?;
+    let (hub, rx) = Hub::new(info("bench-grpc", None), first_weights());
+    let id = hub.register("bench", "grpc");
+    let listener = rt.block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))?;
+    let addr = listener.local_addr()?;
+    rt.spawn(crate::serve::grpc::serve(
+        hub.clone(),
+        listener,
+        std::future::pending(),
+    ));
+    let data = transitions(PER_ROUND);
+    let (go, go_rx) = std::sync::mpsc::sync_channel::<bool>(1);
+    let actor = std::thread::spawn(move || {
+        // The actor's own runtime, as in an actor process.
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()
+            .expect("a runtime");
+        let channel = rt
+            .block_on(
+                actor::link::endpoint(&addr.to_string())
+                    .expect("an address")
+                    .connect(),
+            )
+            .expect("the server listens");
+        let client = v1::learner_client::LearnerClient::new(channel);
+        let mut sink = GrpcSink::open(&rt, client, id);
+        send_on_request(&mut sink, &data, &go_rx);
+        drop(sink);
+    });
+    Ok(Harness {
+        go,
+        rx,
+        actor: Some(actor),
+        replay: warm_replay(),
+        stop: None,
+        _rt: Some(rt),
+    })
+}
