@@ -121,3 +121,23 @@ fn an_interrupted_campaign_resumes_to_the_same_results() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("another campaign"));
     assert_eq!(read(&whole.join("results.csv")), csv);
 }
+
+#[test]
+fn the_bench_suite_measures_every_figure() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = crate::sweep_ok(&[
+        "bench-suite",
+        "--seconds",
+        "0.05",
+        "--out",
+        path_str(dir.path()),
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&read(&dir.path().join("perf.json"))).unwrap();
+    let figures = v["figures"].as_array().unwrap();
+    assert_eq!(figures.len(), 10, "{out}");
+    for f in figures {
+        let value = f["value"].as_f64().unwrap();
+        assert!(value.is_finite() && value > 0.0, "{f}");
+        assert!(out.contains(f["name"].as_str().unwrap()), "{out}");
+    }
+}

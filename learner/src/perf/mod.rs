@@ -262,8 +262,13 @@ pub fn measure(seconds: f64) -> anyhow::Result<Vec<Figure>> {
 fn markdown(figures: &[Figure]) -> String {
     let mut s = String::from("| figure | measured | target | how |\n|---|---|---|---|\n");
     for f in figures {
+        let digits = match f.value.abs() {
+            v if v >= 100.0 => 0,
+            v if v >= 1.0 => 2,
+            _ => 3,
+        };
         s.push_str(&format!(
-            "| {} | {:.3} {} | {} | {} |\n",
+            "| {} | {:.digits$} {} | {} | {} |\n",
             f.name, f.value, f.unit, f.target, f.how
         ));
     }
