@@ -72,12 +72,22 @@ impl Replay {
         self.inserted
     }
 
-    /// A buffer rebuilt from [`Replay::oldest_first`] and its counters.
+    /// A buffer rebuilt from [`Replay::oldest_first`] and its counters, slot
+    /// for slot: sampling draws slot indices, so a ring that has wrapped must
+    /// come back with its oldest transition in the same slot, or a resumed
+    /// run would train on other batches.
     pub fn from_parts(capacity: usize, oldest_first: Vec<Transition>, inserted: u64) -> Replay {
         let len = oldest_first.len().min(capacity);
-        let items = oldest_first[oldest_first.len() - len..].to_vec();
+        let mut items = oldest_first[oldest_first.len() - len..].to_vec();
+        let next = if len == capacity {
+            let next = (inserted % capacity as u64) as usize;
+            items.rotate_right(next);
+            next
+        } else {
+            len % capacity
+        };
         Replay {
-            next: len % capacity,
+            next,
             items,
             capacity,
             inserted,
@@ -177,11 +187,24 @@ mod tests {
         assert_eq!(order, vec![2.0, 3.0, 4.0]);
         // Rebuilt from its contents, the ring behaves the same from here on.
         let mut back = Replay::from_parts(3, r.oldest_first().copied().collect(), 5);
+        // Slot for slot, since sampling draws slots.
+        assert_eq!(back.transitions(), r.transitions());
         r.push(t(5.0, 0));
         back.push(t(5.0, 0));
         let a: Vec<f32> = r.oldest_first().map(|t| t.reward).collect();
         let b: Vec<f32> = back.oldest_first().map(|t| t.reward).collect();
         assert_eq!(a, b);
+        assert_eq!(back.transitions(), r.transitions());
+        let (mut x, mut y) = (Batch::default(), Batch::default());
+        r.sample(8, &mut SweepRng::new(1), &mut x);
+        back.sample(8, &mut SweepRng::new(1), &mut y);
+        assert_eq!(x.rewards, y.rewards);
+        // Not yet full: the same.
+        let mut small = Replay::new(4);
+        small.push(t(1.0, 0));
+        small.push(t(2.0, 0));
+        let back = Replay::from_parts(4, small.oldest_first().copied().collect(), 2);
+        assert_eq!(back.transitions(), small.transitions());
     }
 
     #[test]

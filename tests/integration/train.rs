@@ -52,6 +52,10 @@ fn a_short_run_learns_to_cover() {
 fn a_stopped_deterministic_run_resumes_exactly() {
     let dir = tempfile::tempdir().unwrap();
     let (whole, parts) = (dir.path().join("whole"), dir.path().join("parts"));
+    // A replay ring smaller than the run, so that it has wrapped when the
+    // run stops: the resumed ring must keep every transition in its slot.
+    let config = dir.path().join("small-replay.toml");
+    std::fs::write(&config, "replay_capacity = 5000\nlearning_starts = 1000\n").unwrap();
     let common = [
         "train",
         "--episodes",
@@ -59,6 +63,8 @@ fn a_stopped_deterministic_run_resumes_exactly() {
         "--seed",
         "5",
         "--deterministic",
+        "--config",
+        path_str(&config),
     ];
     sweep_ok(&[&common[..], &["--run-dir", path_str(&whole)]].concat());
     sweep_ok(
