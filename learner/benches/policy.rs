@@ -5,16 +5,8 @@
 
 use divan::counter::ItemsCount;
 use learner::load::{observations, pack};
-use learner::serve::grpc::{builder, incoming};
-use learner::serve::live::Served;
-use learner::serve::policy::{Limits, PolicyService};
-use learner::serve::spin::Spinner;
 use proto::v1;
 use proto::v1::policy_client::PolicyClient;
-use shared::View;
-use shared::model::PaperMlp;
-use std::sync::Arc;
-use std::time::Duration;
 use tokio::runtime::Runtime;
 use tonic::transport::Channel;
 
@@ -31,33 +23,7 @@ struct Loopback {
 }
 
 fn loopback() -> Loopback {
-    let server = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
-    let served = Served {
-        net: PaperMlp::init(1),
-        view: View::Egocentric,
-        version: 1,
-        source: "bench".into(),
-    };
-    let (_keep, served) = tokio::sync::watch::channel(Arc::new(served));
-    let (_stop, stopping) = tokio::sync::watch::channel(false);
-    let listener = server
-        .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
-        .unwrap();
-    let addr = listener.local_addr().unwrap();
-    let spinner = Spinner::start(Duration::from_millis(2)).unwrap();
-    server.spawn(async move {
-        let _keep = (_keep, _stop);
-        let policy = PolicyService::new(served, Limits::default(), stopping).with_spinner(spinner);
-        builder()
-            .add_service(policy.server())
-            .serve_with_incoming(incoming(listener))
-            .await
-            .unwrap();
-    });
+    let (server, addr) = learner::perf::policy_server().unwrap();
     let client = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()

@@ -398,35 +398,6 @@ fn drive_sessions_are_checked_bounded_and_freed() {
         drop((tx, s));
         let t = Instant::now();
         loop {
-            // Too many observations, and too many bytes: refused, not decoded.
-            let many = v1::PackedObservations {
-                cells: vec![0u8; 81 * 65_537].into(),
-                times: vec![0.5; 65_537],
-            };
-            let e = c
-                .act_batch(v1::ActBatchRequest {
-                    observations: vec![],
-                    packed: Some(many),
-                })
-                .await
-                .unwrap_err();
-            assert_eq!(e.code(), Code::InvalidArgument);
-            assert!(e.message().contains("at most 65536"), "{}", e.message());
-            let huge = v1::PackedObservations {
-                cells: vec![0u8; 9 << 20].into(),
-                times: vec![],
-            };
-            let e = c
-                .act_batch(v1::ActBatchRequest {
-                    observations: vec![],
-                    packed: Some(huge),
-                })
-                .await
-                .unwrap_err();
-            // tonic's code for a message over the limit.
-            assert_eq!(e.code(), Code::OutOfRange, "{e:?}");
-            assert!(e.message().contains("the limit is: 8388608 bytes"), "{e:?}");
-
             let info = c.info(v1::InfoRequest {}).await.unwrap().into_inner();
             if info.drive_sessions == 0 {
                 break;

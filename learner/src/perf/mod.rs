@@ -116,7 +116,7 @@ fn transport_per_s(seconds: f64, h: anyhow::Result<transport::Harness>) -> anyho
 
 /// A Policy server as `sweep serve` runs it (2 workers, the spinning
 /// core), on a free loopback port.
-fn policy_server() -> anyhow::Result<(tokio::runtime::Runtime, String)> {
+pub fn policy_server() -> anyhow::Result<(tokio::runtime::Runtime, String)> {
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
