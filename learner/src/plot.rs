@@ -42,6 +42,30 @@ fn running_mean(xs: &[f64], window: usize) -> Vec<f64> {
     out
 }
 
+/// Escapes text for SVG.
+pub(crate) fn esc(s: &str) -> String {
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+}
+
+/// The opening of an SVG figure: the canvas, a white ground and the title.
+pub(crate) fn svg_head(w: f64, h: f64, title: &str) -> String {
+    let mut svg = String::new();
+    let _ = writeln!(
+        svg,
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" viewBox="0 0 {w} {h}" font-family="sans-serif" font-size="12">"#
+    );
+    let _ = writeln!(svg, r##"<rect width="{w}" height="{h}" fill="#ffffff"/>"##);
+    let _ = writeln!(
+        svg,
+        r#"<text x="{}" y="24" font-size="15" text-anchor="middle">{}</text>"#,
+        w / 2.0,
+        esc(title)
+    );
+    svg
+}
+
 /// An SVG line chart with axes, ticks and labels.
 fn chart(title: &str, xlabel: &str, ylabel: &str, s: &Series) -> String {
     let (w, h, left, bottom, top, right) = (720.0, 360.0, 70.0, 50.0, 40.0, 20.0);
@@ -67,17 +91,7 @@ fn chart(title: &str, xlabel: &str, ylabel: &str, s: &Series) -> String {
     let x1 = if x1 > x0 { x1 } else { x0 + 1.0 };
     let px = |x: f64| left + (x - x0) / (x1 - x0) * (w - left - right);
     let py = |y: f64| h - bottom - (y - y0) / (y1 - y0) * (h - bottom - top);
-    let mut svg = String::new();
-    let _ = writeln!(
-        svg,
-        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" viewBox="0 0 {w} {h}" font-family="sans-serif" font-size="12">"#
-    );
-    let _ = writeln!(svg, r##"<rect width="{w}" height="{h}" fill="#ffffff"/>"##);
-    let _ = writeln!(
-        svg,
-        r#"<text x="{}" y="24" font-size="15" text-anchor="middle">{title}</text>"#,
-        w / 2.0
-    );
+    let mut svg = svg_head(w, h, title);
     for k in 0..=5 {
         let yv = y0 + (y1 - y0) * f64::from(k) / 5.0;
         let xv = x0 + (x1 - x0) * f64::from(k) / 5.0;

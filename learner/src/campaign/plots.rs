@@ -6,6 +6,7 @@ use super::Finished;
 use super::report::Cell;
 use super::stats::five_numbers;
 use crate::atomic::write_atomic;
+use crate::plot::{esc, svg_head};
 use std::fmt::Write;
 use std::path::Path;
 
@@ -13,13 +14,6 @@ const COLOURS: [&str; 10] = [
     "#1f6feb", "#d1242f", "#1a7f37", "#9a6700", "#8250df", "#bf3989", "#0a7d8c", "#57606a",
     "#fb8500", "#2da44e",
 ];
-
-/// Escapes text for SVG.
-fn esc(s: &str) -> String {
-    s.replace('&', "&amp;")
-        .replace('<', "&lt;")
-        .replace('>', "&gt;")
-}
 
 struct Frame {
     w: f64,
@@ -42,18 +36,7 @@ impl Frame {
     /// The canvas, title, y grid and axis labels.
     fn open(&self, title: &str, ylabel: &str) -> String {
         let (w, h) = (self.w, self.h);
-        let mut svg = String::new();
-        let _ = writeln!(
-            svg,
-            r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" viewBox="0 0 {w} {h}" font-family="sans-serif" font-size="12">"#
-        );
-        let _ = writeln!(svg, r##"<rect width="{w}" height="{h}" fill="#ffffff"/>"##);
-        let _ = writeln!(
-            svg,
-            r#"<text x="{}" y="22" font-size="15" text-anchor="middle">{}</text>"#,
-            w / 2.0,
-            esc(title)
-        );
+        let mut svg = svg_head(w, h, title);
         for k in 0..=5 {
             let yv = self.y0 + (self.y1 - self.y0) * f64::from(k) / 5.0;
             let y = self.py(yv);

@@ -148,15 +148,9 @@ impl Campaign {
         let text = toml::to_string(&c).expect("a campaign serialises");
         format!(
             "{:016x}",
-            shared::rng::derive_seed(0x6361_6d70, &[fnv(&text)])
+            shared::rng::derive_seed(0x6361_6d70, &[actor::wire::fnv1a(&[text.as_bytes()])])
         )
     }
-}
-
-fn fnv(s: &str) -> u64 {
-    s.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
-        (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3)
-    })
 }
 
 /// One agent of the campaign, after globs are expanded.

@@ -135,8 +135,7 @@ impl Policy for PolicyService {
         self.arrived();
         let r = request.into_inner();
         let n = match &r.packed {
-            Some(p) if !r.observations.is_empty() => {
-                let _ = p;
+            Some(_) if !r.observations.is_empty() => {
                 return Err(
                     self.invalid("observations and packed: both given, give one of them".into())
                 );
