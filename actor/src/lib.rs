@@ -5,6 +5,7 @@
 //! learner with transitions, and the actor process that streams them to a
 //! learner over gRPC or shared memory.
 
+pub mod credentials;
 pub mod link;
 pub mod pool;
 pub mod process;

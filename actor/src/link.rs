@@ -44,12 +44,24 @@ pub fn endpoint(addr: &str) -> Result<Endpoint, LinkError> {
     } else {
         format!("http://{addr}")
     };
-    Ok(Endpoint::from_shared(uri)
+    let mut ep = Endpoint::from_shared(uri.clone())
         .map_err(|e| bad(e.to_string()))?
         .connect_timeout(Duration::from_secs(2))
         .tcp_nodelay(true)
         .initial_stream_window_size(4 << 20)
-        .initial_connection_window_size(8 << 20))
+        .initial_connection_window_size(8 << 20);
+    if uri.starts_with("https://") {
+        let ca = crate::credentials::ca().ok_or_else(|| {
+            bad(
+                "https needs --tls-ca, the PEM of the CA that signed the server's certificate"
+                    .into(),
+            )
+        })?;
+        let tls = tonic::transport::ClientTlsConfig::new()
+            .ca_certificate(tonic::transport::Certificate::from_pem(ca));
+        ep = ep.tls_config(tls).map_err(|e| bad(e.to_string()))?;
+    }
+    Ok(ep)
 }
 
 /// What the actor asks for when it registers.
@@ -100,7 +112,10 @@ pub async fn register(
                 let mut client = LearnerClient::new(channel)
                     .max_decoding_message_size(64 << 20)
                     .max_encoding_message_size(64 << 20);
-                match client.register(reg.request()).await {
+                match client
+                    .register(crate::credentials::request(reg.request()))
+                    .await
+                {
                     Ok(r) => return Ok((client, r.into_inner())),
                     Err(s) if s.code() == tonic::Code::Unavailable => s.message().to_string(),
                     Err(s) => {
@@ -230,7 +245,10 @@ pub async fn follow_weights(
         have_version: 0,
         control_only,
     };
-    let why = match client.stream_weights(request).await {
+    let why = match client
+        .stream_weights(crate::credentials::request(request))
+        .await
+    {
         Ok(stream) => {
             let mut stream = stream.into_inner();
             loop {

@@ -59,7 +59,9 @@ impl GrpcSink {
         let (tx, rx) = mpsc::channel(IN_FLIGHT);
         let call = rt.spawn(async move {
             client
-                .stream_transitions(tokio_stream::wrappers::ReceiverStream::new(rx))
+                .stream_transitions(crate::credentials::request(
+                    tokio_stream::wrappers::ReceiverStream::new(rx),
+                ))
                 .await
                 .map(tonic::Response::into_inner)
         });

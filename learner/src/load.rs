@@ -100,15 +100,7 @@ pub fn pack(obs: &[v1::Observation]) -> v1::PackedObservations {
 }
 
 fn endpoint(server: &str) -> anyhow::Result<Endpoint> {
-    let uri = if server.contains("://") {
-        server.to_string()
-    } else {
-        format!("http://{server}")
-    };
-    Ok(Endpoint::from_shared(uri.clone())
-        .with_context(|| format!("{server}: not an address"))?
-        .tcp_nodelay(true)
-        .connect_timeout(Duration::from_secs(5)))
+    Ok(actor::link::endpoint(server)?.connect_timeout(Duration::from_secs(5)))
 }
 
 /// One client's loop: calls until `until`, recording latencies after `from`.
@@ -134,21 +126,21 @@ async fn client(
                 let r = v1::ActRequest {
                     observation: Some(obs[i].clone()),
                 };
-                c.act(r).await.is_ok()
+                c.act(actor::credentials::request(r)).await.is_ok()
             }
             Rpc::ActBatch if packed => {
                 let r = v1::ActBatchRequest {
                     observations: Vec::new(),
                     packed: Some(pack(&obs)),
                 };
-                c.act_batch(r).await.is_ok()
+                c.act_batch(actor::credentials::request(r)).await.is_ok()
             }
             Rpc::ActBatch => {
                 let r = v1::ActBatchRequest {
                     observations: obs.clone(),
                     packed: None,
                 };
-                c.act_batch(r).await.is_ok()
+                c.act_batch(actor::credentials::request(r)).await.is_ok()
             }
         };
         if t0 >= from {

@@ -73,7 +73,7 @@ pub fn run(args: &StatusArgs) -> anyhow::Result<()> {
         let mut client = LearnerClient::new(channel);
         loop {
             let s = client
-                .stats(v1::StatsRequest {})
+                .stats(actor::credentials::request(v1::StatsRequest {}))
                 .await
                 .map_err(|s| anyhow::anyhow!("Stats: {:?}: {}", s.code(), s.message()))?
                 .into_inner();

@@ -16,6 +16,9 @@ pub struct ActorCommand {
     pub learner: String,
     pub transport: &'static str,
     pub run_id: String,
+    /// The learner's token, handed to each actor in its environment (never
+    /// on its command line, where `ps` would show it).
+    pub token: Option<Arc<str>>,
 }
 
 struct Slot {
@@ -91,6 +94,11 @@ impl Supervisor {
                 "20",
                 "--exit-with-stdin",
             ])
+            .envs(
+                c.token
+                    .as_deref()
+                    .map(|t| (actor::credentials::TOKEN_ENV, t.to_string())),
+            )
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())

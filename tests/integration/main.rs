@@ -5,6 +5,7 @@ mod campaign;
 mod eval;
 mod pictures;
 mod policy;
+mod security;
 mod train;
 
 use std::path::Path;

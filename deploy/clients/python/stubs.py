@@ -29,3 +29,25 @@ def load_stubs(proto_root):
     pb = importlib.import_module("sweep.v1.policy_pb2")
     rpc = importlib.import_module("sweep.v1.policy_pb2_grpc")
     return pb, rpc
+
+
+def open_channel(server, tls_ca=None):
+    """A channel to `server`, over TLS when `tls_ca` (a PEM file) is given."""
+    import grpc
+
+    if tls_ca:
+        with open(tls_ca, "rb") as f:
+            creds = grpc.ssl_channel_credentials(root_certificates=f.read())
+        return grpc.secure_channel(server, creds)
+    return grpc.insecure_channel(server)
+
+
+def token_metadata(token_file=None):
+    """The `authorization` metadata for the shared token, if there is one."""
+    token = None
+    if token_file:
+        with open(token_file, encoding="utf-8") as f:
+            token = f.readline().strip()
+    else:
+        token = os.environ.get("SWEEP_TOKEN", "").strip() or None
+    return [("authorization", f"Bearer {token}")] if token else []

@@ -14,7 +14,7 @@ import sys
 
 import grpc
 
-from stubs import PROTO_ROOT, load_stubs
+from stubs import PROTO_ROOT, load_stubs, open_channel, token_metadata
 
 ACTIONS = ["forward", "left", "right"]
 
@@ -27,6 +27,8 @@ def main():
                     help="cell I (0..80, row by row) gets value V; repeatable")
     ap.add_argument("--time", type=float, default=0.0, help="t / max_steps; 'nan' and 'inf' are sent as given")
     ap.add_argument("--proto", default=PROTO_ROOT, help="the directory holding sweep/v1/*.proto")
+    ap.add_argument("--token-file", help="file holding the server's shared token (default: $SWEEP_TOKEN)")
+    ap.add_argument("--tls-ca", help="PEM of the CA that signed the server's certificate: connect over TLS")
     args = ap.parse_args()
 
     cells = [-1] * args.cells
@@ -39,10 +41,14 @@ def main():
         except (ValueError, IndexError):
             sys.exit(f"error: --set {s}: expected I=V with I in 0..{args.cells - 1}")
     pb, rpc = load_stubs(args.proto)
-    with grpc.insecure_channel(args.server) as channel:
+    with open_channel(args.server, args.tls_ca) as channel:
         stub = rpc.PolicyStub(channel)
         try:
-            r = stub.Act(pb.ActRequest(observation=pb.Observation(cells=cells, time=args.time)), timeout=10)
+            r = stub.Act(
+                pb.ActRequest(observation=pb.Observation(cells=cells, time=args.time)),
+                timeout=10,
+                metadata=token_metadata(args.token_file),
+            )
         except grpc.RpcError as e:
             sys.exit(f"{e.code().name}: {e.details()}")
     q = ", ".join(f"{a} {v:.4f}" for a, v in zip(ACTIONS, r.q_values))

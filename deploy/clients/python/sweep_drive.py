@@ -17,10 +17,10 @@ import sys
 import grpc
 
 from room import Room, RoomError, Robot, HEADINGS
-from stubs import PROTO_ROOT, load_stubs
+from stubs import PROTO_ROOT, load_stubs, open_channel, token_metadata
 
 
-def drive(stub, pb, room, max_steps, timeout):
+def drive(stub, pb, room, max_steps, timeout, metadata=()):
     """Runs one episode; returns the robot and the server's DriveEnd."""
     robot = Robot(room)
     outbox = queue.Queue()
@@ -44,7 +44,7 @@ def drive(stub, pb, room, max_steps, timeout):
     }
     end = None
     try:
-        for resp in stub.Drive(requests(), timeout=timeout):
+        for resp in stub.Drive(requests(), timeout=timeout, metadata=metadata):
             kind = resp.WhichOneof("kind")
             if kind == "command":
                 c = resp.command
@@ -67,6 +67,8 @@ def main():
     ap.add_argument("--max-steps", type=int, default=1800, help="episode length (default 1800)")
     ap.add_argument("--timeout", type=float, default=600, help="deadline of the whole episode, seconds")
     ap.add_argument("--proto", default=PROTO_ROOT, help="the directory holding sweep/v1/*.proto")
+    ap.add_argument("--token-file", help="file holding the server's shared token (default: $SWEEP_TOKEN)")
+    ap.add_argument("--tls-ca", help="PEM of the CA that signed the server's certificate: connect over TLS")
     ap.add_argument("--json", action="store_true", help="print the result as one JSON object")
     args = ap.parse_args()
 
@@ -75,10 +77,10 @@ def main():
     except (OSError, RoomError) as e:
         sys.exit(f"error: {e}")
     pb, rpc = load_stubs(args.proto)
-    with grpc.insecure_channel(args.server) as channel:
+    with open_channel(args.server, args.tls_ca) as channel:
         stub = rpc.PolicyStub(channel)
         try:
-            robot, end = drive(stub, pb, room, args.max_steps, args.timeout)
+            robot, end = drive(stub, pb, room, args.max_steps, args.timeout, token_metadata(args.token_file))
         except grpc.RpcError as e:
             sys.exit(f"error: {args.server}: {e.code().name}: {e.details()}")
 

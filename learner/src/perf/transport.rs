@@ -178,6 +178,7 @@ pub fn grpc_one_actor() -> anyhow::Result<Harness> {
         hub.clone(),
         listener,
         std::future::pending(),
+        Default::default(),
     ));
     let data = transitions(PER_ROUND);
     let (go, go_rx) = std::sync::mpsc::sync_channel::<bool>(1);

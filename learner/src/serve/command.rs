@@ -43,6 +43,8 @@ pub struct ServeArgs {
     /// A TOML file with any of the settings above (flags win).
     #[arg(long)]
     pub config: Option<PathBuf>,
+    #[command(flatten)]
+    pub security: super::security::SecurityArgs,
 }
 
 /// The resolved settings of `sweep serve`.
@@ -156,6 +158,7 @@ async fn stop_signal() {
 /// `sweep serve`.
 pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
     let c = args.resolve()?;
+    let security = args.security.resolve(&c.listen)?;
     let rt = if c.workers == 1 {
         tokio::runtime::Builder::new_current_thread()
             .enable_all()
@@ -167,11 +170,12 @@ pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
             .enable_all()
             .build()?
     };
-    rt.block_on(serve(c))
+    rt.block_on(serve(c, security))
 }
 
-async fn serve(c: ServeConfig) -> anyhow::Result<()> {
+async fn serve(c: ServeConfig, security: super::security::Security) -> anyhow::Result<()> {
     use tonic::server::NamedService;
+    use tonic::service::interceptor::InterceptedService;
     let served = watch_checkpoint(&c.checkpoint, seconds("reload_every", c.reload_every)?)?;
     let listener = tokio::net::TcpListener::bind(&c.listen)
         .await
@@ -203,10 +207,15 @@ async fn serve(c: ServeConfig) -> anyhow::Result<()> {
             s.view.name()
         );
     }
-    let server = builder()
+    let auth = super::security::Auth::new(security.token.clone());
+    let mut server = builder();
+    if let Some(tls) = security.tls {
+        server = server.tls_config(tls)?;
+    }
+    let server = server
         .add_service(health)
-        .add_service(reflection)
-        .add_service(policy.server())
+        .add_service(InterceptedService::new(reflection, auth.clone()))
+        .add_service(InterceptedService::new(policy.server(), auth))
         .serve_with_incoming_shutdown(incoming(listener), async move {
             stop_signal().await;
             eprintln!("stopping: ending open Drive sessions");

@@ -345,13 +345,16 @@ pub async fn health_and_reflection(
 }
 
 /// Serves the learner and, with its live weights, the Policy service on
-/// `listener` until `shutdown` resolves.
+/// `listener` until `shutdown` resolves, with TLS and the token check that
+/// `security` asks for (health stays open, for probes).
 pub async fn serve(
     hub: Arc<Hub>,
     listener: tokio::net::TcpListener,
     shutdown: impl Future<Output = ()> + Send + 'static,
+    security: super::security::Security,
 ) -> Result<(), tonic::transport::Error> {
     use tonic::server::NamedService;
+    use tonic::service::interceptor::InterceptedService;
     let served = super::live::follow_training(hub.weights.subscribe(), hub.info.view);
     let (stop_tx, stopping) = tokio::sync::watch::channel(false);
     let policy = super::policy::PolicyService::new(served, Default::default(), stopping);
@@ -361,11 +364,19 @@ pub async fn serve(
         v1::policy_server::PolicyServer::<super::policy::PolicyService>::NAME,
     ])
     .await;
-    builder()
+    let auth = super::security::Auth::new(security.token.clone());
+    let mut server = builder();
+    if let Some(tls) = security.tls {
+        server = server.tls_config(tls)?;
+    }
+    server
         .add_service(health)
-        .add_service(reflection)
-        .add_service(LearnerService::server(hub))
-        .add_service(policy.server())
+        .add_service(InterceptedService::new(reflection, auth.clone()))
+        .add_service(InterceptedService::new(
+            LearnerService::server(hub),
+            auth.clone(),
+        ))
+        .add_service(InterceptedService::new(policy.server(), auth))
         .serve_with_incoming_shutdown(incoming(listener), async move {
             shutdown.await;
             // Drive sessions would hold the graceful shutdown open.

@@ -8,5 +8,6 @@ pub mod hub;
 pub mod live;
 pub mod observation;
 pub mod policy;
+pub mod security;
 pub mod shm;
 pub mod spin;

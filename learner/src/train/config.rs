@@ -78,6 +78,8 @@ pub struct TrainArgs {
     /// free port].
     #[arg(long)]
     pub listen: Option<String>,
+    #[command(flatten)]
+    pub security: crate::serve::security::SecurityArgs,
     /// A TOML file with any field of the resolved configuration.
     #[arg(long)]
     pub config: Option<PathBuf>,

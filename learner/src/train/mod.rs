@@ -235,6 +235,12 @@ pub fn run_learner(args: &LearnerArgs) -> anyhow::Result<()> {
 
 /// `sweep train`.
 pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
+    let listen = args
+        .listen
+        .clone()
+        .unwrap_or_else(|| "127.0.0.1:0".to_string());
+    // Before anything is written: a refused address leaves no half-made run.
+    let security = args.security.resolve(&listen)?;
     let dir = match &args.run_dir {
         Some(d) => d.clone(),
         None => {
@@ -261,11 +267,9 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     };
     let stop = crate::signals::stop_flag();
     let remote = remote::Remote {
-        listen: args
-            .listen
-            .clone()
-            .unwrap_or_else(|| "127.0.0.1:0".to_string()),
+        listen,
         spawn: run.config.actors,
+        security,
     };
     let stopped = train(&mut run, &stop, args.stop_after, &remote)?;
     run.save_state()?;

@@ -17,6 +17,7 @@ use std::time::{Duration, Instant};
 pub struct Remote {
     pub listen: String,
     pub spawn: usize,
+    pub security: crate::serve::security::Security,
 }
 
 /// Transitions per gRPC message: large enough to amortise the per-message
@@ -82,18 +83,42 @@ pub(super) fn with_actor_processes(
         )?),
         None => None,
     };
-    let (quit_tx, quit_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = rt.spawn(grpc::serve(hub.clone(), listener, async {
-        let _ = quit_rx.await;
-    }));
+    let (quit_tx, quit_rx) = tokio::sync::watch::channel(false);
+    let quit = move || {
+        let mut rx = quit_rx.clone();
+        async move {
+            let _ = rx.wait_for(|q| *q).await;
+        }
+    };
+    let mut servers = vec![rt.spawn(grpc::serve(
+        hub.clone(),
+        listener,
+        quit(),
+        remote.security.clone(),
+    ))];
     tracing::info!(%addr, run = %run_id, "learner listening");
     eprintln!("learner listening on {addr} (run {run_id})");
+    // The actors it starts itself reach it over loopback: in the clear (but
+    // with the token) on a port of their own when the public one is TLS.
+    let local = if remote.security.tls.is_some() && remote.spawn > 0 {
+        let l = rt.block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))?;
+        let a = l.local_addr()?;
+        let plain = crate::serve::security::Security {
+            tls: None,
+            token: remote.security.token.clone(),
+        };
+        servers.push(rt.spawn(grpc::serve(hub.clone(), l, quit(), plain)));
+        a
+    } else {
+        addr
+    };
     let mut supervisor = if remote.spawn > 0 {
         Some(Supervisor::start(
             ActorCommand {
-                learner: format!("http://{addr}"),
+                learner: format!("http://{local}"),
                 transport: run.config.transport.name(),
                 run_id: run_id.clone(),
+                token: remote.security.token.clone(),
             },
             remote.spawn,
         )?)
@@ -184,8 +209,10 @@ pub(super) fn with_actor_processes(
         hub.dropped(b.actor_id, DropReason::RunOver, b.transitions.len() as u64);
     }
     write_accounting(run, &hub)?;
-    let _ = quit_tx.send(());
-    let _ = rt.block_on(server);
+    let _ = quit_tx.send(true);
+    for server in servers {
+        let _ = rt.block_on(server);
+    }
     outcome.map(|()| stopped)
 }
 

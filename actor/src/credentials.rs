@@ -1,0 +1,90 @@
+//! What a client shows a sweep server beyond loopback: the shared token (as
+//! `authorization: Bearer TOKEN` metadata on every call) and the CA that
+//! signed the server's TLS certificate. Set once per process.
+
+use std::path::Path;
+use std::sync::{Arc, OnceLock};
+use thiserror::Error;
+
+/// The environment variable that can hold the shared token.
+pub const TOKEN_ENV: &str = "SWEEP_TOKEN";
+
+#[derive(Debug, Error)]
+pub enum CredentialsError {
+    #[error("{path}: cannot read: {reason}")]
+    Read { path: String, reason: String },
+    #[error("{path}: the token file is empty")]
+    Empty { path: String },
+    #[error("the token must be at least 16 printable characters, without spaces")]
+    Weak,
+}
+
+static TOKEN: OnceLock<Option<Arc<str>>> = OnceLock::new();
+static CA: OnceLock<Option<Vec<u8>>> = OnceLock::new();
+
+/// The shared token: the file's first line, or `SWEEP_TOKEN`.
+pub fn read_token(file: Option<&Path>) -> Result<Option<Arc<str>>, CredentialsError> {
+    let token = match file {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).map_err(|e| CredentialsError::Read {
+                path: path.display().to_string(),
+                reason: e.to_string(),
+            })?;
+            let t = text.lines().next().unwrap_or("").trim().to_string();
+            if t.is_empty() {
+                return Err(CredentialsError::Empty {
+                    path: path.display().to_string(),
+                });
+            }
+            Some(t)
+        }
+        None => std::env::var(TOKEN_ENV)
+            .ok()
+            .map(|t| t.trim().to_string())
+            .filter(|t| !t.is_empty()),
+    };
+    if let Some(t) = &token
+        && (t.len() < 16 || !t.bytes().all(|b| b.is_ascii_graphic()))
+    {
+        return Err(CredentialsError::Weak);
+    }
+    Ok(token.map(Arc::from))
+}
+
+/// Sets this process's token and CA (`--token-file`, `--tls-ca`); later
+/// calls change nothing. Without a call the token comes from `SWEEP_TOKEN`.
+pub fn set(token_file: Option<&Path>, ca_file: Option<&Path>) -> Result<(), CredentialsError> {
+    let token = read_token(token_file)?;
+    let ca = match ca_file {
+        Some(p) => Some(std::fs::read(p).map_err(|e| CredentialsError::Read {
+            path: p.display().to_string(),
+            reason: e.to_string(),
+        })?),
+        None => None,
+    };
+    let _ = TOKEN.set(token);
+    let _ = CA.set(ca);
+    Ok(())
+}
+
+fn token() -> Option<&'static Arc<str>> {
+    TOKEN
+        .get_or_init(|| read_token(None).ok().flatten())
+        .as_ref()
+}
+
+/// The CA certificate (PEM) to trust for `https://` servers, if one was set.
+pub fn ca() -> Option<&'static [u8]> {
+    CA.get_or_init(|| None).as_deref()
+}
+
+/// `msg` as a request that carries the token, if there is one.
+pub fn request<T>(msg: T) -> tonic::Request<T> {
+    let mut r = tonic::Request::new(msg);
+    if let Some(t) = token()
+        && let Ok(v) = format!("Bearer {t}").parse()
+    {
+        r.metadata_mut().insert("authorization", v);
+    }
+    r
+}

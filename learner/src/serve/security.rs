@@ -1,0 +1,219 @@
+//! Who may talk to a sweep server. On loopback, anyone on this host (as
+//! with any local service); on any other address, only clients that speak
+//! TLS and send the shared token, unless `--insecure` says otherwise.
+
+use crate::config::ConfigError;
+use clap::Args;
+use std::net::ToSocketAddrs;
+use std::path::PathBuf;
+use std::sync::Arc;
+use tonic::transport::{Identity, ServerTlsConfig};
+use tonic::{Request, Status};
+
+/// Security flags of every sweep server.
+#[derive(Debug, Clone, Default, Args)]
+pub struct SecurityArgs {
+    /// TLS certificate chain (PEM); needed, with --tls-key, to listen
+    /// beyond loopback.
+    #[arg(long)]
+    pub tls_cert: Option<PathBuf>,
+    /// The certificate's private key (PEM).
+    #[arg(long)]
+    pub tls_key: Option<PathBuf>,
+    /// A file holding the shared token that clients send as
+    /// `authorization: Bearer TOKEN` [default: the SWEEP_TOKEN variable].
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
+    /// Listen beyond loopback without TLS or token (logs a warning).
+    #[arg(long)]
+    pub insecure: bool,
+}
+
+/// What a server enforces.
+#[derive(Clone, Default)]
+pub struct Security {
+    pub tls: Option<ServerTlsConfig>,
+    pub token: Option<Arc<str>>,
+}
+
+impl std::fmt::Debug for Security {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // Never the token itself.
+        f.debug_struct("Security")
+            .field("tls", &self.tls.is_some())
+            .field("token", &self.token.is_some())
+            .finish()
+    }
+}
+
+/// The shared token: the file's first line, or `SWEEP_TOKEN`.
+pub fn read_token(file: Option<&PathBuf>) -> Result<Option<Arc<str>>, ConfigError> {
+    actor::credentials::read_token(file.map(PathBuf::as_path))
+        .map_err(|e| ConfigError::Value(e.to_string()))
+}
+
+/// Whether every address `listen` names is a loopback one.
+pub fn is_loopback(listen: &str) -> bool {
+    match listen.to_socket_addrs() {
+        Ok(addrs) => {
+            let addrs: Vec<_> = addrs.collect();
+            !addrs.is_empty() && addrs.iter().all(|a| a.ip().is_loopback())
+        }
+        Err(_) => false,
+    }
+}
+
+impl SecurityArgs {
+    /// What a server on `listen` enforces, or why it must not start.
+    pub fn resolve(&self, listen: &str) -> Result<Security, ConfigError> {
+        let token = read_token(self.token_file.as_ref())?;
+        let tls = match (&self.tls_cert, &self.tls_key) {
+            (Some(cert), Some(key)) => {
+                let read = |p: &PathBuf| {
+                    std::fs::read(p).map_err(|e| ConfigError::Read {
+                        path: p.display().to_string(),
+                        reason: e.to_string(),
+                    })
+                };
+                Some(ServerTlsConfig::new().identity(Identity::from_pem(read(cert)?, read(key)?)))
+            }
+            (None, None) => None,
+            _ => {
+                return Err(ConfigError::Value(
+                    "--tls-cert and --tls-key go together: give both or neither".into(),
+                ));
+            }
+        };
+        if !is_loopback(listen) {
+            let mut missing = Vec::new();
+            if tls.is_none() {
+                missing.push("TLS (--tls-cert and --tls-key)");
+            }
+            if token.is_none() {
+                missing.push("a shared token (--token-file, or SWEEP_TOKEN)");
+            }
+            if !missing.is_empty() {
+                if !self.insecure {
+                    return Err(ConfigError::Value(format!(
+                        "--listen {listen} is not a loopback address, and serving it needs {}; \
+                         or give --insecure to serve it without (anyone who can reach it could \
+                         then feed the learner or query the policy)",
+                        missing.join(" and ")
+                    )));
+                }
+                tracing::warn!(%listen, "serving beyond loopback without {} (--insecure)", missing.join(" and "));
+                eprintln!(
+                    "warning: serving {listen} without {} (--insecure): anyone who can reach it can use it",
+                    missing.join(" and ")
+                );
+            }
+        }
+        Ok(Security { tls, token })
+    }
+}
+
+/// Compares in time that does not depend on where the inputs differ.
+fn same(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// The check every call but health passes: the token, when there is one.
+#[derive(Clone, Debug, Default)]
+pub struct Auth {
+    token: Option<Arc<str>>,
+}
+
+impl Auth {
+    pub fn new(token: Option<Arc<str>>) -> Auth {
+        Auth { token }
+    }
+}
+
+impl tonic::service::Interceptor for Auth {
+    fn call(&mut self, request: Request<()>) -> Result<Request<()>, Status> {
+        let Some(token) = &self.token else {
+            return Ok(request);
+        };
+        let given = request
+            .metadata()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.strip_prefix("Bearer "));
+        match given {
+            Some(g) if same(g.as_bytes(), token.as_bytes()) => Ok(request),
+            Some(_) => Err(Status::unauthenticated("wrong token")),
+            None => Err(Status::unauthenticated(
+                "missing token: send `authorization: Bearer TOKEN` metadata",
+            )),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tonic::service::Interceptor;
+
+    #[test]
+    fn loopback_needs_nothing_and_elsewhere_needs_tls_and_a_token() {
+        assert!(is_loopback("127.0.0.1:1") && is_loopback("[::1]:1") && is_loopback("localhost:1"));
+        assert!(!is_loopback("0.0.0.0:1") && !is_loopback("[::]:1") && !is_loopback("nonsense"));
+        let none = SecurityArgs::default();
+        assert!(none.resolve("127.0.0.1:50051").is_ok());
+        let e = none.resolve("0.0.0.0:50051").unwrap_err().to_string();
+        assert!(
+            e.contains("not a loopback address") && e.contains("TLS") && e.contains("token"),
+            "{e}"
+        );
+        assert!(e.contains("--insecure"), "{e}");
+        let insecure = SecurityArgs {
+            insecure: true,
+            ..Default::default()
+        };
+        let s = insecure.resolve("0.0.0.0:50051").unwrap();
+        assert!(s.tls.is_none());
+        let half = SecurityArgs {
+            tls_cert: Some("c.pem".into()),
+            ..Default::default()
+        };
+        assert!(
+            half.resolve("127.0.0.1:1")
+                .unwrap_err()
+                .to_string()
+                .contains("go together")
+        );
+    }
+
+    #[test]
+    fn tokens_are_checked_in_metadata() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("token");
+        std::fs::write(&f, "s3cret-token-0123456789\n").unwrap();
+        let token = read_token(Some(&f)).unwrap();
+        assert_eq!(token.as_deref(), Some("s3cret-token-0123456789"));
+        std::fs::write(&f, "short\n").unwrap();
+        assert!(read_token(Some(&f)).is_err());
+        std::fs::write(&f, "\n").unwrap();
+        assert!(
+            read_token(Some(&f))
+                .unwrap_err()
+                .to_string()
+                .contains("empty")
+        );
+
+        let mut auth = Auth::new(token);
+        let with = |v: &str| {
+            let mut r = Request::new(());
+            r.metadata_mut().insert("authorization", v.parse().unwrap());
+            r
+        };
+        assert!(auth.call(with("Bearer s3cret-token-0123456789")).is_ok());
+        let e = auth
+            .call(with("Bearer s3cret-token-0123456788"))
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::Unauthenticated);
+        let e = auth.call(Request::new(())).unwrap_err();
+        assert!(e.message().contains("missing token"));
+        assert!(Auth::new(None).call(Request::new(())).is_ok());
+    }
+}

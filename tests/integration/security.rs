@@ -1,0 +1,276 @@
+//! Who may talk to sweep's servers: loopback freely; beyond it, TLS and the
+//! shared token, unless `--insecure`; a missing or wrong token is
+//! UNAUTHENTICATED; actors and learners agree over TLS with a token.
+
+use crate::{free_port, path_str, wait};
+use proto::v1;
+use proto::v1::policy_client::PolicyClient;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+use tonic::Code;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig};
+
+const TOKEN: &str = "test-token-0123456789abcdef";
+
+fn exe() -> &'static str {
+    env!("CARGO_BIN_EXE_sweep-under-test")
+}
+
+/// Waits until the child's stderr has shown every one of `lines`; returns what it read.
+fn stderr_shows(child: &mut Child, lines: &[&str], limit: Duration) -> String {
+    let err = child.stderr.take().expect("stderr is piped");
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(err).lines().map_while(Result::ok) {
+            if tx.send(line).is_err() {
+                return;
+            }
+        }
+    });
+    let start = Instant::now();
+    let mut seen = String::new();
+    while !lines.iter().all(|l| seen.contains(l)) {
+        let left = limit.saturating_sub(start.elapsed());
+        match rx.recv_timeout(left) {
+            Ok(line) => {
+                seen.push_str(&line);
+                seen.push('\n');
+            }
+            Err(_) => panic!("stderr did not show {lines:?} in {limit:?}:\n{seen}"),
+        }
+    }
+    seen
+}
+
+#[test]
+fn a_learner_beyond_loopback_needs_tls_and_a_token_or_insecure() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let listen = format!("0.0.0.0:{}", free_port());
+    let out = Command::new(exe())
+        .args(["learner", "--listen", &listen, "--episodes", "8"])
+        .args(["--run-dir", path_str(&run)])
+        .env_remove("SWEEP_TOKEN")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(64));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains(&format!("--listen {listen} is not a loopback address"))
+            && err.contains("TLS (--tls-cert and --tls-key)")
+            && err.contains("--insecure"),
+        "{err}"
+    );
+    assert!(!run.exists(), "a refused learner writes nothing");
+
+    let mut learner = Command::new(exe())
+        .args([
+            "learner",
+            "--listen",
+            &listen,
+            "--episodes",
+            "8",
+            "--insecure",
+        ])
+        .args(["--run-dir", path_str(&run)])
+        .env_remove("SWEEP_TOKEN")
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let seen = stderr_shows(
+        &mut learner,
+        &["warning: serving", "learner listening on"],
+        Duration::from_secs(30),
+    );
+    assert!(seen.contains("--insecure"), "{seen}");
+    let _ = learner.kill();
+    let _ = learner.wait();
+}
+
+/// A self-signed certificate for localhost and 127.0.0.1, or why not.
+fn certificate(dir: &Path) -> Result<(PathBuf, PathBuf), String> {
+    let (cert, key) = (dir.join("cert.pem"), dir.join("key.pem"));
+    let out = Command::new("openssl")
+        .args([
+            "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1",
+        ])
+        .args(["-subj", "/CN=localhost"])
+        .args(["-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"])
+        .args(["-keyout", path_str(&key), "-out", path_str(&cert)])
+        .output()
+        .map_err(|e| format!("openssl: {e}"))?;
+    if !out.status.success() {
+        return Err(String::from_utf8_lossy(&out.stderr).into_owned());
+    }
+    Ok((cert, key))
+}
+
+async fn tls_channel(port: u16, ca: &Path) -> Channel {
+    let tls =
+        ClientTlsConfig::new().ca_certificate(Certificate::from_pem(std::fs::read(ca).unwrap()));
+    let ep = Channel::from_shared(format!("https://127.0.0.1:{port}"))
+        .unwrap()
+        .tls_config(tls)
+        .unwrap();
+    let start = Instant::now();
+    loop {
+        match ep.connect().await {
+            Ok(c) => return c,
+            Err(e) if start.elapsed() < Duration::from_secs(20) => {
+                let _ = e;
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+            Err(e) => panic!("no TLS server on {port}: {e}"),
+        }
+    }
+}
+
+fn act_request(token: Option<&str>) -> tonic::Request<v1::ActRequest> {
+    let mut r = tonic::Request::new(v1::ActRequest {
+        observation: Some(v1::Observation {
+            cells: vec![-1; 81],
+            time: 0.0,
+        }),
+    });
+    if let Some(t) = token {
+        r.metadata_mut()
+            .insert("authorization", format!("Bearer {t}").parse().unwrap());
+    }
+    r
+}
+
+#[test]
+fn tls_and_the_token_guard_serve_and_training() {
+    let dir = tempfile::tempdir().unwrap();
+    let (cert, key) = match certificate(dir.path()) {
+        Ok(ck) => ck,
+        Err(why) => {
+            eprintln!("SKIPPED: cannot make a test certificate with openssl: {why}");
+            return;
+        }
+    };
+    let token_file = dir.path().join("token");
+    std::fs::write(&token_file, format!("{TOKEN}\n")).unwrap();
+    let tls_args = |c: &mut Command| {
+        c.args(["--tls-cert", path_str(&cert), "--tls-key", path_str(&key)])
+            .args(["--token-file", path_str(&token_file)])
+            .env_remove("SWEEP_TOKEN");
+    };
+
+    // sweep serve on every address, with TLS and the token.
+    let ckpt = dir.path().join("ckpt");
+    std::fs::create_dir_all(&ckpt).unwrap();
+    std::fs::write(
+        ckpt.join("weights.sweepnet"),
+        shared::model::encode(
+            &shared::model::PaperMlp::init(1),
+            shared::model::ObsLayout::Egocentric9,
+            9,
+        ),
+    )
+    .unwrap();
+    let port = free_port();
+    let mut cmd = Command::new(exe());
+    cmd.args(["serve", "--checkpoint", path_str(&ckpt)])
+        .args(["--listen", &format!("0.0.0.0:{port}")])
+        .stderr(Stdio::null());
+    tls_args(&mut cmd);
+    let mut serve = cmd.spawn().unwrap();
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap()
+        .block_on(async {
+            let ch = tls_channel(port, &cert).await;
+            let mut c = PolicyClient::new(ch.clone());
+            let e = c.act(act_request(None)).await.unwrap_err();
+            assert_eq!(e.code(), Code::Unauthenticated, "{e:?}");
+            assert!(e.message().contains("missing token"));
+            let e = c
+                .act(act_request(Some("test-token-0123456789abcdeX")))
+                .await
+                .unwrap_err();
+            assert_eq!(
+                (e.code(), e.message()),
+                (Code::Unauthenticated, "wrong token")
+            );
+            let r = c.act(act_request(Some(TOKEN))).await.unwrap().into_inner();
+            assert_eq!(r.weights_version, 9);
+            // Health answers probes without the token.
+            let mut h = tonic_health::pb::health_client::HealthClient::new(ch);
+            h.check(tonic_health::pb::HealthCheckRequest {
+                service: String::new(),
+            })
+            .await
+            .unwrap();
+            // In the clear, nothing is answered (an error, or no answer at all).
+            let plain = Channel::from_shared(format!("http://127.0.0.1:{port}"))
+                .unwrap()
+                .timeout(Duration::from_secs(2))
+                .connect_timeout(Duration::from_secs(2));
+            let call = async {
+                let ch = plain.connect().await.ok()?;
+                PolicyClient::new(ch)
+                    .act(act_request(Some(TOKEN)))
+                    .await
+                    .ok()
+            };
+            let answer = tokio::time::timeout(Duration::from_secs(5), call).await;
+            assert!(!matches!(answer, Ok(Some(_))), "answered in the clear");
+        });
+    let _ = serve.kill();
+    let _ = serve.wait();
+
+    // A learner with TLS and a token trains with the actor it starts
+    // (which reaches it over loopback with the token) and with one from
+    // outside (which must present the token and trust the certificate).
+    let run = dir.path().join("run");
+    let port = free_port();
+    let mut cmd = Command::new(exe());
+    cmd.args(["train", "--episodes", "16", "--seed", "2", "--actors", "1"])
+        .args([
+            "--transport",
+            "grpc",
+            "--listen",
+            &format!("0.0.0.0:{port}"),
+        ])
+        .args(["--run-dir", path_str(&run)])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null());
+    tls_args(&mut cmd);
+    let mut learner = cmd.spawn().unwrap();
+    let url = format!("https://127.0.0.1:{port}");
+    let refused = Command::new(exe())
+        .args(["actor", "--learner", &url, "--tls-ca", path_str(&cert)])
+        .args(["--retry-for", "30"])
+        .env_remove("SWEEP_TOKEN")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        !refused.status.success() && err.contains("Unauthenticated"),
+        "{err}"
+    );
+    let joined = Command::new(exe())
+        .args(["actor", "--learner", &url, "--tls-ca", path_str(&cert)])
+        .args(["--token-file", path_str(&token_file), "--retry-for", "30"])
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(
+        joined.status.success(),
+        "{}",
+        String::from_utf8_lossy(&joined.stderr)
+    );
+    let status = wait(&mut learner, Duration::from_secs(120));
+    assert!(status.success());
+    let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let sessions = metrics.matches("\"kind\":\"actor_session\"").count();
+    assert!(sessions >= 1, "the learner's own actor ran: {metrics}");
+    assert!(run.join("checkpoints/final/weights.sweepnet").exists());
+}
