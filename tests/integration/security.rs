@@ -124,7 +124,7 @@ async fn tls_channel(port: u16, ca: &Path) -> Channel {
                 let _ = e;
                 tokio::time::sleep(Duration::from_millis(50)).await;
             }
-            Err(e) => panic!("no TLS server on {port}: {e}"),
+            Err(e) => panic!("no TLS server on {port}: {e:?}"),
         }
     }
 }
@@ -185,7 +185,9 @@ fn tls_and_the_token_guard_serve_and_training() {
         .build()
         .unwrap()
         .block_on(async {
+            eprintln!("STEP connect");
             let ch = tls_channel(port, &cert).await;
+            eprintln!("STEP connected");
             let mut c = PolicyClient::new(ch.clone());
             let e = c.act(act_request(None)).await.unwrap_err();
             assert_eq!(e.code(), Code::Unauthenticated, "{e:?}");
@@ -198,8 +200,10 @@ fn tls_and_the_token_guard_serve_and_training() {
                 (e.code(), e.message()),
                 (Code::Unauthenticated, "wrong token")
             );
+            eprintln!("STEP act with token");
             let r = c.act(act_request(Some(TOKEN))).await.unwrap().into_inner();
             assert_eq!(r.weights_version, 9);
+            eprintln!("STEP health");
             // Health answers probes without the token.
             let mut h = tonic_health::pb::health_client::HealthClient::new(ch);
             h.check(tonic_health::pb::HealthCheckRequest {
@@ -207,6 +211,7 @@ fn tls_and_the_token_guard_serve_and_training() {
             })
             .await
             .unwrap();
+            eprintln!("STEP plain");
             // In the clear, nothing is answered (an error, or no answer at all).
             let plain = Channel::from_shared(format!("http://127.0.0.1:{port}"))
                 .unwrap()
@@ -222,6 +227,7 @@ fn tls_and_the_token_guard_serve_and_training() {
             let answer = tokio::time::timeout(Duration::from_secs(5), call).await;
             assert!(!matches!(answer, Ok(Some(_))), "answered in the clear");
         });
+    eprintln!("STEP serve done");
     let _ = serve.kill();
     let _ = serve.wait();
 
@@ -245,6 +251,7 @@ fn tls_and_the_token_guard_serve_and_training() {
     tls_args(&mut cmd);
     let mut learner = cmd.spawn().unwrap();
     let url = format!("https://127.0.0.1:{port}");
+    eprintln!("STEP refused actor");
     let refused = Command::new(exe())
         .args(["actor", "--learner", &url, "--tls-ca", path_str(&cert)])
         .args(["--retry-for", "30"])
@@ -256,6 +263,7 @@ fn tls_and_the_token_guard_serve_and_training() {
         !refused.status.success() && err.contains("Unauthenticated"),
         "{err}"
     );
+    eprintln!("STEP joined actor");
     let joined = Command::new(exe())
         .args(["actor", "--learner", &url, "--tls-ca", path_str(&cert)])
         .args(["--token-file", path_str(&token_file), "--retry-for", "30"])
