@@ -70,3 +70,27 @@ pub fn wait(child: &mut std::process::Child, limit: Duration) -> std::process::E
         std::thread::sleep(Duration::from_millis(20));
     }
 }
+
+/// A child process that is killed when the test lets go of it, so a failing
+/// assertion does not leave servers running.
+pub struct Reaped(pub std::process::Child);
+
+impl Drop for Reaped {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+impl std::ops::Deref for Reaped {
+    type Target = std::process::Child;
+    fn deref(&self) -> &Self::Target {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for Reaped {
+    fn deref_mut(&mut self) -> &mut Self::Target {
+        &mut self.0
+    }
+}

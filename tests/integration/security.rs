@@ -2,7 +2,7 @@
 //! shared token, unless `--insecure`; a missing or wrong token is
 //! UNAUTHENTICATED; actors and learners agree over TLS with a token.
 
-use crate::{free_port, path_str, wait};
+use crate::{Reaped, free_port, path_str, wait};
 use proto::v1;
 use proto::v1::policy_client::PolicyClient;
 use std::io::{BufRead, BufReader};
@@ -91,22 +91,29 @@ fn a_learner_beyond_loopback_needs_tls_and_a_token_or_insecure() {
     let _ = learner.wait();
 }
 
-/// A self-signed certificate for localhost and 127.0.0.1, or why not.
-fn certificate(dir: &Path) -> Result<(PathBuf, PathBuf), String> {
-    let (cert, key) = (dir.join("cert.pem"), dir.join("key.pem"));
-    let out = Command::new("openssl")
-        .args([
-            "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1",
-        ])
-        .args(["-subj", "/CN=localhost"])
-        .args(["-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"])
-        .args(["-keyout", path_str(&key), "-out", path_str(&cert)])
+/// TLS material from the project's own script (a CA and a server
+/// certificate it signed), or why it cannot be made here.
+struct Material {
+    ca: PathBuf,
+    cert: PathBuf,
+    key: PathBuf,
+}
+
+fn certificate(dir: &Path) -> Result<Material, String> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/local/make-certs.sh");
+    let out = Command::new("bash")
+        .arg(&script)
+        .arg(dir)
         .output()
-        .map_err(|e| format!("openssl: {e}"))?;
+        .map_err(|e| format!("{}: {e}", script.display()))?;
     if !out.status.success() {
         return Err(String::from_utf8_lossy(&out.stderr).into_owned());
     }
-    Ok((cert, key))
+    Ok(Material {
+        ca: dir.join("ca.pem"),
+        cert: dir.join("server.pem"),
+        key: dir.join("server.key"),
+    })
 }
 
 async fn tls_channel(port: u16, ca: &Path) -> Channel {
@@ -146,8 +153,8 @@ fn act_request(token: Option<&str>) -> tonic::Request<v1::ActRequest> {
 #[test]
 fn tls_and_the_token_guard_serve_and_training() {
     let dir = tempfile::tempdir().unwrap();
-    let (cert, key) = match certificate(dir.path()) {
-        Ok(ck) => ck,
+    let Material { ca, cert, key } = match certificate(dir.path()) {
+        Ok(m) => m,
         Err(why) => {
             eprintln!("SKIPPED: cannot make a test certificate with openssl: {why}");
             return;
@@ -179,15 +186,13 @@ fn tls_and_the_token_guard_serve_and_training() {
         .args(["--listen", &format!("0.0.0.0:{port}")])
         .stderr(Stdio::null());
     tls_args(&mut cmd);
-    let mut serve = cmd.spawn().unwrap();
+    let serve = Reaped(cmd.spawn().unwrap());
     tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .unwrap()
         .block_on(async {
-            eprintln!("STEP connect");
-            let ch = tls_channel(port, &cert).await;
-            eprintln!("STEP connected");
+            let ch = tls_channel(port, &ca).await;
             let mut c = PolicyClient::new(ch.clone());
             let e = c.act(act_request(None)).await.unwrap_err();
             assert_eq!(e.code(), Code::Unauthenticated, "{e:?}");
@@ -200,10 +205,8 @@ fn tls_and_the_token_guard_serve_and_training() {
                 (e.code(), e.message()),
                 (Code::Unauthenticated, "wrong token")
             );
-            eprintln!("STEP act with token");
             let r = c.act(act_request(Some(TOKEN))).await.unwrap().into_inner();
             assert_eq!(r.weights_version, 9);
-            eprintln!("STEP health");
             // Health answers probes without the token.
             let mut h = tonic_health::pb::health_client::HealthClient::new(ch);
             h.check(tonic_health::pb::HealthCheckRequest {
@@ -211,7 +214,6 @@ fn tls_and_the_token_guard_serve_and_training() {
             })
             .await
             .unwrap();
-            eprintln!("STEP plain");
             // In the clear, nothing is answered (an error, or no answer at all).
             let plain = Channel::from_shared(format!("http://127.0.0.1:{port}"))
                 .unwrap()
@@ -227,9 +229,7 @@ fn tls_and_the_token_guard_serve_and_training() {
             let answer = tokio::time::timeout(Duration::from_secs(5), call).await;
             assert!(!matches!(answer, Ok(Some(_))), "answered in the clear");
         });
-    eprintln!("STEP serve done");
-    let _ = serve.kill();
-    let _ = serve.wait();
+    drop(serve);
 
     // A learner with TLS and a token trains with the actor it starts
     // (which reaches it over loopback with the token) and with one from
@@ -249,11 +249,10 @@ fn tls_and_the_token_guard_serve_and_training() {
         .stdout(Stdio::null())
         .stderr(Stdio::null());
     tls_args(&mut cmd);
-    let mut learner = cmd.spawn().unwrap();
+    let mut learner = Reaped(cmd.spawn().unwrap());
     let url = format!("https://127.0.0.1:{port}");
-    eprintln!("STEP refused actor");
     let refused = Command::new(exe())
-        .args(["actor", "--learner", &url, "--tls-ca", path_str(&cert)])
+        .args(["actor", "--learner", &url, "--tls-ca", path_str(&ca)])
         .args(["--retry-for", "30"])
         .env_remove("SWEEP_TOKEN")
         .output()
@@ -263,9 +262,8 @@ fn tls_and_the_token_guard_serve_and_training() {
         !refused.status.success() && err.contains("Unauthenticated"),
         "{err}"
     );
-    eprintln!("STEP joined actor");
     let joined = Command::new(exe())
-        .args(["actor", "--learner", &url, "--tls-ca", path_str(&cert)])
+        .args(["actor", "--learner", &url, "--tls-ca", path_str(&ca)])
         .args(["--token-file", path_str(&token_file), "--retry-for", "30"])
         .env("RUST_LOG", "warn")
         .output()
