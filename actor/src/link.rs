@@ -49,7 +49,13 @@ pub fn endpoint(addr: &str) -> Result<Endpoint, LinkError> {
         .connect_timeout(Duration::from_secs(2))
         .tcp_nodelay(true)
         .initial_stream_window_size(4 << 20)
-        .initial_connection_window_size(8 << 20);
+        .initial_connection_window_size(8 << 20)
+        // A link that goes silent (a cable, a network partition) shows as a
+        // broken stream within ten seconds instead of never: then the actor
+        // reconnects.
+        .http2_keep_alive_interval(Duration::from_secs(5))
+        .keep_alive_timeout(Duration::from_secs(5))
+        .keep_alive_while_idle(true);
     if uri.starts_with("https://") {
         let ca = crate::credentials::ca().ok_or_else(|| {
             bad(

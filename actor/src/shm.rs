@@ -106,6 +106,54 @@ pub enum ShmError {
     Iceoryx { what: &'static str, detail: String },
     #[error("the learner gave an unusable shared-memory name {0:?}")]
     Name(String),
+    #[error("{path}: {reason}")]
+    Directory { path: String, reason: String },
+}
+
+/// Makes `dir` a directory only this user can enter: created with mode 0700,
+/// or, if it exists, refused unless this user owns it, and tightened to 0700.
+/// iceoryx2 keeps its node and service files there; its shared memory is
+/// already owner-only (0600), and this keeps other users from even listing a
+/// run's services.
+fn private_dir(dir: &std::path::Path) -> Result<(), ShmError> {
+    use std::os::unix::fs::{DirBuilderExt, MetadataExt, PermissionsExt};
+    let bad = |reason: String| ShmError::Directory {
+        path: dir.display().to_string(),
+        reason,
+    };
+    match std::fs::DirBuilder::new().mode(0o700).create(dir) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+        Err(e) => return Err(bad(format!("cannot create: {e}"))),
+    }
+    let meta = std::fs::symlink_metadata(dir).map_err(|e| bad(e.to_string()))?;
+    if !meta.is_dir() {
+        return Err(bad(
+            "not a directory (a link or a file is in the way)".into()
+        ));
+    }
+    if meta.uid() != uid() {
+        return Err(bad(format!(
+            "owned by user {}, not by this user ({}): refusing to put shared memory there",
+            meta.uid(),
+            uid()
+        )));
+    }
+    if meta.mode() & 0o077 != 0 {
+        std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700))
+            .map_err(|e| bad(format!("cannot make it private: {e}")))?;
+    }
+    Ok(())
+}
+
+/// Prepares a run's iceoryx2 root (see [`root_for`]) and the per-user
+/// directory above it, both private to this user.
+pub fn prepare_root(root: &str) -> Result<(), ShmError> {
+    let root = std::path::Path::new(root.trim_end_matches('/'));
+    if let Some(user) = root.parent() {
+        private_dir(user)?;
+    }
+    private_dir(root)
 }
 
 /// Maps an iceoryx2 error to [`ShmError::Iceoryx`], saying which step failed.
@@ -469,6 +517,28 @@ mod tests {
         assert!(!p.contains('/') && !p.contains('.'));
         assert_ne!(prefix_for("a"), prefix_for("b"));
         assert!(root_for("a").contains(&format!("-{}/", uid())));
+    }
+
+    #[test]
+    fn a_run_root_is_private_to_its_user() {
+        use std::os::unix::fs::PermissionsExt;
+        let base = tempfile::tempdir().unwrap();
+        let user = base.path().join("sweep-iox2-test");
+        // An existing directory open to others is tightened, not trusted as is.
+        std::fs::create_dir(&user).unwrap();
+        std::fs::set_permissions(&user, std::fs::Permissions::from_mode(0o777)).unwrap();
+        let root = format!("{}/run-1/", user.display());
+        prepare_root(&root).unwrap();
+        for d in [user.clone(), user.join("run-1")] {
+            let mode = std::fs::metadata(&d).unwrap().permissions().mode() & 0o777;
+            assert_eq!(mode, 0o700, "{}", d.display());
+        }
+        prepare_root(&root).unwrap();
+        // A file where the directory should be is refused with its path.
+        let squat = base.path().join("squat");
+        std::fs::write(&squat, "").unwrap();
+        let e = prepare_root(&format!("{}/", squat.display())).unwrap_err();
+        assert!(e.to_string().contains("squat: not a directory"), "{e}");
     }
 
     #[test]

@@ -24,10 +24,11 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
         }
         Ok(())
     })();
-    if result.is_err() {
+    result.map_err(|e: std::io::Error| {
         let _ = std::fs::remove_file(&tmp);
-    }
-    result
+        // Say which file: "No space left on device" alone does not.
+        std::io::Error::new(e.kind(), format!("{}: cannot write: {e}", path.display()))
+    })
 }
 
 #[cfg(test)]

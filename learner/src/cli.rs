@@ -59,6 +59,10 @@ fn init_logging() {
         .try_init();
 }
 
+/// Exit status for a file that could not be read or written: a full disk,
+/// a run directory that cannot be written (EX_IOERR).
+pub const EXIT_IO: u8 = 74;
+
 /// Exit status of a command stopped by SIGINT or SIGTERM (128 + SIGINT).
 pub const EXIT_INTERRUPTED: u8 = 130;
 
@@ -95,6 +99,12 @@ fn exit_code(err: &anyhow::Error) -> u8 {
             Some(_) => return EXIT_DATA,
             None => {}
         }
+    }
+    if err
+        .chain()
+        .any(|c| c.downcast_ref::<std::io::Error>().is_some())
+    {
+        return EXIT_IO;
     }
     1
 }

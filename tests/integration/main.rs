@@ -3,6 +3,7 @@
 mod actors;
 mod campaign;
 mod eval;
+mod faults;
 mod pictures;
 mod policy;
 mod security;
@@ -73,24 +74,39 @@ pub fn wait(child: &mut std::process::Child, limit: Duration) -> std::process::E
 
 /// A child process that is killed when the test lets go of it, so a failing
 /// assertion does not leave servers running.
-pub struct Reaped(pub std::process::Child);
+#[derive(Debug)]
+pub struct Reaped(Option<std::process::Child>);
+
+impl Reaped {
+    pub fn new(child: std::process::Child) -> Reaped {
+        Reaped(Some(child))
+    }
+
+    /// Waits for the child to exit on its own and collects its output.
+    pub fn output(mut self) -> Output {
+        let child = self.0.take().expect("the child is held until now");
+        child.wait_with_output().unwrap()
+    }
+}
 
 impl Drop for Reaped {
     fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
+        if let Some(child) = self.0.as_mut() {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
     }
 }
 
 impl std::ops::Deref for Reaped {
     type Target = std::process::Child;
     fn deref(&self) -> &Self::Target {
-        &self.0
+        self.0.as_ref().expect("the child is held until output()")
     }
 }
 
 impl std::ops::DerefMut for Reaped {
     fn deref_mut(&mut self) -> &mut Self::Target {
-        &mut self.0
+        self.0.as_mut().expect("the child is held until output()")
     }
 }

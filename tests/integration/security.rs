@@ -186,7 +186,7 @@ fn tls_and_the_token_guard_serve_and_training() {
         .args(["--listen", &format!("0.0.0.0:{port}")])
         .stderr(Stdio::null());
     tls_args(&mut cmd);
-    let serve = Reaped(cmd.spawn().unwrap());
+    let serve = Reaped::new(cmd.spawn().unwrap());
     tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -249,7 +249,7 @@ fn tls_and_the_token_guard_serve_and_training() {
         .stdout(Stdio::null())
         .stderr(Stdio::null());
     tls_args(&mut cmd);
-    let mut learner = Reaped(cmd.spawn().unwrap());
+    let mut learner = Reaped::new(cmd.spawn().unwrap());
     let url = format!("https://127.0.0.1:{port}");
     let refused = Command::new(exe())
         .args(["actor", "--learner", &url, "--tls-ca", path_str(&ca)])

@@ -18,6 +18,22 @@ pub struct LearnerService {
     hub: Arc<Hub>,
 }
 
+/// A received batch on its way into the ingress queue; if the stream's
+/// future is dropped before it gets there (the actor's connection died), it
+/// is counted as dropped, so that every received transition is accounted for.
+struct Pending<'a> {
+    hub: &'a Hub,
+    actor_id: u32,
+    n: u64,
+}
+
+impl Drop for Pending<'_> {
+    fn drop(&mut self) {
+        self.hub
+            .dropped(self.actor_id, DropReason::Disconnected, self.n);
+    }
+}
+
 /// HTTP/2 flow-control window per stream, in bytes.
 pub const STREAM_WINDOW: u32 = 256 << 10;
 
@@ -201,8 +217,8 @@ impl Learner for LearnerService {
             };
             let n = u64::from(b.count);
             summary.received += n;
-            if !hub.received(b.actor_id, b.seq, n) {
-                hub.dropped(b.actor_id, DropReason::UnknownActor, n);
+            if let Err(why) = hub.received(b.actor_id, b.seq, n) {
+                hub.dropped(b.actor_id, why, n);
                 summary.dropped += n;
                 continue;
             }
@@ -213,7 +229,14 @@ impl Learner for LearnerService {
             match unpack(&b) {
                 Ok(ingress) => {
                     // Waits while the trainer is behind: HTTP/2 flow control
-                    // then holds the actor back, and nothing is lost.
+                    // then holds the actor back, and nothing is lost. If the
+                    // actor's connection dies meanwhile, this future is
+                    // dropped mid-wait: the guard counts the batch then.
+                    let mut pending = Pending {
+                        hub,
+                        actor_id: b.actor_id,
+                        n,
+                    };
                     if let Err(lost) = hub.ingress.send(ingress).await {
                         // The trainer has gone: the run is over.
                         let n = lost.0.transitions.len() as u64;
@@ -222,6 +245,7 @@ impl Learner for LearnerService {
                     } else {
                         summary.inserted += n;
                     }
+                    pending.n = 0;
                 }
                 Err(why) => {
                     tracing::warn!(actor_id = b.actor_id, seq = b.seq, %why, "malformed batch");

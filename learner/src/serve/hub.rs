@@ -20,6 +20,10 @@ pub enum DropReason {
     UnknownActor,
     /// The batch arrived after training ended.
     RunOver,
+    /// A batch with a sequence number already taken (sent twice).
+    Duplicate,
+    /// The actor's connection died while its batch waited for the trainer.
+    Disconnected,
 }
 
 impl DropReason {
@@ -28,6 +32,8 @@ impl DropReason {
             DropReason::Malformed => "malformed",
             DropReason::UnknownActor => "unknown_actor",
             DropReason::RunOver => "run_over",
+            DropReason::Duplicate => "duplicate",
+            DropReason::Disconnected => "disconnected",
         }
     }
 }
@@ -170,20 +176,29 @@ impl Hub {
     }
 
     /// Counts a batch as received and notes a gap in its sequence numbers;
-    /// returns whether its actor registered (if not, the caller drops it).
-    pub fn received(&self, actor_id: u32, seq: u64, n: u64) -> bool {
+    /// `Err` says why the caller must drop it instead of training on it: its
+    /// actor never registered, or its sequence number was taken already (a
+    /// batch sent twice must not be trained on twice).
+    pub fn received(&self, actor_id: u32, seq: u64, n: u64) -> Result<(), DropReason> {
         let mut accounts = self.accounts();
         let a = accounts.entry(actor_id).or_insert_with(|| Account {
             name: "unregistered".into(),
             ..Account::default()
         });
         a.received += n;
+        if !a.registered {
+            return Err(DropReason::UnknownActor);
+        }
+        if seq < a.next_seq {
+            tracing::warn!(actor_id, seq, expected = a.next_seq, "a batch came twice");
+            return Err(DropReason::Duplicate);
+        }
         if seq != a.next_seq {
-            a.lost_batches += seq.saturating_sub(a.next_seq);
+            a.lost_batches += seq - a.next_seq;
             tracing::warn!(actor_id, seq, expected = a.next_seq, "batches went missing");
         }
         a.next_seq = seq + 1;
-        a.registered
+        Ok(())
     }
 
     pub fn dropped(&self, actor_id: u32, reason: DropReason, n: u64) {
@@ -328,17 +343,27 @@ mod tests {
     #[test]
     fn an_unregistered_actor_stays_unregistered_and_gaps_are_counted() {
         let hub = hub();
-        assert!(!hub.received(7, 0, 64), "nobody registered 7");
+        assert_eq!(
+            hub.received(7, 0, 64),
+            Err(DropReason::UnknownActor),
+            "nobody registered 7"
+        );
         assert!(!hub.is_registered(7), "counting it must not register it");
-        assert!(!hub.received(7, 1, 64));
+        assert_eq!(hub.received(7, 1, 64), Err(DropReason::UnknownActor));
         hub.dropped(7, DropReason::UnknownActor, 128);
         let id = hub.register("a", "grpc");
-        assert!(hub.received(id, 0, 10));
-        assert!(hub.received(id, 3, 10), "seq 1 and 2 went missing");
-        hub.inserted(id, 20, 1, 5, 9);
+        assert_eq!(hub.received(id, 0, 10), Ok(()));
+        assert_eq!(hub.received(id, 3, 10), Ok(()), "seq 1 and 2 went missing");
+        // A batch sent again is refused, and the sequence stays where it was.
+        assert_eq!(hub.received(id, 3, 10), Err(DropReason::Duplicate));
+        assert_eq!(hub.received(id, 1, 10), Err(DropReason::Duplicate));
+        hub.dropped(id, DropReason::Duplicate, 20);
+        assert_eq!(hub.received(id, 4, 10), Ok(()));
+        hub.inserted(id, 30, 1, 5, 9);
         let stats = hub.stats();
         let a = stats.actors.iter().find(|a| a.actor_id == id).unwrap();
-        assert_eq!((a.received, a.inserted, a.lost_batches), (20, 20, 2));
+        assert_eq!((a.received, a.inserted, a.lost_batches), (50, 30, 2));
+        assert_eq!(a.dropped["duplicate"], 20);
         assert_eq!((a.staleness_mean, a.staleness_max), (4.0, 4));
         let stranger = stats.actors.iter().find(|a| a.actor_id == 7).unwrap();
         assert_eq!(stranger.received, 128);

@@ -17,6 +17,7 @@ pub struct ShmIngest {
     quit: Arc<AtomicBool>,
     thread: std::thread::JoinHandle<()>,
     prefix: String,
+    root: String,
 }
 
 /// Checks one record and unpacks it; `Err` says what is wrong.
@@ -55,8 +56,8 @@ fn take_record(hub: &Hub, r: &ShmRecord) -> Option<Ingress> {
         r.actor_id,
         u64::from(r.count.min(RECORD_TRANSITIONS as u32)),
     );
-    if !hub.received(id, r.seq, n) {
-        hub.dropped(id, DropReason::UnknownActor, n);
+    if let Err(why) = hub.received(id, r.seq, n) {
+        hub.dropped(id, why, n);
         return None;
     }
     if r.flags & ShmRecord::LAST != 0 {
@@ -77,6 +78,7 @@ impl ShmIngest {
     /// Creates the run's services (cleaning what dead nodes left) and starts
     /// the thread; fails if shared memory cannot be set up.
     pub fn start(hub: Arc<Hub>, names: &ShmNames, actors: usize) -> anyhow::Result<ShmIngest> {
+        shm::prepare_root(&names.root)?;
         let cfg = shm::config(&names.prefix, &names.root)?;
         let quit = Arc::new(AtomicBool::new(false));
         let (ready_tx, ready_rx) = std::sync::mpsc::channel();
@@ -196,6 +198,7 @@ impl ShmIngest {
                 quit,
                 thread,
                 prefix: names.prefix.clone(),
+                root: names.root.clone(),
             }),
             Ok(Err(e)) => Err(anyhow::anyhow!("cannot set up shared memory: {e}")),
             Err(_) => Err(anyhow::anyhow!("the shared-memory thread failed to start")),
@@ -204,10 +207,12 @@ impl ShmIngest {
 
     /// Stops the thread; then removes the 16-byte management file that
     /// iceoryx2 leaves in /dev/shm even after a clean exit (one per prefix,
-    /// and every run has its own prefix, so they would pile up).
+    /// and every run has its own prefix, so they would pile up), and the
+    /// run's root directory with what is left in it.
     pub fn stop(self) {
         self.quit.store(true, Ordering::SeqCst);
         let _ = self.thread.join();
+        let _ = std::fs::remove_dir_all(&self.root);
         if let Ok(dir) = std::fs::read_dir("/dev/shm") {
             for e in dir.flatten() {
                 let name = e.file_name().to_string_lossy().into_owned();

@@ -267,6 +267,32 @@ impl TrainArgs {
 mod tests {
     use super::*;
 
+    /// The run configuration shipped in the Kubernetes ConfigMap loads.
+    #[test]
+    fn the_kubernetes_run_configuration_resolves() {
+        let manifest = include_str!("../../../deploy/k8s/configmap.yaml");
+        let (_, block) = manifest
+            .split_once("train.toml: |\n")
+            .expect("the ConfigMap holds train.toml");
+        let toml: String = block
+            .lines()
+            .take_while(|l| l.starts_with("    ") || l.is_empty())
+            .map(|l| format!("{}\n", l.trim_start()))
+            .collect();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("train.toml");
+        std::fs::write(&path, &toml).unwrap();
+        let c = TrainArgs {
+            preset: "paper".into(),
+            config: Some(path),
+            ..TrainArgs::default()
+        }
+        .resolve()
+        .unwrap_or_else(|e| panic!("{e}:\n{toml}"));
+        assert_eq!((c.actors, c.transport), (0, Transport::Grpc), "{toml}");
+        assert!(c.checkpoint_every > 0, "a killed pod must have a state to resume");
+    }
+
     #[test]
     fn flags_over_file_over_preset() {
         let dir = tempfile::tempdir().unwrap();

@@ -13,7 +13,10 @@
 //! one thread, so that every episode end is a point where the whole state can
 //! be saved: a run stopped there and resumed ends bit-identical to one that
 //! never stopped. Otherwise a resumed run restarts the episodes that were in
-//! progress, and the resume state is saved only when the run stops or ends.
+//! progress. Either way the resume state is saved with every periodic
+//! checkpoint as well as when the run stops or ends, so that a learner that
+//! was killed (`kill -9`, a lost host) continues from its last periodic
+//! checkpoint.
 
 mod config;
 mod remote;
@@ -60,6 +63,15 @@ fn write_checkpoint(
     Ok(())
 }
 
+/// The training knobs one ingest step reads.
+struct Knobs {
+    learning_starts: usize,
+    samples_per_insert: f64,
+    batch_size: usize,
+    publish_every: u64,
+    log_every: u64,
+}
+
 struct Run {
     config: TrainConfig,
     dir: PathBuf,
@@ -89,7 +101,8 @@ impl Run {
             .with_context(|| format!("{}: cannot create the run directory", dir.display()))?;
         write_atomic(&dir.join(CONFIG_FILE), toml::to_string(&config)?.as_bytes())?;
         let init = PaperMlp::init(derive_seed(config.seed, &[0x006e_6574]));
-        let metrics = std::fs::File::create(dir.join(METRICS_FILE))?;
+        let metrics = std::fs::File::create(dir.join(METRICS_FILE))
+            .with_context(|| format!("{}: cannot create", dir.join(METRICS_FILE).display()))?;
         Ok(Run {
             layout: ObsLayout::of_view(config.view),
             dqn: Dqn::new(config.dqn, &init),
@@ -147,6 +160,16 @@ impl Run {
             metrics,
             config,
             dir,
+        })
+    }
+
+    /// Appends one line to `metrics.jsonl`, saying where a failed write went.
+    fn log(&mut self, line: &dyn std::fmt::Display) -> anyhow::Result<()> {
+        writeln!(self.metrics, "{line}").with_context(|| {
+            format!(
+                "{}: cannot write the metrics",
+                self.dir.join(METRICS_FILE).display()
+            )
         })
     }
 
@@ -322,7 +345,14 @@ impl Loop {
         run: &mut Run,
         transitions: &[shared::transition::Transition],
     ) -> anyhow::Result<()> {
-        let c = &run.config;
+        // Copied out: `run` is borrowed mutably below to log.
+        let c = Knobs {
+            learning_starts: run.config.learning_starts,
+            samples_per_insert: run.config.samples_per_insert,
+            batch_size: run.config.batch_size,
+            publish_every: run.config.publish_every,
+            log_every: run.config.log_every,
+        };
         run.counters.env_steps += transitions.len() as u64;
         for t in transitions {
             run.replay.push(*t);
@@ -356,7 +386,7 @@ impl Loop {
                     "updates_per_s": n / secs,
                     "env_steps_per_s": (run.counters.env_steps - self.window_start.1) as f64 / secs,
                 });
-                writeln!(run.metrics, "{line}")?;
+                run.log(&line)?;
                 self.window = (0.0, 0.0, 0);
                 self.window_start = (Instant::now(), run.counters.env_steps);
             }
@@ -552,7 +582,7 @@ fn episode_done(
         "weights_version": report.weights_version,
         "reward": report.reward,
     });
-    writeln!(run.metrics, "{line}")?;
+    run.log(&line)?;
     if recent.len() == 100 {
         recent.pop_front();
     }
@@ -565,9 +595,7 @@ fn episode_done(
     let every = run.config.checkpoint_every;
     if every > 0 && done.is_multiple_of(every) && done < run.config.episodes {
         run.checkpoint(&format!("ep-{done:07}"))?;
-        if run.config.deterministic {
-            run.save_state()?;
-        }
+        run.save_state()?;
     }
     Ok(())
 }

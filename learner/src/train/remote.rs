@@ -8,7 +8,6 @@ use crate::serve::hub::{DropReason, Hub, Ingress, Progress, Published, RunInfo, 
 use crate::supervise::{ActorCommand, Supervisor};
 use anyhow::Context;
 use shared::model::encode;
-use std::io::Write;
 use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
@@ -195,7 +194,7 @@ pub(super) fn with_actor_processes(
     if let Some(mut s) = supervisor.take() {
         s.stop(Duration::from_secs(5));
         for session in s.sessions() {
-            writeln!(run.metrics, "{session}")?;
+            run.log(&session)?;
         }
     }
     // Whatever is left in the queue now will never be trained on. Closed
@@ -208,11 +207,13 @@ pub(super) fn with_actor_processes(
     while let Ok(b) = ingress.try_recv() {
         hub.dropped(b.actor_id, DropReason::RunOver, b.transitions.len() as u64);
     }
-    write_accounting(run, &hub)?;
     let _ = quit_tx.send(true);
     for server in servers {
         let _ = rt.block_on(server);
     }
+    // Only now: a stream handler may still have held a batch it had counted
+    // as received, and counts it as dropped when the closed queue refuses it.
+    write_accounting(run, &hub)?;
     outcome.map(|()| stopped)
 }
 
@@ -243,6 +244,6 @@ fn progress(run: &Run) -> Progress {
 
 fn write_accounting(run: &mut Run, hub: &Hub) -> anyhow::Result<()> {
     let line = crate::serve::hub::accounting_json(&hub.stats());
-    writeln!(run.metrics, "{line}")?;
+    run.log(&line)?;
     Ok(())
 }

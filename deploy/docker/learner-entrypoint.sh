@@ -1,0 +1,21 @@
+#!/bin/sh
+# Starts `sweep learner` on RUN_DIR, continuing the run there if it has a
+# resume state (the pod was restarted, or the node died), and otherwise
+# starting it from the configuration. A run that died before its first
+# periodic checkpoint left nothing to resume from: it is moved aside (kept,
+# for a look) and started again.
+#
+#   sweep-learner-entrypoint RUN_DIR CONFIG [sweep learner flags ...]
+set -eu
+run_dir=$1
+config=$2
+shift 2
+if [ -f "$run_dir/checkpoints/resume.state" ]; then
+    exec sweep learner --resume --run-dir "$run_dir" "$@"
+fi
+if [ -f "$run_dir/config.toml" ]; then
+    aside="$run_dir.unresumable-$(date +%Y%m%dT%H%M%S)"
+    echo "sweep-learner-entrypoint: $run_dir has no resume state; moving it to $aside" >&2
+    mv "$run_dir" "$aside"
+fi
+exec sweep learner --config "$config" --run-dir "$run_dir" "$@"

@@ -1,0 +1,31 @@
+# sweep on Kubernetes: one learner (a StatefulSet with a volume for its run
+# directory), N actors (a Deployment), the run's configuration (a ConfigMap)
+# and the shared token and TLS material (a Secret made from files that
+# deploy/local/make-certs.sh writes into secrets/, which git ignores).
+#
+#   deploy/local/make-certs.sh deploy/k8s/secrets sweep-learner sweep-learner.sweep.svc
+#   kubectl apply -k deploy/k8s
+#   kubectl -n sweep scale deployment/sweep-actors --replicas=16
+apiVersion: kustomize.config.k8s.io/v1beta1
+kind: Kustomization
+namespace: sweep
+labels:
+  - pairs:
+      app.kubernetes.io/part-of: sweep
+resources:
+  - namespace.yaml
+  - configmap.yaml
+  - learner-service.yaml
+  - learner-statefulset.yaml
+  - actors-deployment.yaml
+secretGenerator:
+  - name: sweep-credentials
+    files:
+      - token=secrets/token
+      - tls.crt=secrets/server.pem
+      - tls.key=secrets/server.key
+      - ca.crt=secrets/ca.pem
+images:
+  - name: sweep
+    newName: sweep
+    newTag: latest

@@ -1,0 +1,563 @@
+//! Faults with real processes: an actor killed mid-stream, a learner killed
+//! and resumed, the link between them cut and restored, a run directory that
+//! cannot be written or a disk that fills.
+
+use crate::{Reaped, free_port, path_str, wait};
+use serde_json::Value;
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+fn exe() -> &'static str {
+    env!("CARGO_BIN_EXE_sweep-under-test")
+}
+
+fn metrics(run: &Path) -> Vec<Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect()
+}
+
+fn of_kind<'a>(lines: &'a [Value], k: &str) -> Vec<&'a Value> {
+    lines.iter().filter(|v| v["kind"] == k).collect()
+}
+
+fn episodes_logged(run: &Path) -> usize {
+    of_kind(&metrics(run), "episode").len()
+}
+
+/// Waits until `ready` holds, or panics saying `what` after `limit`.
+fn wait_until(what: &str, limit: Duration, mut ready: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !ready() {
+        assert!(start.elapsed() < limit, "{what}: not within {limit:?}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// Fields of /proc/PID/stat after the command name (field 3 onwards).
+fn proc_stat(pid: u32) -> Option<Vec<String>> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let after = &s[s.rfind(')')? + 2..];
+    Some(after.split_whitespace().map(String::from).collect())
+}
+
+/// The processes whose parent is `pid`.
+fn children(pid: u32) -> Vec<u32> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Some(child) = e.file_name().to_str().and_then(|n| n.parse::<u32>().ok()) else {
+            continue;
+        };
+        if proc_stat(child).is_some_and(|f| f[1] == pid.to_string()) {
+            out.push(child);
+        }
+    }
+    out
+}
+
+/// CPU time (user and system) that `pid` has used, in clock ticks.
+fn cpu_ticks(pid: u32) -> u64 {
+    let f = proc_stat(pid).expect("the process is alive");
+    f[11].parse::<u64>().unwrap() + f[12].parse::<u64>().unwrap()
+}
+
+fn kill9(pid: u32) {
+    let ok = Command::new("kill")
+        .args(["-9", &pid.to_string()])
+        .status()
+        .unwrap()
+        .success();
+    assert!(ok, "kill -9 {pid}");
+}
+
+/// Each account's numbers add up, nothing was malformed or counted twice,
+/// and sessions that ended normally were received in full.
+fn accounts_add_up(lines: &[Value]) -> Vec<Value> {
+    let last = of_kind(lines, "actors")
+        .pop()
+        .expect("an accounting line")
+        .clone();
+    let accounts = last["actors"].as_array().unwrap().clone();
+    for a in &accounts {
+        let dropped = a["dropped"].as_object().unwrap();
+        let dropped_n: u64 = dropped.values().map(|v| v.as_u64().unwrap()).sum();
+        assert_eq!(
+            a["inserted"].as_u64().unwrap() + dropped_n,
+            a["received"].as_u64().unwrap(),
+            "{a}"
+        );
+        for bad in ["malformed", "duplicate", "unknown_actor"] {
+            assert!(!dropped.contains_key(bad), "{bad}: {a}");
+        }
+    }
+    let received: BTreeMap<u64, u64> = accounts
+        .iter()
+        .map(|a| {
+            (
+                a["actor_id"].as_u64().unwrap(),
+                a["received"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    for s in of_kind(lines, "actor_session") {
+        if s["ended"] == "run_over" {
+            let id = s["actor_id"].as_u64().unwrap();
+            assert_eq!(
+                Some(&s["sent_transitions"].as_u64().unwrap()),
+                received.get(&id),
+                "{s}"
+            );
+        }
+    }
+    accounts
+}
+
+/// Every episode index from 0 to `n` - 1 is logged exactly once.
+fn episodes_once(lines: &[Value], n: u64) {
+    let seen: Vec<u64> = of_kind(lines, "episode")
+        .iter()
+        .map(|e| e["episode"].as_u64().unwrap())
+        .collect();
+    let unique: BTreeSet<u64> = seen.iter().copied().collect();
+    assert_eq!(seen.len() as u64, n, "episodes logged");
+    assert_eq!(unique, (0..n).collect(), "each episode once");
+}
+
+fn uid() -> u32 {
+    use std::os::unix::fs::MetadataExt;
+    std::fs::metadata("/proc/self").unwrap().uid()
+}
+
+fn actor_killed_mid_stream(transport: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let log = dir.path().join("learner.log");
+    let mut learner = Reaped::new(
+        Command::new(exe())
+            .args(["train", "--episodes", "120", "--seed", "6", "--actors", "2"])
+            .args(["--transport", transport, "--run-dir", path_str(&run)])
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&log).unwrap())
+            .spawn()
+            .unwrap(),
+    );
+    wait_until("episodes logged", Duration::from_secs(90), || {
+        episodes_logged(&run) >= 8
+    });
+    let actors = children(learner.id());
+    assert_eq!(actors.len(), 2, "two actor processes: {actors:?}");
+    kill9(actors[0]);
+    let status = wait(&mut learner, Duration::from_secs(240));
+    let err = std::fs::read_to_string(&log).unwrap();
+    assert!(status.success(), "{err}");
+    assert!(err.contains("actor process exited; restarting it"), "{err}");
+    let lines = metrics(&run);
+    episodes_once(&lines, 120);
+    let accounts = accounts_add_up(&lines);
+    assert_eq!(accounts.len(), 3, "two actors and the restarted one");
+    let sessions = of_kind(&lines, "actor_session");
+    assert_eq!(
+        sessions.len(),
+        2,
+        "the killed actor said nothing: {sessions:?}"
+    );
+    if transport == "shm" {
+        // What the killed actor left in shared memory is gone with the run.
+        let run_id = sessions[0]["run_id"].as_str().unwrap();
+        let clean: String = run_id
+            .chars()
+            .map(|c| {
+                if c.is_ascii_alphanumeric() || c == '-' {
+                    c
+                } else {
+                    '_'
+                }
+            })
+            .collect();
+        let prefix = format!("sweep_{}_{clean}_", uid());
+        let left: Vec<String> = std::fs::read_dir("/dev/shm")
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.starts_with(&prefix))
+            .collect();
+        assert!(left.is_empty(), "left in /dev/shm: {left:?}");
+        let root = PathBuf::from(format!("/tmp/sweep-iox2-{}/{clean}", uid()));
+        assert!(!root.exists(), "{} is left", root.display());
+    }
+}
+
+#[test]
+fn an_actor_killed_over_shared_memory_is_restarted_and_nothing_is_counted_twice() {
+    actor_killed_mid_stream("shm");
+}
+
+#[test]
+fn an_actor_killed_over_grpc_is_restarted_and_nothing_is_counted_twice() {
+    actor_killed_mid_stream("grpc");
+}
+
+fn actor_sessions(out: &Output) -> Vec<Value> {
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter(|v| v["kind"] == "actor_session")
+        .collect()
+}
+
+#[test]
+fn a_killed_learner_resumes_from_its_last_checkpoint_and_the_actor_rejoins() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let config = dir.path().join("train.toml");
+    std::fs::write(&config, "episodes = 90\nseed = 7\ncheckpoint_every = 15\n").unwrap();
+    let addr = format!("127.0.0.1:{}", free_port());
+    let learner = |extra: &[&str]| {
+        Reaped::new(
+            Command::new(exe())
+                .args(["learner", "--listen", &addr, "--run-dir", path_str(&run)])
+                .args(extra)
+                .env("RUST_LOG", "warn")
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .unwrap(),
+        )
+    };
+    let mut first = learner(&["--config", path_str(&config)]);
+    let mut actor = Reaped::new(
+        Command::new(exe())
+            .args(["actor", "--learner", &format!("http://{addr}")])
+            .args(["--retry-for", "120"])
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    let state = run.join("checkpoints/resume.state");
+    wait_until(
+        "the first periodic checkpoint",
+        Duration::from_secs(120),
+        || state.exists(),
+    );
+    kill9(first.id());
+    let _ = first.wait();
+    assert!(episodes_logged(&run) >= 15);
+
+    // Without a learner the actor waits, backing off: alive, and not spinning.
+    std::thread::sleep(Duration::from_millis(500));
+    let before = cpu_ticks(actor.id());
+    std::thread::sleep(Duration::from_secs(3));
+    assert!(actor.try_wait().unwrap().is_none(), "the actor gave up");
+    let used = cpu_ticks(actor.id()) - before;
+    assert!(
+        used < 50,
+        "the waiting actor used {used} ticks of CPU in 3 s"
+    );
+
+    let mut second = learner(&["--resume"]);
+    let status = wait(&mut second, Duration::from_secs(240));
+    assert!(status.success());
+    let out = actor.output();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let sessions = actor_sessions(&out);
+    let ends: Vec<&str> = sessions
+        .iter()
+        .map(|s| s["ended"].as_str().unwrap())
+        .collect();
+    assert_eq!(ends.first(), Some(&"lost"), "{sessions:?}");
+    assert_eq!(ends.last(), Some(&"run_over"), "{sessions:?}");
+    let lines = metrics(&run);
+    // Episodes logged after the checkpoint were dropped, then run again.
+    episodes_once(&lines, 90);
+    assert!(run.join("checkpoints/final/weights.sweepnet").exists());
+}
+
+/// A network namespace joined to this one by a veth pair; removed on drop.
+struct Netns {
+    name: String,
+    host_if: String,
+    host_ip: String,
+}
+
+fn ip(args: &[&str]) -> Result<(), String> {
+    let out = Command::new("ip")
+        .args(args)
+        .output()
+        .map_err(|e| format!("ip: {e}"))?;
+    if out.status.success() {
+        Ok(())
+    } else {
+        Err(format!(
+            "ip {}: {}",
+            args.join(" "),
+            String::from_utf8_lossy(&out.stderr).trim()
+        ))
+    }
+}
+
+impl Netns {
+    fn create() -> Result<Netns, String> {
+        let tag = std::process::id() % 10_000;
+        let net = std::process::id() % 200 + 20;
+        let ns = Netns {
+            name: format!("sweep-test-{tag}"),
+            host_if: format!("swh{tag}"),
+            host_ip: format!("10.231.{net}.1"),
+        };
+        let peer = format!("swa{tag}");
+        let actor_ip = format!("10.231.{net}.2/30");
+        ip(&["netns", "add", &ns.name])?;
+        ip(&[
+            "link",
+            "add",
+            &ns.host_if,
+            "type",
+            "veth",
+            "peer",
+            "name",
+            &peer,
+        ])?;
+        ip(&["link", "set", &peer, "netns", &ns.name])?;
+        ip(&[
+            "addr",
+            "add",
+            &format!("{}/30", ns.host_ip),
+            "dev",
+            &ns.host_if,
+        ])?;
+        ip(&["link", "set", &ns.host_if, "up"])?;
+        ip(&[
+            "netns", "exec", &ns.name, "ip", "addr", "add", &actor_ip, "dev", &peer,
+        ])?;
+        ip(&["netns", "exec", &ns.name, "ip", "link", "set", &peer, "up"])?;
+        ip(&["netns", "exec", &ns.name, "ip", "link", "set", "lo", "up"])?;
+        Ok(ns)
+    }
+
+    fn link(&self, up: bool) {
+        ip(&["link", "set", &self.host_if, if up { "up" } else { "down" }]).unwrap();
+    }
+}
+
+impl Drop for Netns {
+    fn drop(&mut self) {
+        let _ = ip(&["link", "del", &self.host_if]);
+        let _ = ip(&["netns", "del", &self.name]);
+    }
+}
+
+#[test]
+fn actors_in_their_own_network_namespace_reconnect_after_the_link_comes_back() {
+    let ns = match Netns::create() {
+        Ok(ns) => ns,
+        Err(why) => {
+            eprintln!("SKIPPED: cannot create a network namespace here: {why}");
+            return;
+        }
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let addr = format!("{}:{}", ns.host_ip, free_port());
+    let mut learner = Reaped::new(
+        Command::new(exe())
+            .args(["learner", "--listen", &addr, "--insecure"])
+            .args([
+                "--episodes",
+                "60",
+                "--seed",
+                "8",
+                "--run-dir",
+                path_str(&run),
+            ])
+            .env("RUST_LOG", "error")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let actor = Reaped::new(
+        Command::new("ip")
+            .args(["netns", "exec", &ns.name, exe(), "actor"])
+            .args(["--learner", &format!("http://{addr}"), "--retry-for", "120"])
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    wait_until(
+        "episodes over the veth link",
+        Duration::from_secs(90),
+        || episodes_logged(&run) >= 3,
+    );
+    ns.link(false);
+    let cut_at = episodes_logged(&run);
+    // Longer than the keepalive (5 s ping, 5 s timeout) on both ends.
+    std::thread::sleep(Duration::from_secs(14));
+    assert!(
+        episodes_logged(&run) <= cut_at + 8,
+        "episodes kept arriving with the link down (only those in flight may)"
+    );
+    ns.link(true);
+    let status = wait(&mut learner, Duration::from_secs(240));
+    assert!(status.success());
+    let out = actor.output();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let ends: Vec<String> = actor_sessions(&out)
+        .iter()
+        .map(|s| s["ended"].as_str().unwrap().to_string())
+        .collect();
+    assert!(ends.len() >= 2 && ends[0] == "lost", "{ends:?}");
+    assert_eq!(
+        ends.last().map(String::as_str),
+        Some("run_over"),
+        "{ends:?}"
+    );
+    let lines = metrics(&run);
+    episodes_once(&lines, 60);
+    accounts_add_up(&lines);
+}
+
+#[test]
+fn a_run_directory_that_cannot_be_created_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("a-file");
+    std::fs::write(&file, "").unwrap();
+    let run = file.join("run");
+    let out = crate::sweep(&[
+        "train",
+        "--episodes",
+        "4",
+        "--transport",
+        "thread",
+        "--actors",
+        "1",
+        "--run-dir",
+        path_str(&run),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(74), "{err}");
+    assert!(
+        err.contains(&format!(
+            "{}: cannot create the run directory",
+            run.display()
+        )),
+        "{err}"
+    );
+}
+
+/// A small tmpfs mounted for the test; unmounted on drop.
+struct Tmpfs(PathBuf);
+
+impl Tmpfs {
+    fn mount(at: PathBuf, size: &str) -> Result<Tmpfs, String> {
+        std::fs::create_dir_all(&at).map_err(|e| e.to_string())?;
+        let out = Command::new("mount")
+            .args([
+                "-t",
+                "tmpfs",
+                "-o",
+                &format!("size={size}"),
+                "tmpfs",
+                path_str(&at),
+            ])
+            .output()
+            .map_err(|e| format!("mount: {e}"))?;
+        if !out.status.success() {
+            return Err(String::from_utf8_lossy(&out.stderr).trim().to_string());
+        }
+        Ok(Tmpfs(at))
+    }
+}
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg(&self.0).status();
+    }
+}
+
+#[test]
+fn a_full_disk_stops_training_with_a_clear_error_and_earlier_checkpoints_intact() {
+    let dir = tempfile::tempdir().unwrap();
+    // Room for the configuration, the metrics and the small checkpoints, but
+    // not for the resume state (the replay buffer) at the periodic checkpoint.
+    let disk = match Tmpfs::mount(dir.path().join("disk"), "1m") {
+        Ok(d) => d,
+        Err(why) => {
+            eprintln!("SKIPPED: cannot mount a small tmpfs here: {why}");
+            return;
+        }
+    };
+    let config = dir.path().join("train.toml");
+    std::fs::write(
+        &config,
+        "episodes = 40\nseed = 9\ncheckpoint_every = 10\nreplay_capacity = 50000\n",
+    )
+    .unwrap();
+    let run = disk.0.join("run");
+    let out = crate::sweep(&[
+        "train",
+        "--transport",
+        "thread",
+        "--actors",
+        "1",
+        "--config",
+        path_str(&config),
+        "--run-dir",
+        path_str(&run),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(74), "{err}");
+    assert!(err.contains("No space left on device"), "{err}");
+    assert!(
+        err.contains(&path_str(&run).to_string()),
+        "names the file: {err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+    // The checkpoints written before the disk filled still load and act.
+    for name in ["initial", "ep-0000010"] {
+        let ckpt = run.join("checkpoints").join(name);
+        let table = crate::sweep_ok(&[
+            "eval",
+            "--agent",
+            &format!("dqn:{}", ckpt.display()),
+            "--rooms",
+            "generated:2@1",
+        ]);
+        assert!(table.contains("coverage"), "{table}");
+    }
+    // No half-written temporary files are left behind.
+    let stray: Vec<_> = walk(&run)
+        .into_iter()
+        .filter(|p| p.file_name().unwrap().to_string_lossy().contains(".tmp"))
+        .collect();
+    assert!(stray.is_empty(), "{stray:?}");
+}
+
+fn walk(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap().flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        } else {
+            out.push(p);
+        }
+    }
+    out
+}
