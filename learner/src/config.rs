@@ -86,4 +86,40 @@ mod tests {
             "{e}"
         );
     }
+
+    use proptest::prelude::*;
+
+    /// A valid saved configuration, to mutate.
+    fn saved() -> String {
+        toml::to_string(&crate::train::TrainConfig::paper()).unwrap()
+    }
+
+    proptest! {
+        /// Whatever a config file holds, loading it answers; an error that
+        /// has a place names a line and column inside the text.
+        #[test]
+        fn any_config_text_loads_or_is_located(
+            cut in any::<prop::sample::Index>(),
+            junk in "\\PC{0,12}",
+            arbitrary in "\\PC{0,120}",
+        ) {
+            let good = saved();
+            let mut at = cut.index(good.len());
+            while !good.is_char_boundary(at) {
+                at -= 1;
+            }
+            let spliced = format!("{}{junk}{}", &good[..at], &good[at..]);
+            for text in [spliced, arbitrary, good[..at].to_string()] {
+                match parse_toml::<crate::train::TrainConfig>(&text, "c.toml") {
+                    Ok(_) => {}
+                    Err(ConfigError::Parse { line, col, path, .. }) => {
+                        prop_assert_eq!(path, "c.toml");
+                        prop_assert!(line >= 1 && line <= text.lines().count().max(1) + 1);
+                        prop_assert!(col >= 1);
+                    }
+                    Err(e) => prop_assert!(e.to_string().contains("c.toml"), "{}", e),
+                }
+            }
+        }
+    }
 }

@@ -19,6 +19,12 @@ pub struct StatusArgs {
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// A file holding the learner's shared token [default: the SWEEP_TOKEN variable].
+    #[arg(long)]
+    pub token_file: Option<std::path::PathBuf>,
+    /// For an https:// learner: the PEM of the CA that signed its certificate.
+    #[arg(long)]
+    pub tls_ca: Option<std::path::PathBuf>,
 }
 
 fn table(s: &v1::StatsResponse) -> String {
@@ -62,6 +68,7 @@ fn table(s: &v1::StatsResponse) -> String {
 }
 
 pub fn run(args: &StatusArgs) -> anyhow::Result<()> {
+    actor::credentials::set(args.token_file.as_deref(), args.tls_ca.as_deref())?;
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;

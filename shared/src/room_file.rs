@@ -253,4 +253,34 @@ mod tests {
         }
         assert_eq!(checked, 7);
     }
+
+    use proptest::prelude::*;
+
+    proptest! {
+        /// Any text is a room or an error that points inside the text.
+        #[test]
+        fn arbitrary_text_is_a_room_or_a_located_error(text in "[#.^>v<; \\nx\\r]{0,200}|\\PC{0,80}") {
+            match parse(&text, "f.room") {
+                Ok(room) => {
+                    let again = to_text(&room, &[]);
+                    prop_assert_eq!(parse(&again, "g.room").unwrap(), room);
+                }
+                Err(e) => {
+                    prop_assert!(e.to_string().starts_with("f.room"));
+                    if let Some((line, col)) = e.at {
+                        prop_assert!(line >= 1 && col >= 1);
+                        prop_assert!(line <= text.split('\n').count() + 1, "{} in {:?}", e, text);
+                    }
+                }
+            }
+        }
+
+        /// Every generated room round-trips through the file format.
+        #[test]
+        fn generated_rooms_round_trip(seed in any::<u64>(), index in 0u64..1000) {
+            let room = crate::generator::generate(seed, index).room;
+            let text = to_text(&room, &["generated".into()]);
+            prop_assert_eq!(parse(&text, "gen.room").unwrap(), room);
+        }
+    }
 }

@@ -240,4 +240,69 @@ mod tests {
         b[172..176].copy_from_slice(&f32::INFINITY.to_le_bytes());
         assert!(err(&b).contains("reward is inf"));
     }
+
+    fn any_transition() -> impl Strategy<Value = Transition> {
+        let window = proptest::collection::vec(-1i8..=2, WINDOW_CELLS);
+        (
+            window.clone(),
+            window,
+            0u8..3,
+            0u8..4,
+            0.0f32..=1.0,
+            0.0f32..=1.0,
+            -1.0f32..=1.0,
+        )
+            .prop_map(
+                |(w, nw, action, flags, time, next_time, reward)| Transition {
+                    window: w.try_into().unwrap(),
+                    next_window: nw.try_into().unwrap(),
+                    action,
+                    flags,
+                    time,
+                    next_time,
+                    reward,
+                },
+            )
+    }
+
+    use proptest::prelude::*;
+
+    proptest! {
+        /// Whatever arrives, the decoder answers; what it accepts is valid.
+        #[test]
+        fn arbitrary_bytes_are_refused_or_valid(bytes in proptest::collection::vec(any::<u8>(), 0..4 * PACKED_SIZE)) {
+            let mut out = Vec::new();
+            if Transition::unpack_all(&bytes, &mut out).is_ok() {
+                prop_assert_eq!(out.len(), bytes.len() / PACKED_SIZE);
+                for (i, t) in out.iter().enumerate() {
+                    prop_assert!(t.check(i).is_ok());
+                }
+            }
+        }
+
+        /// Valid transitions survive the wire; one flipped byte is either
+        /// refused or decodes to a transition that is still valid.
+        #[test]
+        fn packing_round_trips_and_corruption_never_yields_garbage(
+            ts in proptest::collection::vec(any_transition(), 1..4),
+            at in any::<prop::sample::Index>(),
+            flip in 1u8..=255,
+        ) {
+            let mut bytes = Vec::new();
+            for t in &ts {
+                t.pack_into(&mut bytes);
+            }
+            let mut back = Vec::new();
+            Transition::unpack_all(&bytes, &mut back).unwrap();
+            prop_assert_eq!(&back, &ts);
+            let i = at.index(bytes.len());
+            bytes[i] ^= flip;
+            let mut out = Vec::new();
+            if Transition::unpack_all(&bytes, &mut out).is_ok() {
+                for (k, t) in out.iter().enumerate() {
+                    prop_assert!(t.check(k).is_ok());
+                }
+            }
+        }
+    }
 }

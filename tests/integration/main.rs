@@ -4,6 +4,7 @@ mod actors;
 mod campaign;
 mod eval;
 mod faults;
+mod learner_rpc;
 mod pictures;
 mod policy;
 mod security;

@@ -75,7 +75,22 @@ impl SecurityArgs {
                         reason: e.to_string(),
                     })
                 };
-                Some(ServerTlsConfig::new().identity(Identity::from_pem(read(cert)?, read(key)?)))
+                let config =
+                    ServerTlsConfig::new().identity(Identity::from_pem(read(cert)?, read(key)?));
+                // Checked now, so that a bad file stops the server before it
+                // says it is serving, and the message names the files.
+                tonic::transport::Server::builder()
+                    .tls_config(config.clone())
+                    .map_err(|e| {
+                        let why = std::error::Error::source(&e)
+                            .map_or_else(|| e.to_string(), ToString::to_string);
+                        ConfigError::Value(format!(
+                            "--tls-cert {} with --tls-key {}: {why}",
+                            cert.display(),
+                            key.display()
+                        ))
+                    })?;
+                Some(config)
             }
             (None, None) => None,
             _ => {
@@ -182,6 +197,27 @@ mod tests {
                 .to_string()
                 .contains("go together")
         );
+    }
+
+    #[test]
+    fn a_bad_certificate_or_key_is_refused_naming_the_files() {
+        let dir = tempfile::tempdir().unwrap();
+        let junk = dir.path().join("junk.pem");
+        std::fs::write(&junk, "not a PEM file\n").unwrap();
+        let args = SecurityArgs {
+            tls_cert: Some(junk.clone()),
+            tls_key: Some(junk.clone()),
+            ..Default::default()
+        };
+        let e = args.resolve("127.0.0.1:1").unwrap_err().to_string();
+        assert!(e.contains("junk.pem") && e.contains("--tls-key"), "{e}");
+        let missing = SecurityArgs {
+            tls_cert: Some(dir.path().join("nope.pem")),
+            tls_key: Some(junk),
+            ..Default::default()
+        };
+        let e = missing.resolve("127.0.0.1:1").unwrap_err().to_string();
+        assert!(e.contains("nope.pem"), "{e}");
     }
 
     #[test]

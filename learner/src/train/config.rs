@@ -290,7 +290,10 @@ mod tests {
         .resolve()
         .unwrap_or_else(|e| panic!("{e}:\n{toml}"));
         assert_eq!((c.actors, c.transport), (0, Transport::Grpc), "{toml}");
-        assert!(c.checkpoint_every > 0, "a killed pod must have a state to resume");
+        assert!(
+            c.checkpoint_every > 0,
+            "a killed pod must have a state to resume"
+        );
     }
 
     #[test]

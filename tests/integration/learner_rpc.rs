@@ -1,0 +1,138 @@
+//! The learner's own RPCs refuse and count bad input: malformed transition
+//! batches (cells, NaN, action index, layout version, count), batches sent
+//! twice, batches from strangers; good batches around them still count.
+
+use crate::{Reaped, free_port, path_str};
+use proto::v1;
+use shared::transition::{LAYOUT_VERSION, PACKED_SIZE, Transition};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+const N: u32 = 32;
+
+fn good() -> Transition {
+    Transition {
+        window: [0; 81],
+        next_window: [0; 81],
+        action: 1,
+        flags: 0,
+        time: 0.25,
+        next_time: 0.26,
+        reward: 1.0,
+    }
+}
+
+fn batch(
+    actor_id: u32,
+    seq: u64,
+    damage: impl Fn(&mut Vec<u8>, &mut v1::TransitionBatch),
+) -> v1::TransitionBatch {
+    let mut bytes = Vec::new();
+    for _ in 0..N {
+        good().pack_into(&mut bytes);
+    }
+    let mut b = v1::TransitionBatch {
+        actor_id,
+        seq,
+        layout_version: LAYOUT_VERSION,
+        count: N,
+        transitions: Default::default(),
+        weights_version: 0,
+        episodes: vec![],
+    };
+    damage(&mut bytes, &mut b);
+    b.transitions = bytes.into();
+    b
+}
+
+#[test]
+fn malformed_duplicate_and_stranger_batches_are_counted_and_train_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let addr = format!("127.0.0.1:{}", free_port());
+    let _learner = Reaped::new(
+        Command::new(env!("CARGO_BIN_EXE_sweep-under-test"))
+            .args(["learner", "--listen", &addr, "--episodes", "1000"])
+            .args(["--run-dir", path_str(&dir.path().join("run"))])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let reg = actor::link::Registration {
+            run_id: String::new(),
+            name: "prober".into(),
+            transport: "grpc",
+            view: None,
+            envs: None,
+            max_steps: None,
+        };
+        let url = format!("http://{addr}");
+        let (mut client, r) = actor::link::register(&url, &reg, Duration::from_secs(30), &|| false)
+            .await
+            .unwrap();
+        let id = r.actor_id;
+        let batches = vec![
+            batch(id, 0, |_, _| {}),
+            batch(id, 1, |bytes, _| bytes[PACKED_SIZE + 3] = 7),
+            batch(id, 2, |bytes, _| {
+                bytes[172..176].copy_from_slice(&f32::NAN.to_le_bytes())
+            }),
+            batch(id, 3, |bytes, _| bytes[162] = 3),
+            batch(id, 4, |_, b| b.layout_version = LAYOUT_VERSION + 1),
+            batch(id, 5, |_, b| b.count = N + 1),
+            batch(id, 6, |_, _| {}),
+            // Sent again: must not be trained on twice.
+            batch(id, 6, |_, _| {}),
+            batch(id + 1000, 0, |_, _| {}),
+            batch(id, 7, |_, _| {}),
+        ];
+        let summary = client
+            .stream_transitions(tokio_stream::iter(batches))
+            .await
+            .unwrap()
+            .into_inner();
+        let n = u64::from(N);
+        assert_eq!(summary.received, 10 * n + 1, "{summary:?}");
+        assert_eq!(summary.inserted, 3 * n, "{summary:?}");
+
+        // The learner's books say why, per actor, and it still serves.
+        let start = Instant::now();
+        let account = loop {
+            let stats = client
+                .stats(v1::StatsRequest {})
+                .await
+                .unwrap()
+                .into_inner();
+            let a = stats
+                .actors
+                .iter()
+                .find(|a| a.actor_id == id)
+                .unwrap()
+                .clone();
+            if a.inserted == 3 * n || start.elapsed() > Duration::from_secs(20) {
+                let stranger = stats
+                    .actors
+                    .iter()
+                    .find(|a| a.actor_id == id + 1000)
+                    .cloned();
+                break (a, stranger);
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        };
+        let (a, stranger) = account;
+        assert_eq!(a.inserted, 3 * n, "{a:?}");
+        assert_eq!(a.dropped.get("malformed"), Some(&(4 * n + n + 1)), "{a:?}");
+        assert_eq!(a.dropped.get("duplicate"), Some(&n), "{a:?}");
+        assert_eq!(a.received, 9 * n + 1, "{a:?}");
+        let stranger = stranger.expect("the stranger's batch is on the books");
+        assert_eq!(stranger.dropped.get("unknown_actor"), Some(&n));
+        assert_eq!(stranger.inserted, 0);
+        let again = actor::link::register(&url, &reg, Duration::from_secs(5), &|| false).await;
+        assert!(again.is_ok(), "the learner serves on after bad input");
+    });
+}
