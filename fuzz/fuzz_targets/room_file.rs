@@ -9,6 +9,9 @@ fuzz_target!(|data: &[u8]| {
     };
     if let Ok(room) = shared::room_file::parse(text, "fuzz.room") {
         let again = shared::room_file::to_text(&room, &[]);
-        assert_eq!(shared::room_file::parse(&again, "again.room").unwrap(), room);
+        assert_eq!(
+            shared::room_file::parse(&again, "again.room").unwrap(),
+            room
+        );
     }
 });
