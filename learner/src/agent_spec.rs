@@ -27,12 +27,10 @@ pub enum AgentSpecError {
     Unknown(String),
     #[error("{path}: cannot read the checkpoint: {reason}")]
     Read { path: String, reason: String },
-    #[error("{path}: {source}")]
-    Weights {
-        path: String,
-        #[source]
-        source: WeightsError,
-    },
+    // The decode error is in the message, not a `source`: `{:#}` would
+    // print it twice.
+    #[error("{path}: {error}")]
+    Weights { path: String, error: WeightsError },
 }
 
 impl AgentSpec {
@@ -56,9 +54,9 @@ impl AgentSpec {
             path: file.display().to_string(),
             reason: e.to_string(),
         })?;
-        let (header, net) = decode(&bytes).map_err(|source| AgentSpecError::Weights {
+        let (header, net) = decode(&bytes).map_err(|error| AgentSpecError::Weights {
             path: file.display().to_string(),
-            source,
+            error,
         })?;
         Ok(AgentSpec::Dqn {
             path: path.to_path_buf(),

@@ -80,6 +80,9 @@ fn exit_code(err: &anyhow::Error) -> u8 {
         {
             return EXIT_DATA;
         }
+        if cause.downcast_ref::<crate::train::StateError>().is_some() {
+            return EXIT_DATA;
+        }
         if cause.downcast_ref::<ConfigError>().is_some() {
             return EXIT_USAGE;
         }

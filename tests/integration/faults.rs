@@ -561,3 +561,59 @@ fn walk(dir: &Path) -> Vec<PathBuf> {
     }
     out
 }
+
+#[test]
+fn a_corrupted_checkpoint_or_resume_state_is_refused_by_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    crate::sweep_ok(&[
+        "train",
+        "--episodes",
+        "3",
+        "--deterministic",
+        "--stop-after",
+        "2",
+        "--run-dir",
+        path_str(&run),
+    ]);
+    let flip = |p: &Path| {
+        let mut b = std::fs::read(p).unwrap();
+        let at = b.len() / 2;
+        b[at] ^= 0x10;
+        std::fs::write(p, b).unwrap();
+    };
+    let weights = run.join("checkpoints/initial/weights.sweepnet");
+    flip(&weights);
+    let out = crate::sweep(&[
+        "eval",
+        "--agent",
+        &format!("dqn:{}", weights.display()),
+        "--rooms",
+        "generated:2@1",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(65), "{err}");
+    assert!(
+        err.contains(&format!(
+            "{}: corrupted weights: checksum",
+            weights.display()
+        )),
+        "{err}"
+    );
+    assert_eq!(err.matches("checksum").count(), 1, "said once: {err}");
+    let state = run.join("checkpoints/resume.state");
+    let before = std::fs::read(run.join("metrics.jsonl")).unwrap();
+    flip(&state);
+    let out = crate::sweep(&["train", "--resume", "--run-dir", path_str(&run)]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(65), "{err}");
+    assert!(
+        err.contains(&format!("{}: the run state is damaged", state.display())),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read(run.join("metrics.jsonl")).unwrap(),
+        before,
+        "a refused resume changes nothing"
+    );
+}
