@@ -116,7 +116,7 @@ impl SecurityArgs {
                         missing.join(" and ")
                     )));
                 }
-                tracing::warn!(%listen, "serving beyond loopback without {} (--insecure)", missing.join(" and "));
+                // Printed, not logged: RUST_LOG=error must not hide it.
                 eprintln!(
                     "warning: serving {listen} without {} (--insecure): anyone who can reach it can use it",
                     missing.join(" and ")
