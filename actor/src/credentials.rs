@@ -69,7 +69,12 @@ pub fn set(token_file: Option<&Path>, ca_file: Option<&Path>) -> Result<(), Cred
 
 fn token() -> Option<&'static Arc<str>> {
     TOKEN
-        .get_or_init(|| read_token(None).ok().flatten())
+        .get_or_init(|| {
+            read_token(None).unwrap_or_else(|e| {
+                tracing::warn!("{TOKEN_ENV} is not used: {e}");
+                None
+            })
+        })
         .as_ref()
 }
 

@@ -112,6 +112,9 @@ pub async fn register(
     let endpoint = endpoint(addr)?;
     let start = Instant::now();
     let mut delay = Duration::from_millis(100);
+    // Quiet while a learner starts; then say why, now and then, so that a
+    // wrong address or a certificate mismatch does not wait in silence.
+    let mut warn_at = Duration::from_secs(5);
     loop {
         let last = match endpoint.connect().await {
             Ok(channel) => {
@@ -142,7 +145,12 @@ pub async fn register(
                 last,
             });
         }
-        tracing::debug!(%addr, %last, ?delay, "learner not reachable, retrying");
+        if start.elapsed() >= warn_at {
+            tracing::warn!(%addr, %last, "learner not reachable yet; still trying");
+            warn_at = start.elapsed() + Duration::from_secs(60);
+        } else {
+            tracing::debug!(%addr, %last, ?delay, "learner not reachable, retrying");
+        }
         tokio::time::sleep(delay).await;
         delay = (delay * 2).min(Duration::from_secs(2));
     }

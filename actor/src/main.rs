@@ -19,6 +19,7 @@ fn main() -> ExitCode {
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .try_init();
     let stop = actor::process::stop_signals(&cli.args);
     match actor::process::run(&cli.args, &stop) {

@@ -1,7 +1,9 @@
 #!/bin/sh
 # Starts `sweep learner` on RUN_DIR, continuing the run there if it has a
 # resume state (the pod was restarted, or the node died), and otherwise
-# starting it from the configuration. A run that died before its first
+# starting it from the configuration; a finished run's final policy is
+# served instead (`sweep serve`, same flags). The flags must be ones that
+# `learner` and `serve` share: --listen, --tls-cert, --tls-key, --token-file. A run that died before its first
 # periodic checkpoint left nothing to resume from: it is moved aside (kept,
 # for a look) and started again.
 #
@@ -10,6 +12,12 @@ set -eu
 run_dir=$1
 config=$2
 shift 2
+if [ -d "$run_dir/checkpoints/final" ]; then
+    # The run is over. Rather than train again (or crash-loop under a
+    # StatefulSet), serve its final policy on the same address and TLS.
+    echo "sweep-learner-entrypoint: $run_dir is finished; serving checkpoints/final" >&2
+    exec sweep serve --checkpoint "$run_dir/checkpoints/final" "$@"
+fi
 if [ -f "$run_dir/checkpoints/resume.state" ]; then
     exec sweep learner --resume --run-dir "$run_dir" "$@"
 fi

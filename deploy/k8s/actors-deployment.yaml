@@ -26,7 +26,7 @@ spec:
           image: sweep
           args:
             - actor
-            - --learner=https://sweep-learner-0.sweep-learner:50051
+            - --learner=https://sweep-learner:50051
             - --transport=grpc
             - --tls-ca=/etc/sweep/credentials/ca.crt
             - --token-file=/etc/sweep/credentials/token

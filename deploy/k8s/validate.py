@@ -114,7 +114,9 @@ def main():
                 fail(where, f"serviceName {owner['spec']['serviceName']}: no such Service")
             if any(labels.get(k) != v for k, v in svc["spec"]["selector"].items()):
                 fail(where, f"Service {svc['metadata']['name']} does not select this pod")
-            learner_host = f"{owner['metadata']['name']}-0.{svc['metadata']['name']}"
+            # The headless Service resolves to the one learner pod; its name
+            # is what the certificate names (kustomization.yaml).
+            learner_host = svc["metadata"]["name"]
 
     for where, owner, template in pod_specs(docs):
         for c in template["spec"]["containers"]:
@@ -122,8 +124,12 @@ def main():
                 if a.startswith("--learner="):
                     url = a.partition("=")[2]
                     if f"//{learner_host}:" not in url:
-                        fail(where, f"{a}: the learner pod is {learner_host}")
+                        fail(where, f"{a}: the learner's Service is {learner_host}")
 
+    text = (HERE / "kustomization.yaml").read_text()
+    made = [l for l in text.splitlines() if "make-certs.sh" in l]
+    if not any(f" {learner_host} " in l + " " for l in made):
+        fail("kustomization.yaml", f"the make-certs.sh line must name {learner_host}, which actors dial")
     print(f"deploy/k8s: {len(docs)} resources and the Secret valid against Kubernetes {version}; references agree")
 
 

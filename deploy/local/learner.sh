@@ -1,13 +1,15 @@
 #!/usr/bin/env bash
 # Runs a learner for actors on other hosts: listening on ADDR with TLS and a
-# shared token from CERT_DIR (made once by make-certs.sh), continuing RUN_DIR
-# if it holds a run that can be resumed.
+# shared token from CERT_DIR (made once by make-certs.sh). If RUN_DIR holds a
+# run with a resume state, it continues it (the extra flags are then ignored:
+# a resumed run keeps its configuration); a run that left no resume state is
+# moved aside and started again; otherwise a new run starts with the flags.
 #
 #   deploy/local/make-certs.sh certs learner.example 10.0.0.5
-#   deploy/local/learner.sh 0.0.0.0:50051 certs runs/big [sweep learner flags ...]
+#   deploy/local/learner.sh 0.0.0.0:50051 certs runs/big [flags for a new run ...]
 set -euo pipefail
 if [ $# -lt 3 ]; then
-    echo "usage: $0 ADDR CERT_DIR RUN_DIR [sweep learner flags ...]" >&2
+    echo "usage: $0 ADDR CERT_DIR RUN_DIR [sweep learner flags for a new run ...]" >&2
     exit 64
 fi
 addr=$1
@@ -19,6 +21,12 @@ sweep=${SWEEP:-$(command -v sweep || echo "$here/target/release/sweep")}
 [ -x "$sweep" ] || { echo "$0: no sweep binary at $sweep (cargo build --release first)" >&2; exit 69; }
 tls=(--listen "$addr" --tls-cert "$certs/server.pem" --tls-key "$certs/server.key" --token-file "$certs/token")
 if [ -f "$run_dir/checkpoints/resume.state" ]; then
-    exec "$sweep" learner --resume --run-dir "$run_dir" "${tls[@]}" "$@"
+    [ $# -eq 0 ] || echo "$0: resuming $run_dir with its saved configuration; ignoring: $*" >&2
+    exec "$sweep" learner --resume --run-dir "$run_dir" "${tls[@]}"
+fi
+if [ -f "$run_dir/config.toml" ]; then
+    aside="$run_dir.unresumable-$(date +%Y%m%dT%H%M%S)"
+    echo "$0: $run_dir has no resume state; moving it to $aside" >&2
+    mv "$run_dir" "$aside"
 fi
 exec "$sweep" learner --run-dir "$run_dir" "${tls[@]}" "$@"

@@ -15,7 +15,7 @@ sweep=${SWEEP:-$here/target/release/sweep}
 mkdir -p "$(dirname "$run_dir")"
 log=$(dirname "$run_dir")/soak.log
 # Episodes enough never to finish: the run is stopped by time.
-RUST_LOG=warn "$sweep" train --preset paper --episodes 100000000 --actors "$actors" \
+NO_COLOR=1 RUST_LOG=warn "$sweep" train --preset paper --episodes 100000000 --actors "$actors" \
     --transport "$transport" --run-dir "$run_dir" 2>"$log" &
 pid=$!
 peak=0
@@ -45,7 +45,7 @@ for a in acc:
     for k, v in a["dropped"].items():
         dropped[k] = dropped.get(k, 0) + v
 logged = open(log).read().splitlines()
-bad = [l for l in logged if " ERROR " in l or " WARN " in l or "panicked" in l]
+bad = [l for l in logged if " ERROR " in l or " WARN " in l or "warning:" in l or "error:" in l or "panicked" in l]
 secs = max(float(elapsed), 1.0)
 print(f"soak: {actors} actor processes over {transport} for {elapsed} s (at most {seen} running at once)")
 print(f"  learner peak RSS: {int(peak_kib) / 1024:.0f} MiB")

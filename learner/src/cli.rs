@@ -56,6 +56,8 @@ fn init_logging() {
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        // Colour codes only for a person at a terminal, not in log files.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .try_init();
 }
 
@@ -103,10 +105,27 @@ fn exit_code(err: &anyhow::Error) -> u8 {
             None => {}
         }
     }
-    if err
-        .chain()
-        .any(|c| c.downcast_ref::<std::io::Error>().is_some())
-    {
+    // A file that could not be written or read, not any I/O error (a busy
+    // port or a refused connection is not EX_IOERR).
+    use std::io::ErrorKind as K;
+    let file_error = |k: K| {
+        matches!(
+            k,
+            K::StorageFull
+                | K::QuotaExceeded
+                | K::ReadOnlyFilesystem
+                | K::NotADirectory
+                | K::IsADirectory
+                | K::PermissionDenied
+                | K::FileTooLarge
+                | K::WriteZero
+                | K::DirectoryNotEmpty
+        )
+    };
+    if err.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|e| file_error(e.kind()))
+    }) {
         return EXIT_IO;
     }
     1

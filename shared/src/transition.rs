@@ -280,13 +280,21 @@ mod tests {
             }
         }
 
-        /// Valid transitions survive the wire; one flipped byte is either
-        /// refused or decodes to a transition that is still valid.
+        /// Valid transitions survive the wire; an out-of-range value in
+        /// any field of any record is refused, naming the record and field.
         #[test]
-        fn packing_round_trips_and_corruption_never_yields_garbage(
+        fn packing_round_trips_and_every_bad_field_is_refused_by_name(
             ts in proptest::collection::vec(any_transition(), 1..4),
-            at in any::<prop::sample::Index>(),
-            flip in 1u8..=255,
+            which in any::<prop::sample::Index>(),
+            field in 0usize..6,
+            cell in 0usize..WINDOW_CELLS,
+            bad_cell in prop_oneof![-128i8..=-2, 3i8..=127],
+            bad_action in 3u8..=255,
+            bad_flags in 4u8..=255,
+            bad_float in prop_oneof![
+                Just(f32::NAN), Just(f32::INFINITY), Just(f32::NEG_INFINITY),
+                1.0001f32..1e30, -1e30f32..-0.0001,
+            ],
         ) {
             let mut bytes = Vec::new();
             for t in &ts {
@@ -295,14 +303,24 @@ mod tests {
             let mut back = Vec::new();
             Transition::unpack_all(&bytes, &mut back).unwrap();
             prop_assert_eq!(&back, &ts);
-            let i = at.index(bytes.len());
-            bytes[i] ^= flip;
-            let mut out = Vec::new();
-            if Transition::unpack_all(&bytes, &mut out).is_ok() {
-                for (k, t) in out.iter().enumerate() {
-                    prop_assert!(t.check(k).is_ok());
+            let k = which.index(ts.len());
+            let at = k * PACKED_SIZE;
+            let name = match field {
+                0 => { bytes[at + cell] = bad_cell as u8; "window" }
+                1 => { bytes[at + WINDOW_CELLS + cell] = bad_cell as u8; "next_window" }
+                2 => { bytes[at + 162] = bad_action; "action" }
+                3 => { bytes[at + 163] = bad_flags; "flags" }
+                4 => { bytes[at + 164..at + 168].copy_from_slice(&bad_float.to_le_bytes()); "time" }
+                _ => {
+                    // Any finite reward is allowed; only NaN and inf are not.
+                    let v = if bad_float.is_finite() { f32::NAN } else { bad_float };
+                    bytes[at + 172..at + 176].copy_from_slice(&v.to_le_bytes());
+                    "reward"
                 }
-            }
+            };
+            let e = Transition::unpack_all(&bytes, &mut Vec::new()).unwrap_err().to_string();
+            let expected = format!("transition {k}: {name} is ");
+            prop_assert!(e.starts_with(&expected), "{}", e);
         }
     }
 }

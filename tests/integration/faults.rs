@@ -2,7 +2,7 @@
 //! and resumed, the link between them cut and restored, a run directory that
 //! cannot be written or a disk that fills.
 
-use crate::{Reaped, free_port, path_str, wait};
+use crate::{Reaped, path_str, wait};
 use serde_json::Value;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -216,7 +216,7 @@ fn a_killed_learner_resumes_from_its_last_checkpoint_and_the_actor_rejoins() {
     let run = dir.path().join("run");
     let config = dir.path().join("train.toml");
     std::fs::write(&config, "episodes = 90\nseed = 7\ncheckpoint_every = 15\n").unwrap();
-    let addr = format!("127.0.0.1:{}", free_port());
+    let addr = format!("127.0.0.1:{}", crate::stable_port());
     let learner = |extra: &[&str]| {
         Reaped::new(
             Command::new(exe())
@@ -254,7 +254,14 @@ fn a_killed_learner_resumes_from_its_last_checkpoint_and_the_actor_rejoins() {
     std::thread::sleep(Duration::from_millis(500));
     let before = cpu_ticks(actor.id());
     std::thread::sleep(Duration::from_secs(3));
-    assert!(actor.try_wait().unwrap().is_none(), "the actor gave up");
+    if actor.try_wait().unwrap().is_some() {
+        let out = actor.output();
+        panic!(
+            "the actor gave up: {}\n{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
     let used = cpu_ticks(actor.id()) - before;
     assert!(
         used < 50,
@@ -317,6 +324,7 @@ impl Netns {
         };
         let peer = format!("swa{tag}");
         let actor_ip = format!("10.231.{net}.2/30");
+        // `ns` is dropped on any failure below, removing what was made.
         ip(&["netns", "add", &ns.name])?;
         ip(&[
             "link",
@@ -368,7 +376,7 @@ fn actors_in_their_own_network_namespace_reconnect_after_the_link_comes_back() {
     };
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let addr = format!("{}:{}", ns.host_ip, free_port());
+    let addr = format!("{}:{}", ns.host_ip, crate::stable_port());
     let mut learner = Reaped::new(
         Command::new(exe())
             .args(["learner", "--listen", &addr, "--insecure"])
@@ -403,7 +411,7 @@ fn actors_in_their_own_network_namespace_reconnect_after_the_link_comes_back() {
     );
     ns.link(false);
     let cut_at = episodes_logged(&run);
-    // Longer than the keepalive (5 s ping, 5 s timeout) on both ends.
+    // Longer than the actor's keepalive (5 s ping, 5 s timeout).
     std::thread::sleep(Duration::from_secs(14));
     assert!(
         episodes_logged(&run) <= cut_at + 8,

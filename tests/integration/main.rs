@@ -58,6 +58,20 @@ pub fn free_port() -> u16 {
         .port()
 }
 
+/// A free port below the ephemeral range, for a server that is killed and
+/// started again on the same port: meanwhile no other test's `free_port`
+/// (the kernel picks from the ephemeral range) can take it.
+pub fn stable_port() -> u16 {
+    static NEXT: std::sync::atomic::AtomicU16 = std::sync::atomic::AtomicU16::new(0);
+    let base = 20_000 + (std::process::id() % 500) as u16 * 16;
+    loop {
+        let port = base + NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed) % 8000;
+        if std::net::TcpListener::bind(("0.0.0.0", port)).is_ok() {
+            return port;
+        }
+    }
+}
+
 /// Waits for `child` to exit, killing it (and failing) after `limit`.
 pub fn wait(child: &mut std::process::Child, limit: Duration) -> std::process::ExitStatus {
     let start = Instant::now();

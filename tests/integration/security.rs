@@ -273,6 +273,13 @@ fn tls_and_the_token_guard_serve_and_training() {
         "{}",
         String::from_utf8_lossy(&joined.stderr)
     );
+    // It got in and trained the run: over TLS, with the token.
+    let sent: u64 = String::from_utf8_lossy(&joined.stdout)
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter_map(|v| v["sent_transitions"].as_u64())
+        .sum();
+    assert!(sent > 0, "the outside actor sent nothing");
     let status = wait(&mut learner, Duration::from_secs(120));
     assert!(status.success());
     let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();

@@ -161,6 +161,8 @@ fn load(
         seed: 0,
         spin: false,
         json: false,
+        token_file: None,
+        tls_ca: None,
     };
     tokio::runtime::Builder::new_current_thread()
         .enable_all()

@@ -27,6 +27,20 @@ struct Pending<'a> {
     n: u64,
 }
 
+/// The actor a transition stream belongs to, once its first batch named it.
+struct Connected<'a> {
+    hub: &'a Hub,
+    id: Option<u32>,
+}
+
+impl Drop for Connected<'_> {
+    fn drop(&mut self) {
+        if let Some(id) = self.id {
+            self.hub.set_connected(id, false);
+        }
+    }
+}
+
 impl Drop for Pending<'_> {
     fn drop(&mut self) {
         self.hub
@@ -208,7 +222,9 @@ impl Learner for LearnerService {
         let mut stream = request.into_inner();
         let hub = &self.hub;
         let mut summary = v1::StreamSummary::default();
-        let mut actor = None;
+        // Marks the actor disconnected however the stream ends, also when
+        // its connection dies and this future is dropped mid-wait.
+        let mut actor = Connected { hub, id: None };
         let result = loop {
             let b = match stream.message().await {
                 Ok(Some(b)) => b,
@@ -222,8 +238,8 @@ impl Learner for LearnerService {
                 summary.dropped += n;
                 continue;
             }
-            if actor.is_none() {
-                actor = Some(b.actor_id);
+            if actor.id.is_none() {
+                actor.id = Some(b.actor_id);
                 hub.set_connected(b.actor_id, true);
             }
             match unpack(&b) {
@@ -254,9 +270,7 @@ impl Learner for LearnerService {
                 }
             }
         };
-        if let Some(id) = actor {
-            hub.set_connected(id, false);
-        }
+        drop(actor);
         result.map(|()| Response::new(summary))
     }
 

@@ -197,7 +197,7 @@ impl Hub {
             a.lost_batches += seq - a.next_seq;
             tracing::warn!(actor_id, seq, expected = a.next_seq, "batches went missing");
         }
-        a.next_seq = seq + 1;
+        a.next_seq = seq.saturating_add(1);
         Ok(())
     }
 

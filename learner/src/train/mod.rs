@@ -174,9 +174,11 @@ impl Run {
     }
 
     fn save_state(&mut self) -> anyhow::Result<()> {
-        self.metrics.flush()?;
-        self.metrics.sync_all()?;
-        self.counters.metrics_len = self.metrics.metadata()?.len();
+        let metrics = self.dir.join(METRICS_FILE);
+        let cannot = || format!("{}: cannot write the metrics", metrics.display());
+        self.metrics.flush().with_context(cannot)?;
+        self.metrics.sync_all().with_context(cannot)?;
+        self.counters.metrics_len = self.metrics.metadata().with_context(cannot)?.len();
         let (rollout_rng, rollout_episodes) = self.rollout.save();
         let state = StateRef {
             counters: self.counters,

@@ -191,10 +191,16 @@ pub(super) fn with_actor_processes(
             hub.dropped(b.actor_id, DropReason::RunOver, b.transitions.len() as u64);
         }
     }
+    // From here on every step runs whatever failed before (a full disk
+    // must not leave shared memory or servers behind); the first error is
+    // the one reported.
+    let mut logged: anyhow::Result<()> = Ok(());
     if let Some(mut s) = supervisor.take() {
         s.stop(Duration::from_secs(5));
         for session in s.sessions() {
-            run.log(&session)?;
+            if logged.is_ok() {
+                logged = run.log(&session);
+            }
         }
     }
     // Whatever is left in the queue now will never be trained on. Closed
@@ -213,8 +219,10 @@ pub(super) fn with_actor_processes(
     }
     // Only now: a stream handler may still have held a batch it had counted
     // as received, and counts it as dropped when the closed queue refuses it.
-    write_accounting(run, &hub)?;
-    outcome.map(|()| stopped)
+    if logged.is_ok() {
+        logged = write_accounting(run, &hub);
+    }
+    outcome.and(logged).map(|()| stopped)
 }
 
 /// Inserts one batch (the loop stops taking batches once the run is over).
