@@ -146,6 +146,28 @@ fn private_dir(dir: &std::path::Path) -> Result<(), ShmError> {
     Ok(())
 }
 
+/// Makes the run's iceoryx2 files in /dev/shm owner-only. iceoryx2 creates
+/// its data segments 0600 already, but its small node-id counters
+/// (`…global_mgmt`) world-writable (0666); they hold no data, but another user
+/// could disturb the run's id allocation through them.
+pub fn tighten(prefix: &str) {
+    use std::os::unix::fs::PermissionsExt;
+    let Ok(dir) = std::fs::read_dir("/dev/shm") else {
+        return;
+    };
+    for e in dir.flatten() {
+        let name = e.file_name();
+        if !name.to_string_lossy().starts_with(prefix) {
+            continue;
+        }
+        if let Ok(meta) = e.metadata()
+            && meta.permissions().mode() & 0o077 != 0
+        {
+            let _ = std::fs::set_permissions(e.path(), std::fs::Permissions::from_mode(0o600));
+        }
+    }
+}
+
 /// Prepares a run's iceoryx2 root (see [`root_for`]) and the per-user
 /// directory above it, both private to this user.
 pub fn prepare_root(root: &str) -> Result<(), ShmError> {
@@ -358,6 +380,7 @@ impl ShmSink {
     ) -> Result<ShmSink, ShmError> {
         let cfg = config(&r.shm_prefix, &r.shm_root)?;
         let node = node(&cfg, &format!("actor-{}", r.actor_id))?;
+        tighten(&r.shm_prefix);
         // Actors open what the learner created; their own limits are minimal.
         let services = Services::open(
             &node,

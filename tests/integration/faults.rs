@@ -132,6 +132,56 @@ fn uid() -> u32 {
     std::fs::metadata("/proc/self").unwrap().uid()
 }
 
+fn shm_names(run_id: &str) -> (String, PathBuf) {
+    let clean: String = run_id
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    (
+        format!("sweep_{}_{clean}_", uid()),
+        PathBuf::from(format!("/tmp/sweep-iox2-{}/{clean}", uid())),
+    )
+}
+
+fn shm_files(prefix: &str) -> Vec<PathBuf> {
+    std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(prefix))
+        .map(|e| e.path())
+        .collect()
+}
+
+/// While a run is on: its shared memory and its iceoryx2 root are this
+/// user's alone (the learner's log names the run).
+fn shared_memory_is_private(log: &str) {
+    use std::os::unix::fs::PermissionsExt;
+    let run_id = log
+        .split("(run ")
+        .nth(1)
+        .and_then(|r| r.split(')').next())
+        .expect("the learner names its run");
+    let (prefix, root) = shm_names(run_id);
+    let files = shm_files(&prefix);
+    assert!(!files.is_empty(), "no shared memory under {prefix}");
+    let user = root.parent().unwrap().to_path_buf();
+    for f in files.iter().chain([&root, &user]) {
+        let mode = std::fs::metadata(f).unwrap().permissions().mode() & 0o777;
+        assert_eq!(
+            mode & 0o077,
+            0,
+            "{} is open to others: {mode:o}",
+            f.display()
+        );
+    }
+}
+
 fn actor_killed_mid_stream(transport: &str) {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
@@ -151,6 +201,9 @@ fn actor_killed_mid_stream(transport: &str) {
     });
     let actors = children(learner.id());
     assert_eq!(actors.len(), 2, "two actor processes: {actors:?}");
+    if transport == "shm" {
+        shared_memory_is_private(&std::fs::read_to_string(&log).unwrap());
+    }
     kill9(actors[0]);
     let status = wait(&mut learner, Duration::from_secs(240));
     let err = std::fs::read_to_string(&log).unwrap();
@@ -168,26 +221,9 @@ fn actor_killed_mid_stream(transport: &str) {
     );
     if transport == "shm" {
         // What the killed actor left in shared memory is gone with the run.
-        let run_id = sessions[0]["run_id"].as_str().unwrap();
-        let clean: String = run_id
-            .chars()
-            .map(|c| {
-                if c.is_ascii_alphanumeric() || c == '-' {
-                    c
-                } else {
-                    '_'
-                }
-            })
-            .collect();
-        let prefix = format!("sweep_{}_{clean}_", uid());
-        let left: Vec<String> = std::fs::read_dir("/dev/shm")
-            .unwrap()
-            .flatten()
-            .map(|e| e.file_name().to_string_lossy().into_owned())
-            .filter(|n| n.starts_with(&prefix))
-            .collect();
+        let (prefix, root) = shm_names(sessions[0]["run_id"].as_str().unwrap());
+        let left = shm_files(&prefix);
         assert!(left.is_empty(), "left in /dev/shm: {left:?}");
-        let root = PathBuf::from(format!("/tmp/sweep-iox2-{}/{clean}", uid()));
         assert!(!root.exists(), "{} is left", root.display());
     }
 }

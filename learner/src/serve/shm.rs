@@ -83,12 +83,14 @@ impl ShmIngest {
         let quit = Arc::new(AtomicBool::new(false));
         let (ready_tx, ready_rx) = std::sync::mpsc::channel();
         let root = names.root.clone();
+        let prefix = names.prefix.clone();
         let q = quit.clone();
         let thread = std::thread::Builder::new()
             .name("shm-ingest".into())
             .spawn(move || {
                 let setup = (|| -> Result<_, shm::ShmError> {
                     let node = shm::node(&cfg, "learner")?;
+                    shm::tighten(&prefix);
                     node.try_cleanup_dead_nodes();
                     let limits = Limits::for_actors(actors.max(1));
                     let services = Services::open(&node, &root, limits)?;
@@ -189,6 +191,8 @@ impl ShmIngest {
                     }
                     if last_cleanup.elapsed() > Duration::from_secs(1) {
                         node.try_cleanup_dead_nodes();
+                        // Restarted actors' nodes make new files.
+                        shm::tighten(&prefix);
                         last_cleanup = Instant::now();
                     }
                 }
