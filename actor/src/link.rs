@@ -126,7 +126,9 @@ pub async fn register(
                     .await
                 {
                     Ok(r) => return Ok((client, r.into_inner())),
-                    Err(s) if s.code() == tonic::Code::Unavailable => s.message().to_string(),
+                    // A connection that breaks mid-call (a learner dying as
+                    // it accepted us) is not a refusal: retry.
+                    Err(s) if retryable(s.code()) => s.message().to_string(),
                     Err(s) => {
                         return Err(LinkError::Refused {
                             addr: addr.into(),
@@ -154,6 +156,22 @@ pub async fn register(
         tokio::time::sleep(delay).await;
         delay = (delay * 2).min(Duration::from_secs(2));
     }
+}
+
+/// Codes that say "not now" rather than "not you": the learner is starting,
+/// going away, or the connection broke (tonic reports a transport failure
+/// during a call as Unknown). A deliberate refusal (a setting that differs,
+/// a missing token, not a learner at all) has a code of its own.
+fn retryable(code: tonic::Code) -> bool {
+    use tonic::Code;
+    matches!(
+        code,
+        Code::Unavailable
+            | Code::Unknown
+            | Code::Cancelled
+            | Code::DeadlineExceeded
+            | Code::Aborted
+    )
 }
 
 fn source_chain(e: &dyn std::error::Error) -> String {
@@ -297,6 +315,22 @@ mod tests {
             epsilon,
             weights: encode(&net, ObsLayout::Egocentric9, version).into(),
             run_over,
+        }
+    }
+
+    #[test]
+    fn broken_connections_are_retried_and_refusals_are_not() {
+        use tonic::Code;
+        for c in [Code::Unavailable, Code::Unknown, Code::Cancelled] {
+            assert!(retryable(c), "{c:?}");
+        }
+        for c in [
+            Code::FailedPrecondition,
+            Code::InvalidArgument,
+            Code::Unauthenticated,
+            Code::Unimplemented,
+        ] {
+            assert!(!retryable(c), "{c:?}");
         }
     }
 
