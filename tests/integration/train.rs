@@ -46,6 +46,30 @@ fn a_short_run_learns_to_cover() {
         after > before + 10.0,
         "greedy coverage {before:.1} % -> {after:.1} %"
     );
+    // Every checkpoint was validated; `best` is the one that scored highest,
+    // and re-evaluating it on its validation rooms gives its score.
+    let validations: Vec<serde_json::Value> = metrics
+        .lines()
+        .filter(|l| l.contains("\"kind\":\"validation\""))
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let names: Vec<&str> = validations
+        .iter()
+        .map(|v| v["checkpoint"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["initial", "e1", "e2", "e3", "e4", "e5", "final"]);
+    let top = validations
+        .iter()
+        .map(|v| v["coverage"].as_f64().unwrap())
+        .fold(f64::MIN, f64::max);
+    let note: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run.join("checkpoints/best/checkpoint.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(note["validation_coverage"].as_f64(), Some(top), "{note}");
+    let rooms = note["validation_rooms"].as_str().unwrap();
+    let again = coverage(&run.join("checkpoints/best"), rooms);
+    assert!((again - top * 100.0).abs() < 1e-6, "{again} vs {top}");
 }
 
 #[test]

@@ -112,6 +112,11 @@ pub struct TrainConfig {
     pub checkpoint_every: u64,
     /// Loss and speed are logged every this many updates.
     pub log_every: u64,
+    /// Generated rooms every checkpoint is evaluated on greedily, the best
+    /// kept as `checkpoints/best` (0: no validation). Their seed is the
+    /// run's own, apart from training's and from `generated:N@SEED` sets.
+    #[serde(default = "default_validation_rooms")]
+    pub validation_rooms: usize,
     pub epsilon: Sinusoidal,
     pub dqn: DqnConfig,
 }
@@ -140,6 +145,7 @@ impl TrainConfig {
             publish_every: 10,
             checkpoint_every: 1_000,
             log_every: 1_000,
+            validation_rooms: default_validation_rooms(),
             epsilon: Sinusoidal::default(),
             dqn: DqnConfig::default(),
         }
@@ -175,6 +181,12 @@ impl TrainConfig {
     }
 }
 
+/// Validation rooms of a run unless configured: enough to rank checkpoints
+/// (a standard error of about 1.5 points of coverage), cheap beside training.
+fn default_validation_rooms() -> usize {
+    100
+}
+
 /// A `--config` file: any subset of the fields.
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -194,6 +206,7 @@ struct TrainFile {
     publish_every: Option<u64>,
     checkpoint_every: Option<u64>,
     log_every: Option<u64>,
+    validation_rooms: Option<usize>,
     epsilon: Option<Sinusoidal>,
     dqn: Option<DqnConfig>,
 }
@@ -223,6 +236,7 @@ impl TrainArgs {
                 publish_every,
                 checkpoint_every,
                 log_every,
+                validation_rooms,
                 epsilon,
                 dqn
             );

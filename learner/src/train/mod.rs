@@ -21,6 +21,7 @@
 mod config;
 mod remote;
 mod state;
+mod validate;
 
 pub use config::{TrainArgs, TrainConfig, Transport, default_actors};
 pub use state::{Counters, RunState, StateError, StateRef};
@@ -84,6 +85,7 @@ struct Run {
     published_version: u64,
     counters: Counters,
     metrics: std::fs::File,
+    validation: validate::Validation,
 }
 
 impl Run {
@@ -118,6 +120,11 @@ impl Run {
                 metrics_len: 0,
             },
             metrics,
+            validation: validate::Validation::new(
+                config.seed,
+                config.validation_rooms,
+                config.max_steps,
+            ),
             config,
             dir,
         })
@@ -158,6 +165,15 @@ impl Run {
             published_version: s.published_version,
             counters: s.counters,
             metrics,
+            validation: {
+                let mut v = validate::Validation::new(
+                    config.seed,
+                    config.validation_rooms,
+                    config.max_steps,
+                );
+                v.best = best_so_far(&dir);
+                v
+            },
             config,
             dir,
         })
@@ -207,6 +223,52 @@ impl Run {
         format!("{}-{:08x}", self.config.preset, hash as u32)
     }
 
+    /// Writes checkpoint `name`, then scores it on the validation rooms and
+    /// keeps it as `best` if it beats every earlier one.
+    fn checkpoint_validated(&mut self, name: &str) -> anyhow::Result<()> {
+        self.checkpoint(name)?;
+        if self.config.validation_rooms == 0 {
+            return Ok(());
+        }
+        let net = Arc::new(self.dqn.params());
+        let threads = crate::eval::default_threads();
+        let score = self.validation.score(&net, self.config.view, threads);
+        let best = self.validation.improves(score);
+        let line = json!({
+            "kind": "validation",
+            "checkpoint": name,
+            "episode": self.counters.episodes,
+            "updates": self.dqn.updates(),
+            "coverage": score.coverage,
+            "collisions": score.collisions,
+            "best": best,
+        });
+        self.log(&line)?;
+        if best {
+            let note = json!({
+                "name": "best",
+                "from": name,
+                "episode": self.counters.episodes,
+                "updates": self.dqn.updates(),
+                "validation_coverage": score.coverage,
+                "validation_collisions": score.collisions,
+                "validation_rooms": format!(
+                    "generated:{}@{}",
+                    self.config.validation_rooms,
+                    self.validation.rooms_seed()
+                ),
+            });
+            write_checkpoint(
+                &self.dir.join("checkpoints").join("best"),
+                &net,
+                self.layout,
+                self.dqn.updates(),
+                &note,
+            )?;
+        }
+        Ok(())
+    }
+
     fn checkpoint(&self, name: &str) -> anyhow::Result<()> {
         let net = self.dqn.params();
         let note = json!({
@@ -224,6 +286,12 @@ impl Run {
             &note,
         )
     }
+}
+
+/// The validation coverage of a run's `checkpoints/best`, if it has one.
+fn best_so_far(dir: &Path) -> Option<f64> {
+    let text = std::fs::read_to_string(dir.join("checkpoints/best/checkpoint.json")).ok()?;
+    serde_json::from_str::<serde_json::Value>(&text).ok()?["validation_coverage"].as_f64()
 }
 
 /// `BASE/PRESET`, or the first of `BASE/PRESET-2`, `-3`, … that holds no run:
@@ -285,9 +353,9 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
             ))
             .into());
         }
-        let run = Run::fresh(config, dir)?;
+        let mut run = Run::fresh(config, dir)?;
         // The untrained network, for comparison with what training made of it.
-        run.checkpoint("initial")?;
+        run.checkpoint_validated("initial")?;
         run
     };
     let stop = crate::signals::stop_flag();
@@ -305,7 +373,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
             run.dir.display()
         );
     } else {
-        run.checkpoint("final")?;
+        run.checkpoint_validated("final")?;
         eprintln!(
             "trained {} episodes ({} updates); checkpoints in {}",
             run.counters.episodes,
@@ -592,11 +660,11 @@ fn episode_done(
     run.counters.episodes += 1;
     let done = run.counters.episodes;
     if let Some(k) = troughs.iter().position(|&t| t + 1 == done) {
-        run.checkpoint(&format!("e{}", k + 1))?;
+        run.checkpoint_validated(&format!("e{}", k + 1))?;
     }
     let every = run.config.checkpoint_every;
     if every > 0 && done.is_multiple_of(every) && done < run.config.episodes {
-        run.checkpoint(&format!("ep-{done:07}"))?;
+        run.checkpoint_validated(&format!("ep-{done:07}"))?;
         run.save_state()?;
     }
     Ok(())
