@@ -196,6 +196,15 @@ impl ShmIngest {
                         last_cleanup = Instant::now();
                     }
                 }
+                // Records that arrived after the last round are counted
+                // (received, then dropped: the run is over), so that every
+                // record an actor sent is on the books.
+                while let Ok(Some(sample)) = subscriber.receive() {
+                    if let Some(ingress) = take_record(&hub, sample.payload()) {
+                        let n = ingress.transitions.len() as u64;
+                        hub.dropped(ingress.actor_id, DropReason::RunOver, n);
+                    }
+                }
             })?;
         match ready_rx.recv() {
             Ok(Ok(())) => Ok(ShmIngest {
