@@ -6,6 +6,24 @@ use std::path::Path;
 use std::sync::{Arc, OnceLock};
 use thiserror::Error;
 
+/// The flags of every sweep client (actors, `status`, `load-test`).
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ClientArgs {
+    /// A file holding the server's shared token [default: the SWEEP_TOKEN variable].
+    #[arg(long)]
+    pub token_file: Option<std::path::PathBuf>,
+    /// For an https:// server: the PEM of the CA that signed its certificate.
+    #[arg(long)]
+    pub tls_ca: Option<std::path::PathBuf>,
+}
+
+impl ClientArgs {
+    /// Sets this process's credentials from the flags (see [`set`]).
+    pub fn apply(&self) -> Result<(), CredentialsError> {
+        set(self.token_file.as_deref(), self.tls_ca.as_deref())
+    }
+}
+
 /// The environment variable that can hold the shared token.
 pub const TOKEN_ENV: &str = "SWEEP_TOKEN";
 

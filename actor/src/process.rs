@@ -55,12 +55,8 @@ pub struct ActorArgs {
     /// Keep trying to reach a missing learner this long, in seconds.
     #[arg(long, default_value_t = 300)]
     pub retry_for: u64,
-    /// A file holding the learner's shared token [default: the SWEEP_TOKEN variable].
-    #[arg(long)]
-    pub token_file: Option<std::path::PathBuf>,
-    /// For an https:// learner: the PEM of the CA that signed its certificate.
-    #[arg(long)]
-    pub tls_ca: Option<std::path::PathBuf>,
+    #[command(flatten)]
+    pub credentials: crate::credentials::ClientArgs,
     /// Stop when stdin closes (set by the learner for the actors it starts,
     /// so that none outlives it).
     #[arg(long, hide = true)]
@@ -134,7 +130,7 @@ enum Ended {
 /// Runs the actor until the run is over or `stop` is set; reconnects when
 /// the learner goes away, and gives up after `--retry-for` without one.
 pub fn run(args: &ActorArgs, stop: &Arc<AtomicBool>) -> Result<(), ActorError> {
-    crate::credentials::set(args.token_file.as_deref(), args.tls_ca.as_deref())?;
+    args.credentials.apply()?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
         .thread_name("actor-io")

@@ -55,12 +55,8 @@ pub struct LoadArgs {
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
-    /// A file holding the server's shared token [default: the SWEEP_TOKEN variable].
-    #[arg(long)]
-    pub token_file: Option<std::path::PathBuf>,
-    /// For an https:// server: the PEM of the CA that signed its certificate.
-    #[arg(long)]
-    pub tls_ca: Option<std::path::PathBuf>,
+    #[command(flatten)]
+    pub credentials: actor::credentials::ClientArgs,
 }
 
 /// What a load test measured.
@@ -247,7 +243,7 @@ pub async fn measure(args: &LoadArgs) -> anyhow::Result<LoadReport> {
 
 /// `sweep load-test`.
 pub fn run(args: &LoadArgs) -> anyhow::Result<()> {
-    actor::credentials::set(args.token_file.as_deref(), args.tls_ca.as_deref())?;
+    args.credentials.apply()?;
     let threads = args
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));

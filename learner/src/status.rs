@@ -19,12 +19,8 @@ pub struct StatusArgs {
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
-    /// A file holding the learner's shared token [default: the SWEEP_TOKEN variable].
-    #[arg(long)]
-    pub token_file: Option<std::path::PathBuf>,
-    /// For an https:// learner: the PEM of the CA that signed its certificate.
-    #[arg(long)]
-    pub tls_ca: Option<std::path::PathBuf>,
+    #[command(flatten)]
+    pub credentials: actor::credentials::ClientArgs,
 }
 
 fn table(s: &v1::StatsResponse) -> String {
@@ -68,7 +64,7 @@ fn table(s: &v1::StatsResponse) -> String {
 }
 
 pub fn run(args: &StatusArgs) -> anyhow::Result<()> {
-    actor::credentials::set(args.token_file.as_deref(), args.tls_ca.as_deref())?;
+    args.credentials.apply()?;
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;

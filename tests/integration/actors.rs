@@ -1,24 +1,11 @@
 //! Actor processes feeding one learner over shared memory and gRPC: every
 //! transition is accounted for, weights reach the actors, and training works.
 
-use crate::{coverage, free_port, path_str, sweep_ok, wait};
+use crate::{coverage, free_port, metrics, of_kind as kind, path_str, sweep_ok, wait};
 use serde_json::Value;
 use std::collections::BTreeMap;
-use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Duration;
-
-fn metrics(run: &Path) -> Vec<Value> {
-    std::fs::read_to_string(run.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
-}
-
-fn kind<'a>(lines: &'a [Value], k: &str) -> Vec<&'a Value> {
-    lines.iter().filter(|v| v["kind"] == k).collect()
-}
 
 /// Checks the learner's final accounting against what each actor says it sent.
 fn every_transition_is_accounted_for(lines: &[Value], transport: &str, actors: usize) {

@@ -2,7 +2,7 @@
 //! and resumed, the link between them cut and restored, a run directory that
 //! cannot be written or a disk that fills.
 
-use crate::{Reaped, path_str, wait};
+use crate::{Reaped, metrics, of_kind, path_str, wait};
 use serde_json::Value;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -13,20 +13,13 @@ fn exe() -> &'static str {
     env!("CARGO_BIN_EXE_sweep-under-test")
 }
 
-fn metrics(run: &Path) -> Vec<Value> {
+/// Episodes logged so far by a running learner (a last line may be half-written).
+fn episodes_logged(run: &Path) -> usize {
     std::fs::read_to_string(run.join("metrics.jsonl"))
         .unwrap_or_default()
         .lines()
-        .filter_map(|l| serde_json::from_str(l).ok())
-        .collect()
-}
-
-fn of_kind<'a>(lines: &'a [Value], k: &str) -> Vec<&'a Value> {
-    lines.iter().filter(|v| v["kind"] == k).collect()
-}
-
-fn episodes_logged(run: &Path) -> usize {
-    of_kind(&metrics(run), "episode").len()
+        .filter(|l| l.contains("\"kind\":\"episode\""))
+        .count()
 }
 
 /// Waits until `ready` holds, or panics saying `what` after `limit`.
@@ -127,25 +120,12 @@ fn episodes_once(lines: &[Value], n: u64) {
     assert_eq!(unique, (0..n).collect(), "each episode once");
 }
 
-fn uid() -> u32 {
-    use std::os::unix::fs::MetadataExt;
-    std::fs::metadata("/proc/self").unwrap().uid()
-}
-
+/// The run's iceoryx2 prefix and root, as the learner names them.
 fn shm_names(run_id: &str) -> (String, PathBuf) {
-    let clean: String = run_id
-        .chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() || c == '-' {
-                c
-            } else {
-                '_'
-            }
-        })
-        .collect();
+    let root = actor::shm::root_for(run_id);
     (
-        format!("sweep_{}_{clean}_", uid()),
-        PathBuf::from(format!("/tmp/sweep-iox2-{}/{clean}", uid())),
+        actor::shm::prefix_for(run_id),
+        PathBuf::from(root.trim_end_matches('/')),
     )
 }
 

@@ -49,6 +49,20 @@ pub fn path_str(p: &Path) -> &str {
     p.to_str().expect("a UTF-8 temp path")
 }
 
+/// The lines of a finished run's `metrics.jsonl`.
+pub fn metrics(run: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+/// The lines of one kind (`episode`, `actors`, `actor_session`, …).
+pub fn of_kind<'a>(lines: &'a [serde_json::Value], k: &str) -> Vec<&'a serde_json::Value> {
+    lines.iter().filter(|v| v["kind"] == k).collect()
+}
+
 /// A port nobody listens on now.
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")

@@ -161,8 +161,7 @@ fn load(
         seed: 0,
         spin: false,
         json: false,
-        token_file: None,
-        tls_ca: None,
+        credentials: Default::default(),
     };
     tokio::runtime::Builder::new_current_thread()
         .enable_all()

@@ -1,7 +1,7 @@
 //! `sweep serve`: the Policy service for a checkpoint, reloaded when the
 //! checkpoint file is replaced, until SIGINT or SIGTERM.
 
-use super::grpc::{builder, health_and_reflection, incoming};
+use super::grpc::{health_and_reflection, incoming, secured};
 use super::live::watch_checkpoint;
 use super::policy::{Limits, MAX_BATCH, PolicyService};
 use crate::config::{ConfigError, load_toml};
@@ -207,11 +207,7 @@ async fn serve(c: ServeConfig, security: super::security::Security) -> anyhow::R
             s.view.name()
         );
     }
-    let auth = super::security::Auth::new(security.token.clone());
-    let mut server = builder();
-    if let Some(tls) = security.tls {
-        server = server.tls_config(tls)?;
-    }
+    let (mut server, auth) = secured(security)?;
     let server = server
         .add_service(health)
         .add_service(InterceptedService::new(reflection, auth.clone()))

@@ -343,6 +343,19 @@ pub fn incoming(
     })
 }
 
+/// [`builder`] with the TLS `security` asks for, and the token check to
+/// wrap every service but health in.
+pub fn secured(
+    security: super::security::Security,
+) -> Result<(tonic::transport::Server, super::security::Auth), tonic::transport::Error> {
+    let auth = super::security::Auth::new(security.token);
+    let server = match security.tls {
+        Some(tls) => builder().tls_config(tls)?,
+        None => builder(),
+    };
+    Ok((server, auth))
+}
+
 /// A server with the settings every sweep server shares.
 pub fn builder() -> tonic::transport::Server {
     tonic::transport::Server::builder()
@@ -402,11 +415,7 @@ pub async fn serve(
         v1::policy_server::PolicyServer::<super::policy::PolicyService>::NAME,
     ])
     .await;
-    let auth = super::security::Auth::new(security.token.clone());
-    let mut server = builder();
-    if let Some(tls) = security.tls {
-        server = server.tls_config(tls)?;
-    }
+    let (mut server, auth) = secured(security)?;
     server
         .add_service(health)
         .add_service(InterceptedService::new(reflection, auth.clone()))

@@ -226,11 +226,11 @@ impl Run {
     /// Writes checkpoint `name`, then scores it on the validation rooms and
     /// keeps it as `best` if it beats every earlier one.
     fn checkpoint_validated(&mut self, name: &str) -> anyhow::Result<()> {
-        self.checkpoint(name)?;
+        let net = Arc::new(self.dqn.params());
+        self.checkpoint(name, &net)?;
         if self.config.validation_rooms == 0 {
             return Ok(());
         }
-        let net = Arc::new(self.dqn.params());
         let threads = crate::eval::default_threads();
         let score = self.validation.score(&net, self.config.view, threads);
         let best = self.validation.improves(score);
@@ -269,8 +269,7 @@ impl Run {
         Ok(())
     }
 
-    fn checkpoint(&self, name: &str) -> anyhow::Result<()> {
-        let net = self.dqn.params();
+    fn checkpoint(&self, name: &str, net: &PaperMlp) -> anyhow::Result<()> {
         let note = json!({
             "name": name,
             "episode": self.counters.episodes,
@@ -280,7 +279,7 @@ impl Run {
         });
         write_checkpoint(
             &self.dir.join("checkpoints").join(name),
-            &net,
+            net,
             self.layout,
             self.dqn.updates(),
             &note,

@@ -70,14 +70,11 @@ impl Validation {
             &cancel,
         );
         let stats: Vec<_> = results.into_iter().flatten().collect();
-        let n = stats.len().max(1) as f64;
+        // The paper's metrics as `sweep eval` computes them.
+        let s = shared::stats::Summary::new("validation", &stats);
         Score {
-            coverage: stats
-                .iter()
-                .map(|s| f64::from(s.covered) / f64::from(s.free.max(1)))
-                .sum::<f64>()
-                / n,
-            collisions: stats.iter().map(|s| f64::from(s.collisions)).sum::<f64>() / n,
+            coverage: s.coverage_mean / 100.0,
+            collisions: s.collisions_mean,
         }
     }
 
