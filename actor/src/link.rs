@@ -313,7 +313,7 @@ mod tests {
         v1::Weights {
             version,
             epsilon,
-            weights: encode(&net, ObsLayout::Egocentric9, version).into(),
+            weights: encode(&net, ObsLayout::paper(View::Egocentric), version).into(),
             run_over,
         }
     }

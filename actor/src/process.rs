@@ -6,6 +6,7 @@ use crate::link::{self, LinkError, PolicyCell, Registration};
 use crate::sink::{GrpcSink, OutBatch, Sink, SinkError};
 use crate::{EpisodeReport, RolloutConfig, VecRollout};
 use shared::View;
+use shared::observation::ObsLayout;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -208,10 +209,13 @@ fn session(
     stop: &AtomicBool,
     summary: &mut SessionSummary,
 ) -> Ended {
-    let view = match r.view.parse::<View>() {
+    let layout = match r.view.parse::<ObsLayout>() {
         Ok(v) => v,
-        Err(e) => return Ended::Lost(format!("the learner's view: {e}")),
+        Err(e) => return Ended::Lost(format!("the learner's observation layout: {e}")),
     };
+    if !(r.step_penalty.is_finite() && r.step_penalty >= 0.0) {
+        return Ended::Lost(format!("the learner's step penalty {}", r.step_penalty));
+    }
     // Wait for the first weights: acting before them would waste episodes.
     let start = Instant::now();
     let mut policy = loop {
@@ -233,7 +237,8 @@ fn session(
     let mut rollout = VecRollout::new(RolloutConfig {
         envs: r.envs.max(1) as usize,
         max_steps: r.max_steps,
-        view,
+        layout,
+        step_penalty: r.step_penalty,
         seed: r.seed,
     });
     let batch = (r.batch_size.max(1) as usize).max(r.envs as usize);

@@ -5,12 +5,14 @@
 //! generated room. What comes out: transitions for the learner and a report
 //! per finished episode.
 
-use shared::env::{Env, OBS_LEN, View};
+use shared::agents::{Percept, random_action};
+use shared::env::Env;
 use shared::generator::generate;
 use shared::model::{ACTIONS, PaperMlp};
+use shared::observation::{ObsLayout, Observer, PackedObs, choose, forward_blocked};
 use shared::rng::derive_seed;
 use shared::room::Room;
-use shared::transition::{Transition, packed_obs};
+use shared::transition::Transition;
 use shared::{Action, Status, SweepRng};
 
 /// Per-episode statistics an actor reports.
@@ -36,12 +38,14 @@ impl EpisodeReport {
 }
 
 /// The rollout settings of one actor.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RolloutConfig {
     /// Environments stepped together (K).
     pub envs: usize,
     pub max_steps: u32,
-    pub view: View,
+    pub layout: ObsLayout,
+    /// Subtracted from every step's reward (0: the paper's reward).
+    pub step_penalty: f32,
     /// Seeds this actor's rooms and exploration; distinct actors take
     /// distinct seeds.
     pub seed: u64,
@@ -55,9 +59,20 @@ struct Slot {
     epsilon: f64,
     weights_version: u64,
     reward: f32,
+    observer: Observer,
     /// The packed observation of the environment as it stands: the next
     /// transition's `s`, kept from the last one's `s'`.
-    current: ([i8; shared::env::WINDOW_CELLS], f32),
+    current: PackedObs,
+}
+
+impl Slot {
+    /// Starts the slot's next episode in `room`.
+    fn start(&mut self, room: Room, max_steps: u32) {
+        self.room = room;
+        self.env.reset(&self.room, max_steps);
+        self.observer.begin(&Percept::new(&self.env));
+        self.current = self.observer.observe(&Percept::new(&self.env));
+    }
 }
 
 /// K environments and the buffers to step them together.
@@ -89,8 +104,11 @@ impl VecRollout {
             .map(|i| {
                 let room = room_for(config.seed, i, 0);
                 let env = Env::new(&room, config.max_steps);
+                let mut observer = Observer::new(config.layout);
+                observer.begin(&Percept::new(&env));
                 Slot {
-                    current: packed_obs(&env, config.view),
+                    current: observer.observe(&Percept::new(&env)),
+                    observer,
                     env,
                     room,
                     episodes: 1,
@@ -104,7 +122,7 @@ impl VecRollout {
             config,
             slots,
             rng: SweepRng::new(derive_seed(config.seed, &[0x6578_706c])),
-            obs: vec![0.0; config.envs * OBS_LEN],
+            obs: vec![0.0; config.envs * config.layout.inputs()],
             q: vec![0.0; config.envs * ACTIONS],
         }
     }
@@ -138,10 +156,8 @@ impl VecRollout {
         let mut r = VecRollout::new(config);
         r.rng = SweepRng::from_state(rng);
         for (i, (slot, &e)) in r.slots.iter_mut().zip(episodes).enumerate() {
-            slot.room = room_for(config.seed, i, e);
             slot.episodes = e + 1;
-            slot.env.reset(&slot.room, config.max_steps);
-            slot.current = packed_obs(&slot.env, config.view);
+            slot.start(room_for(config.seed, i, e), config.max_steps);
         }
         Some(r)
     }
@@ -157,9 +173,13 @@ impl VecRollout {
         transitions: &mut Vec<Transition>,
         finished: &mut Vec<EpisodeReport>,
     ) {
-        let view = self.config.view;
-        for (slot, obs) in self.slots.iter().zip(self.obs.chunks_exact_mut(OBS_LEN)) {
-            slot.env.observe(view, obs);
+        let layout = self.config.layout;
+        for (slot, obs) in self
+            .slots
+            .iter()
+            .zip(self.obs.chunks_exact_mut(layout.inputs()))
+        {
+            layout.write_flat(&slot.current, obs);
         }
         net.q_batch(&self.obs, &mut self.q);
         for (i, slot) in self.slots.iter_mut().enumerate() {
@@ -168,34 +188,35 @@ impl VecRollout {
                 slot.weights_version = version;
                 slot.reward = 0.0;
             }
+            let blocked = forward_blocked(&layout, &slot.current);
             let action = if self.rng.unit_f64() < epsilon {
-                self.rng.index(ACTIONS)
+                random_action(&mut self.rng, blocked)
             } else {
-                shared::model::argmax(&self.q[i * ACTIONS..(i + 1) * ACTIONS])
+                choose(&self.q[i * ACTIONS..(i + 1) * ACTIONS], blocked)
             };
-            let (window, time) = slot.current;
+            let a = Action::from_index(action).expect("three actions");
+            slot.observer.taken(a);
             let r = slot
                 .env
-                .step(Action::from_index(action).expect("three actions"))
+                .step(a)
                 .expect("finished episodes are reset before stepping");
-            let (next_window, next_time) = packed_obs(&slot.env, view);
-            slot.current = (next_window, next_time);
+            let next = slot.observer.observe(&Percept::new(&slot.env));
             let mut flags = 0;
             match slot.env.status() {
                 Status::Complete => flags |= Transition::TERMINAL,
                 Status::TimedOut => flags |= Transition::TRUNCATED,
                 Status::Running => {}
             }
-            slot.reward += r.reward;
-            transitions.push(Transition {
-                window,
-                next_window,
-                action: action as u8,
+            let reward = r.reward - self.config.step_penalty;
+            slot.reward += reward;
+            transitions.push(Transition::between(
+                &slot.current,
+                action as u8,
                 flags,
-                time,
-                next_time,
-                reward: r.reward,
-            });
+                reward,
+                &next,
+            ));
+            slot.current = next;
             if r.done {
                 finished.push(EpisodeReport {
                     free: slot.env.free_cells(),
@@ -207,39 +228,12 @@ impl VecRollout {
                     weights_version: slot.weights_version,
                     reward: slot.reward,
                 });
-                slot.room = room_for(self.config.seed, i, slot.episodes);
+                let room = room_for(self.config.seed, i, slot.episodes);
                 slot.episodes += 1;
-                slot.env.reset(&slot.room, self.config.max_steps);
-                slot.current = packed_obs(&slot.env, view);
+                slot.start(room, self.config.max_steps);
             }
         }
     }
-}
-
-/// Runs `net` greedily (or at `epsilon`) for one episode in `room`; the
-/// evaluation counterpart of [`VecRollout`].
-pub fn run_greedy(
-    net: &PaperMlp,
-    room: &Room,
-    max_steps: u32,
-    view: View,
-    epsilon: f64,
-    seed: u64,
-) -> shared::episode::EpisodeStats {
-    let mut env = Env::new(room, max_steps);
-    let mut rng = SweepRng::new(seed);
-    let mut obs = [0f32; OBS_LEN];
-    while !env.is_done() {
-        env.observe(view, &mut obs);
-        let a = if epsilon > 0.0 && rng.unit_f64() < epsilon {
-            rng.index(ACTIONS)
-        } else {
-            net.greedy(&obs)
-        };
-        env.step(Action::from_index(a).expect("three actions"))
-            .expect("running");
-    }
-    shared::episode::EpisodeStats::of(&env)
 }
 
 #[cfg(test)]
@@ -250,7 +244,8 @@ mod tests {
         RolloutConfig {
             envs: 4,
             max_steps: 50,
-            view: View::Egocentric,
+            layout: ObsLayout::paper(shared::View::Egocentric),
+            step_penalty: 0.0,
             seed,
         }
     }

@@ -67,7 +67,7 @@ impl ShmRecord {
 #[allow(unsafe_code)]
 unsafe impl ZeroCopySend for ShmRecord {
     unsafe fn type_name() -> &'static str {
-        "sweep.v1.ShmRecord.1"
+        "sweep.v1.ShmRecord.2"
     }
 }
 
@@ -484,6 +484,8 @@ impl ShmSink {
 
 /// A placeholder transition for unused record slots.
 const EMPTY: Transition = Transition {
+    extra: [0; shared::observation::EXTRA],
+    next_extra: [0; shared::observation::EXTRA],
     window: [0; shared::env::WINDOW_CELLS],
     next_window: [0; shared::env::WINDOW_CELLS],
     action: 0,
@@ -567,7 +569,11 @@ mod tests {
     #[test]
     fn weights_payload_round_trips() {
         let net = shared::model::PaperMlp::init(1);
-        let bytes = shared::model::encode(&net, shared::model::ObsLayout::Egocentric9, 42);
+        let bytes = shared::model::encode(
+            &net,
+            shared::model::ObsLayout::paper(shared::View::Egocentric),
+            42,
+        );
         let w = weights_from_payload(&weights_payload(0.25, true, &bytes)).unwrap();
         assert_eq!((w.version, w.epsilon, w.run_over), (42, 0.25, true));
         assert!(weights_from_payload(&[1, 2, 3]).is_none());

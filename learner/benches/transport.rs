@@ -52,7 +52,11 @@ fn shm_weights_to_8_actors(b: divan::Bencher) {
     let payload = shm::weights_payload(
         0.5,
         false,
-        &encode(&PaperMlp::init(2), ObsLayout::Egocentric9, 7),
+        &encode(
+            &PaperMlp::init(2),
+            ObsLayout::paper(shared::View::Egocentric),
+            7,
+        ),
     );
     let quit = Arc::new(AtomicBool::new(false));
     let done = Arc::new(AtomicUsize::new(0));

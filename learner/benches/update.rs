@@ -3,7 +3,9 @@
 use learner::dqn::{Dqn, DqnConfig};
 use learner::replay::{Batch, Replay};
 use shared::SweepRng;
-use shared::model::PaperMlp;
+use shared::model::{ObsLayout, PaperMlp};
+
+const PAPER: ObsLayout = ObsLayout::paper(shared::View::Egocentric);
 
 fn main() {
     divan::main();
@@ -16,10 +18,10 @@ fn filled() -> Replay {
 #[divan::bench(args = [32, 64, 256])]
 fn update(b: divan::Bencher, batch_size: usize) {
     let replay = filled();
-    let mut dqn = Dqn::new(DqnConfig::default(), &PaperMlp::init(1));
+    let mut dqn = Dqn::new(DqnConfig::default(), PAPER, &PaperMlp::init(1));
     let mut rng = SweepRng::new(2);
     let mut batch = Batch::default();
-    replay.sample(batch_size, &mut rng, &mut batch);
+    replay.sample(batch_size, &PAPER, &mut rng, &mut batch);
     b.bench_local(|| dqn.update(&batch));
 }
 
@@ -28,5 +30,5 @@ fn sample_64(b: divan::Bencher) {
     let replay = filled();
     let mut rng = SweepRng::new(3);
     let mut batch = Batch::default();
-    b.bench_local(|| replay.sample(64, &mut rng, &mut batch));
+    b.bench_local(|| replay.sample(64, &PAPER, &mut rng, &mut batch));
 }

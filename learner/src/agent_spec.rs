@@ -16,7 +16,7 @@ pub enum AgentSpec {
     Dqn {
         path: PathBuf,
         net: Arc<PaperMlp>,
-        view: shared::View,
+        layout: shared::model::ObsLayout,
         version: u64,
     },
 }
@@ -61,7 +61,7 @@ impl AgentSpec {
         Ok(AgentSpec::Dqn {
             path: path.to_path_buf(),
             net: Arc::new(net),
-            view: header.layout.view(),
+            layout: header.layout,
             version: header.version,
         })
     }
@@ -77,8 +77,8 @@ impl AgentSpec {
     pub fn build(&self, epsilon: f64) -> Box<dyn Agent> {
         match self {
             AgentSpec::Classical(a) => a.build(),
-            AgentSpec::Dqn { net, view, .. } => {
-                Box::new(DqnAgent::new(net.clone(), *view, epsilon))
+            AgentSpec::Dqn { net, layout, .. } => {
+                Box::new(DqnAgent::new(net.clone(), *layout, epsilon))
             }
         }
     }
@@ -95,19 +95,19 @@ mod tests {
         let net = PaperMlp::init(4);
         std::fs::write(
             dir.path().join(WEIGHTS_FILE),
-            encode(&net, ObsLayout::Allocentric9, 9),
+            encode(&net, ObsLayout::paper(shared::View::Allocentric), 9),
         )
         .unwrap();
         let spec = AgentSpec::parse(&format!("dqn:{}", dir.path().display())).unwrap();
         match &spec {
             AgentSpec::Dqn {
                 net: n,
-                view,
+                layout,
                 version,
                 ..
             } => {
                 assert_eq!(**n, net);
-                assert_eq!(*view, shared::View::Allocentric);
+                assert_eq!(*layout, ObsLayout::paper(shared::View::Allocentric));
                 assert_eq!(*version, 9);
             }
             other => panic!("{other:?}"),

@@ -9,7 +9,8 @@ use burn::store::ModuleRecord;
 use burn::tensor::activation::relu;
 use burn::tensor::{Bytes, Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
-use shared::model::{ACTIONS, HIDDEN, INPUTS, PaperMlp, argmax};
+use shared::model::{ACTIONS, HIDDEN, ObsLayout, PaperMlp};
+use shared::observation::choose;
 use thiserror::Error;
 
 /// The paper's network as a burn module: 82 → 64 ReLU → 3.
@@ -24,13 +25,11 @@ pub struct QNet {
     l2: Linear,
 }
 
-/// Inputs of the first layer: the observation and the constant 1.
-const AUGMENTED: usize = INPUTS + 1;
-
 impl QNet {
-    fn template(device: &Device) -> QNet {
+    /// An untrained network for `layout`, to load a record into.
+    fn template(layout: &ObsLayout, device: &Device) -> QNet {
         QNet {
-            l1: LinearConfig::new(AUGMENTED, HIDDEN)
+            l1: LinearConfig::new(layout.inputs() + 1, HIDDEN)
                 .with_bias(false)
                 .init(device),
             l2: LinearConfig::new(HIDDEN, ACTIONS).init(device),
@@ -43,7 +42,7 @@ impl QNet {
         };
         QNet {
             l1: Linear {
-                weight: tensor([&p.w1[..], &p.b1].concat(), vec![AUGMENTED, HIDDEN]),
+                weight: tensor([&p.w1[..], &p.b1].concat(), vec![p.inputs + 1, HIDDEN]),
                 bias: None,
             },
             l2: Linear {
@@ -56,7 +55,7 @@ impl QNet {
         }
     }
 
-    fn params(&self) -> PaperMlp {
+    fn params(&self, layout: &ObsLayout) -> PaperMlp {
         let values = |t: Tensor<2>| t.into_data().try_into_vec::<f32>();
         let (l1, w2, b2) = (
             values(self.l1.weight.val()),
@@ -68,8 +67,15 @@ impl QNet {
         );
         match (l1, w2, b2) {
             (Ok(mut w1), Ok(w2), Some(Ok(b2))) => {
-                let b1 = w1.split_off(INPUTS * HIDDEN);
-                PaperMlp { w1, b1, w2, b2 }
+                let b1 = w1.split_off(layout.inputs() * HIDDEN);
+                PaperMlp {
+                    inputs: layout.inputs(),
+                    exact: layout.exact_inputs(),
+                    w1,
+                    b1,
+                    w2,
+                    b2,
+                }
             }
             _ => unreachable!("the network's parameters are f32 tensors"),
         }
@@ -82,9 +88,9 @@ impl QNet {
 }
 
 /// Observations as rows with the constant 1 appended, for [`QNet::forward`].
-fn augmented(obs: &[f32], out: &mut Vec<f32>) {
+fn augmented(obs: &[f32], inputs: usize, out: &mut Vec<f32>) {
     out.clear();
-    for row in obs.chunks_exact(INPUTS) {
+    for row in obs.chunks_exact(inputs) {
         out.extend_from_slice(row);
         out.push(1.0);
     }
@@ -138,6 +144,7 @@ pub enum DqnStateError {
 /// The learner's networks and optimizer.
 pub struct Dqn {
     config: DqnConfig,
+    layout: ObsLayout,
     device: Device,
     online: Option<QNet>,
     /// The target network, evaluated with the actors' kernel (no autodiff).
@@ -174,11 +181,13 @@ fn optimizer(config: &DqnConfig) -> ModuleOptimizer {
 }
 
 impl Dqn {
-    /// A learner starting from `init` (online and target alike).
-    pub fn new(config: DqnConfig, init: &PaperMlp) -> Dqn {
+    /// A learner for `layout` starting from `init` (online and target alike).
+    pub fn new(config: DqnConfig, layout: ObsLayout, init: &PaperMlp) -> Dqn {
+        assert_eq!(init.inputs, layout.inputs(), "the network fits the layout");
         let device = training_device();
         Dqn {
             config,
+            layout,
             online: Some(QNet::from_params(init, &device)),
             target: init.clone(),
             optim: optimizer(&config),
@@ -194,6 +203,11 @@ impl Dqn {
         &self.config
     }
 
+    /// The observation layout the networks take.
+    pub fn layout(&self) -> ObsLayout {
+        self.layout
+    }
+
     /// Updates done so far: the weights version.
     pub fn updates(&self) -> u64 {
         self.updates
@@ -207,7 +221,7 @@ impl Dqn {
 
     /// The online network's parameters, for actors and checkpoints.
     pub fn params(&self) -> PaperMlp {
-        self.online().params()
+        self.online().params(&self.layout)
     }
 
     /// One gradient step on `batch`.
@@ -217,21 +231,27 @@ impl Dqn {
         // Targets y = r + γ · (not terminal) · Q_target(s', a'), without autodiff.
         self.q_next.resize(n * ACTIONS, 0.0);
         self.target.q_batch(&batch.next_obs, &mut self.q_next);
-        let chooser = c.double.then(|| self.online().params());
+        let chooser = c.double.then(|| self.params());
+        let inputs = self.layout.inputs();
         self.targets.clear();
         for i in 0..n {
             let next = &self.q_next[i * ACTIONS..(i + 1) * ACTIONS];
+            // A masked `forward` is no action the policy could take in s'.
+            let blocked = batch.next_blocked[i];
             let best = match &chooser {
-                Some(online) => next[online.greedy(&batch.next_obs[i * INPUTS..(i + 1) * INPUTS])],
-                None => next[argmax(next)],
+                Some(online) => {
+                    let row = &batch.next_obs[i * inputs..(i + 1) * inputs];
+                    next[choose(&online.q_values(row), blocked)]
+                }
+                None => next[choose(next, blocked)],
             };
             self.targets
                 .push(batch.rewards[i] + c.gamma * batch.not_terminal[i] * best);
         }
         let dev = self.device.clone();
-        let mut x = Vec::with_capacity(n * AUGMENTED);
-        augmented(&batch.obs, &mut x);
-        let x = Tensor::<2>::from_data(TensorData::new(x, [n, AUGMENTED]), &dev);
+        let mut x = Vec::with_capacity(n * (inputs + 1));
+        augmented(&batch.obs, inputs, &mut x);
+        let x = Tensor::<2>::from_data(TensorData::new(x, [n, inputs + 1]), &dev);
         let online = self.online.take().expect("present");
         let q = online.forward(x);
         // The Huber loss and its gradient with respect to Q are cheap to get
@@ -292,7 +312,7 @@ impl Dqn {
             .into_bytes()
             .map_err(damaged)?;
         let optim = self.optim.into_bytes().map_err(damaged)?;
-        let target = shared::model::encode(&self.target, shared::model::ObsLayout::Egocentric9, 0);
+        let target = shared::model::encode(&self.target, self.layout, 0);
         let mut out = Vec::new();
         out.extend_from_slice(&self.updates.to_le_bytes());
         for part in [&online[..], &optim[..], &target[..]] {
@@ -319,18 +339,21 @@ impl Dqn {
             parts.push(take(len)?.to_vec());
         }
         let device = training_device();
+        // The target's header names the layout the online network has.
+        let (header, target) =
+            shared::model::decode(&parts[2]).map_err(|e| DqnStateError::Damaged(e.to_string()))?;
+        let layout = header.layout;
         let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(parts.remove(0)))
             .map_err(|e| DqnStateError::Damaged(e.to_string()))?;
-        let online = QNet::template(&device)
+        let online = QNet::template(&layout, &device)
             .try_load_record(record)
             .map_err(|e| DqnStateError::Damaged(e.to_string()))?;
         let optim = optimizer(&config)
             .from_bytes(Bytes::from_bytes_vec(parts.remove(0)))
             .map_err(|e| DqnStateError::Damaged(e.to_string()))?;
-        let (_, target) = shared::model::decode(&parts.remove(0))
-            .map_err(|e| DqnStateError::Damaged(e.to_string()))?;
         Ok(Dqn {
             config,
+            layout,
             device,
             online: Some(online),
             target,
@@ -349,6 +372,10 @@ mod tests {
     use crate::replay::Replay;
     use shared::SweepRng;
 
+    use shared::model::{INPUTS, argmax};
+
+    const PAPER: ObsLayout = ObsLayout::paper(shared::View::Egocentric);
+
     fn replay() -> Replay {
         Replay::synthetic(256, 5)
     }
@@ -362,6 +389,7 @@ mod tests {
                 learning_rate: 1e-3,
                 ..DqnConfig::default()
             },
+            PAPER,
             &init,
         );
         assert_eq!(
@@ -371,7 +399,7 @@ mod tests {
         );
         let r = replay();
         let mut batch = Batch::default();
-        r.sample(64, &mut SweepRng::new(1), &mut batch);
+        r.sample(64, &PAPER, &mut SweepRng::new(1), &mut batch);
         let first = dqn.update(&batch);
         for _ in 0..300 {
             dqn.update(&batch);
@@ -406,8 +434,8 @@ mod tests {
             })
             .collect();
         let mut x = Vec::new();
-        augmented(&batch.obs, &mut x);
-        let x = Tensor::<2>::from_data(TensorData::new(x, [n, AUGMENTED]), &dev);
+        augmented(&batch.obs, INPUTS, &mut x);
+        let x = Tensor::<2>::from_data(TensorData::new(x, [n, INPUTS + 1]), &dev);
         let a = Tensor::<2, Int>::from_data(TensorData::new(batch.actions.clone(), [n, 1]), &dev);
         let y = Tensor::<2>::from_data(TensorData::new(y, [n, 1]), &dev);
         let online = dqn.online.take().unwrap();
@@ -432,10 +460,13 @@ mod tests {
         };
         let r = replay();
         let mut batch = Batch::default();
-        let (mut ours, mut theirs) = (Dqn::new(config, &init), Dqn::new(config, &init));
+        let (mut ours, mut theirs) = (
+            Dqn::new(config, PAPER, &init),
+            Dqn::new(config, PAPER, &init),
+        );
         let mut rng = SweepRng::new(8);
         for _ in 0..20 {
-            r.sample(64, &mut rng, &mut batch);
+            r.sample(64, &PAPER, &mut rng, &mut batch);
             ours.update(&batch);
             reference_update(&mut theirs, &batch);
         }
@@ -464,16 +495,16 @@ mod tests {
         };
         let r = replay();
         let mut batch = Batch::default();
-        let mut a = Dqn::new(config, &init);
+        let mut a = Dqn::new(config, PAPER, &init);
         let mut rng = SweepRng::new(2);
         for _ in 0..5 {
-            r.sample(32, &mut rng, &mut batch);
+            r.sample(32, &PAPER, &mut rng, &mut batch);
             a.update(&batch);
         }
         let state = a.save_state().unwrap();
         let mut b = Dqn::load_state(config, &state).unwrap();
         for _ in 0..5 {
-            r.sample(32, &mut rng, &mut batch);
+            r.sample(32, &PAPER, &mut rng, &mut batch);
             a.update(&batch);
             b.update(&batch);
         }

@@ -1,7 +1,7 @@
 //! The replay buffer: a fixed-capacity ring of transitions, sampled uniformly.
 
 use shared::SweepRng;
-use shared::env::OBS_LEN;
+use shared::observation::{ObsLayout, forward_blocked};
 use shared::transition::Transition;
 
 /// A ring of at most `capacity` transitions; the oldest is overwritten first.
@@ -23,6 +23,9 @@ pub struct Batch {
     /// 0 where s' is terminal (no bootstrap), 1 otherwise. A truncated
     /// episode (time ran out) still bootstraps: the room was not covered.
     pub not_terminal: Vec<f32>,
+    /// Where `forward` is masked in s' (the layout masks it and a known
+    /// obstacle is ahead): bootstrapping leaves it out.
+    pub next_blocked: Vec<bool>,
 }
 
 impl Batch {
@@ -105,18 +108,23 @@ impl Replay {
     }
 
     /// Fills `batch` with `size` transitions drawn uniformly (with
-    /// replacement) using `rng`. The buffer must not be empty.
-    pub fn sample(&self, size: usize, rng: &mut SweepRng, batch: &mut Batch) {
+    /// replacement) using `rng`, laid out in `layout`. The buffer must not
+    /// be empty.
+    pub fn sample(&self, size: usize, layout: &ObsLayout, rng: &mut SweepRng, batch: &mut Batch) {
         assert!(!self.items.is_empty(), "sampling an empty replay buffer");
-        batch.obs.resize(size * OBS_LEN, 0.0);
-        batch.next_obs.resize(size * OBS_LEN, 0.0);
+        let n = layout.inputs();
+        batch.obs.resize(size * n, 0.0);
+        batch.next_obs.resize(size * n, 0.0);
         batch.actions.clear();
         batch.rewards.clear();
         batch.not_terminal.clear();
+        batch.next_blocked.clear();
         for i in 0..size {
             let t = &self.items[rng.index(self.items.len())];
-            t.write_obs(&mut batch.obs[i * OBS_LEN..(i + 1) * OBS_LEN]);
-            t.write_next_obs(&mut batch.next_obs[i * OBS_LEN..(i + 1) * OBS_LEN]);
+            let next = t.next_obs();
+            t.write_obs(layout, &mut batch.obs[i * n..(i + 1) * n]);
+            layout.write_flat(&next, &mut batch.next_obs[i * n..(i + 1) * n]);
+            batch.next_blocked.push(forward_blocked(layout, &next));
             batch.actions.push(i64::from(t.action));
             batch.rewards.push(t.reward);
             batch
@@ -138,6 +146,8 @@ impl Replay {
             r.push(Transition {
                 window,
                 next_window: window,
+                extra: [0; shared::observation::EXTRA],
+                next_extra: [0; shared::observation::EXTRA],
                 action: (i % 3) as u8,
                 flags: if i % 50 == 0 { Transition::TERMINAL } else { 0 },
                 time: 0.1,
@@ -162,11 +172,16 @@ impl Replay {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use shared::env::OBS_LEN;
+
+    const PAPER: ObsLayout = ObsLayout::paper(shared::View::Egocentric);
 
     fn t(reward: f32, flags: u8) -> Transition {
         Transition {
             window: [0; 81],
             next_window: [1; 81],
+            extra: [0; shared::observation::EXTRA],
+            next_extra: [0; shared::observation::EXTRA],
             action: 2,
             flags,
             time: 0.5,
@@ -196,8 +211,8 @@ mod tests {
         assert_eq!(a, b);
         assert_eq!(back.transitions(), r.transitions());
         let (mut x, mut y) = (Batch::default(), Batch::default());
-        r.sample(8, &mut SweepRng::new(1), &mut x);
-        back.sample(8, &mut SweepRng::new(1), &mut y);
+        r.sample(8, &PAPER, &mut SweepRng::new(1), &mut x);
+        back.sample(8, &PAPER, &mut SweepRng::new(1), &mut y);
         assert_eq!(x.rewards, y.rewards);
         // Not yet full: the same.
         let mut small = Replay::new(4);
@@ -222,13 +237,18 @@ mod tests {
         }
         let mut a = Batch::default();
         let mut b = Batch::default();
-        r.sample(64, &mut SweepRng::new(1), &mut a);
-        r.sample(64, &mut SweepRng::new(1), &mut b);
+        r.sample(64, &PAPER, &mut SweepRng::new(1), &mut a);
+        r.sample(64, &PAPER, &mut SweepRng::new(1), &mut b);
         assert_eq!(a, b);
         assert_eq!(a.len(), 64);
         assert_eq!(a.obs.len(), 64 * OBS_LEN);
         assert_eq!(a.obs[81], 0.5);
         assert_eq!(a.next_obs[0], 1.0);
+        // The cell ahead in s' is an obstacle, but this layout masks nothing.
+        assert!(a.next_blocked.iter().all(|b| !b));
+        let masked: ObsLayout = "egocentric+mask".parse().unwrap();
+        r.sample(8, &masked, &mut SweepRng::new(1), &mut a);
+        assert!(a.next_blocked.iter().all(|&b| b));
         for (reward, nt) in a.rewards.iter().zip(&a.not_terminal) {
             assert_eq!(
                 *nt == 0.0,
@@ -240,6 +260,7 @@ mod tests {
         for _ in 0..200 {
             r.sample(
                 64,
+                &PAPER,
                 &mut SweepRng::with_stream(2, seen.iter().sum::<u32>() as u64),
                 &mut a,
             );

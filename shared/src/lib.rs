@@ -12,6 +12,7 @@ pub mod furniture;
 pub mod generator;
 pub mod geometry;
 pub mod model;
+pub mod observation;
 pub mod rng;
 pub mod room;
 pub mod room_file;

@@ -1,15 +1,19 @@
 //! One step of experience, packed: what actors send and the learner replays.
 
-use crate::env::{Env, OBS_LEN, View, WINDOW_CELLS};
+use crate::env::WINDOW_CELLS;
+use crate::observation::{EXTRA, ObsLayout, PackedObs};
 
-/// A transition (s, a, r, s', terminal, truncated) with the paper's
-/// observation packed as the 81 window values (i8) and the time input.
+/// A transition (s, a, r, s', terminal, truncated) with each observation
+/// packed as the 81 window values (i8), the layout's extra bytes (bump flag,
+/// search hint; zero in the paper's layout) and the time input.
 /// Fixed-size and `#[repr(C)]` so that it can travel as plain bytes.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Transition {
     pub window: [i8; WINDOW_CELLS],
     pub next_window: [i8; WINDOW_CELLS],
+    pub extra: [i8; EXTRA],
+    pub next_extra: [i8; EXTRA],
     pub action: u8,
     /// Bit 0: terminal (the room is covered); bit 1: truncated (time ran out).
     pub flags: u8,
@@ -22,6 +26,27 @@ impl Transition {
     pub const TERMINAL: u8 = 1;
     pub const TRUNCATED: u8 = 2;
 
+    /// The transition from `s` by `action` to `s'`.
+    pub fn between(
+        s: &PackedObs,
+        action: u8,
+        flags: u8,
+        reward: f32,
+        next: &PackedObs,
+    ) -> Transition {
+        Transition {
+            window: s.window,
+            next_window: next.window,
+            extra: s.extra,
+            next_extra: next.extra,
+            action,
+            flags,
+            time: s.time,
+            next_time: next.time,
+            reward,
+        }
+    }
+
     pub fn terminal(&self) -> bool {
         self.flags & Self::TERMINAL != 0
     }
@@ -30,29 +55,43 @@ impl Transition {
         self.flags & Self::TRUNCATED != 0
     }
 
-    /// Writes the flat observation of `s` (window, then time) into `out`.
-    pub fn write_obs(&self, out: &mut [f32]) {
-        write_flat(&self.window, self.time, out);
+    /// The packed `s`.
+    pub fn obs(&self) -> PackedObs {
+        PackedObs {
+            window: self.window,
+            extra: self.extra,
+            time: self.time,
+        }
+    }
+
+    /// The packed `s'`.
+    pub fn next_obs(&self) -> PackedObs {
+        PackedObs {
+            window: self.next_window,
+            extra: self.next_extra,
+            time: self.next_time,
+        }
+    }
+
+    /// Writes the flat observation of `s` in `layout` into `out`.
+    pub fn write_obs(&self, layout: &ObsLayout, out: &mut [f32]) {
+        layout.write_flat(&self.obs(), out);
     }
 
     /// Writes the flat observation of `s'` into `out`.
-    pub fn write_next_obs(&self, out: &mut [f32]) {
-        write_flat(&self.next_window, self.next_time, out);
+    pub fn write_next_obs(&self, layout: &ObsLayout, out: &mut [f32]) {
+        layout.write_flat(&self.next_obs(), out);
     }
-}
-
-fn write_flat(window: &[i8; WINDOW_CELLS], time: f32, out: &mut [f32]) {
-    let out = &mut out[..OBS_LEN];
-    for (o, &w) in out.iter_mut().zip(window) {
-        *o = f32::from(w);
-    }
-    out[WINDOW_CELLS] = time;
 }
 
 /// Version of the packed byte layout below (and of the `#[repr(C)]` record).
-pub const LAYOUT_VERSION: u32 = 1;
+pub const LAYOUT_VERSION: u32 = 2;
 /// Bytes per packed transition.
-pub const PACKED_SIZE: usize = 176;
+pub const PACKED_SIZE: usize = 184;
+
+const EXTRA_AT: usize = 2 * WINDOW_CELLS;
+const ACTION_AT: usize = EXTRA_AT + 2 * EXTRA;
+const TIME_AT: usize = ACTION_AT + 2;
 
 /// Why bytes are not a transition.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -74,6 +113,8 @@ impl Transition {
     pub fn pack_into(&self, out: &mut Vec<u8>) {
         out.extend(self.window.iter().map(|&c| c as u8));
         out.extend(self.next_window.iter().map(|&c| c as u8));
+        out.extend(self.extra.iter().map(|&c| c as u8));
+        out.extend(self.next_extra.iter().map(|&c| c as u8));
         out.push(self.action);
         out.push(self.flags);
         out.extend_from_slice(&self.time.to_le_bytes());
@@ -103,14 +144,17 @@ impl Transition {
             w
         };
         let f32_at = |at: usize| f32::from_le_bytes([b[at], b[at + 1], b[at + 2], b[at + 3]]);
+        let extra = |at: usize| -> [i8; EXTRA] { std::array::from_fn(|i| b[at + i] as i8) };
         let t = Transition {
             window: cells(0),
             next_window: cells(WINDOW_CELLS),
-            action: b[162],
-            flags: b[163],
-            time: f32_at(164),
-            next_time: f32_at(168),
-            reward: f32_at(172),
+            extra: extra(EXTRA_AT),
+            next_extra: extra(EXTRA_AT + EXTRA),
+            action: b[ACTION_AT],
+            flags: b[ACTION_AT + 1],
+            time: f32_at(TIME_AT),
+            next_time: f32_at(TIME_AT + 4),
+            reward: f32_at(TIME_AT + 8),
         };
         t.check(index)?;
         Ok(t)
@@ -135,6 +179,37 @@ impl Transition {
                 && let Some(c) = w.iter().find(|c| !(-1..=2).contains(*c))
             {
                 return Err(bad(field, c.to_string(), "expected a cell in -1..=2"));
+            }
+        }
+        for (field, e) in [("extra", &t.extra), ("next_extra", &t.next_extra)] {
+            let (bump, hint, dist, reserved) = (e[0], e[1], e[2], e[3]);
+            if !(0..=1).contains(&bump) {
+                return Err(bad(
+                    field,
+                    bump.to_string(),
+                    "expected a bump flag 0 or 1 first",
+                ));
+            }
+            if !(-1..=2).contains(&hint) {
+                return Err(bad(
+                    field,
+                    hint.to_string(),
+                    "expected a hint action in -1..=2 second",
+                ));
+            }
+            if dist < 0 {
+                return Err(bad(
+                    field,
+                    dist.to_string(),
+                    "expected a hint distance in 0..=127 third",
+                ));
+            }
+            if reserved != 0 {
+                return Err(bad(
+                    field,
+                    reserved.to_string(),
+                    "expected 0 fourth (reserved)",
+                ));
             }
         }
         if usize::from(t.action) >= crate::Action::ALL.len() {
@@ -163,38 +238,32 @@ impl Transition {
     }
 }
 
-/// The packed observation of `env` now, in `view`.
-pub fn packed_obs(env: &Env, view: View) -> ([i8; WINDOW_CELLS], f32) {
-    let mut w = [0i8; WINDOW_CELLS];
-    env.window(view, &mut w);
-    (w, env.time_input())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::env::Env;
     use crate::generator::generate;
 
     #[test]
-    fn packed_observation_unpacks_to_the_env_observation() {
+    fn packed_observation_unpacks_to_the_observers_observation() {
+        use crate::agents::Percept;
+        use crate::observation::Observer;
         let room = generate(1, 0).room;
         let mut env = Env::new(&room, 1800);
+        let layout: ObsLayout = "egocentric+split+bump+hint=planner".parse().unwrap();
+        let mut o = Observer::new(layout);
+        o.begin(&Percept::new(&env));
+        let s = o.observe(&Percept::new(&env));
+        o.taken(crate::Action::Forward);
         env.step(crate::Action::Forward).unwrap();
-        let (window, time) = packed_obs(&env, View::Egocentric);
-        let t = Transition {
-            window,
-            next_window: window,
-            action: 0,
-            flags: Transition::TRUNCATED,
-            time,
-            next_time: time,
-            reward: 1.0,
-        };
-        let mut a = [0f32; OBS_LEN];
-        let mut b = [0f32; OBS_LEN];
-        t.write_obs(&mut a);
-        env.observe(View::Egocentric, &mut b);
+        let next = o.observe(&Percept::new(&env));
+        let t = Transition::between(&s, 0, Transition::TRUNCATED, 1.0, &next);
+        let mut a = vec![0f32; layout.inputs()];
+        let mut b = vec![0f32; layout.inputs()];
+        t.write_next_obs(&layout, &mut a);
+        layout.write_flat(&next, &mut b);
         assert_eq!(a, b);
+        assert_eq!(t.obs(), s);
         assert!(t.truncated() && !t.terminal());
         assert_eq!(size_of::<Transition>(), PACKED_SIZE);
         let mut bytes = Vec::new();
@@ -209,6 +278,8 @@ mod tests {
         let t = Transition {
             window: [1; WINDOW_CELLS],
             next_window: [0; WINDOW_CELLS],
+            extra: [1, 2, 30, 0],
+            next_extra: [0, -1, 0, 0],
             action: 2,
             flags: 0,
             time: 0.5,
@@ -231,21 +302,28 @@ mod tests {
             "transition 1: window is 7, expected a cell in -1..=2"
         );
         let mut b = good.clone();
-        b[162] = 3;
+        b[ACTION_AT] = 3;
         assert!(err(&b).contains("action is 3"));
         let mut b = good.clone();
-        b[164..168].copy_from_slice(&f32::NAN.to_le_bytes());
+        b[EXTRA_AT + 1] = 5;
+        assert!(err(&b).contains("extra is 5, expected a hint action"));
+        let mut b = good.clone();
+        b[EXTRA_AT + EXTRA + 3] = 1;
+        assert!(err(&b).contains("next_extra is 1, expected 0 fourth"));
+        let mut b = good.clone();
+        b[TIME_AT..TIME_AT + 4].copy_from_slice(&f32::NAN.to_le_bytes());
         assert!(err(&b).contains("time is NaN"));
         let mut b = good.clone();
-        b[172..176].copy_from_slice(&f32::INFINITY.to_le_bytes());
+        b[TIME_AT + 8..TIME_AT + 12].copy_from_slice(&f32::INFINITY.to_le_bytes());
         assert!(err(&b).contains("reward is inf"));
     }
 
     fn any_transition() -> impl Strategy<Value = Transition> {
         let window = proptest::collection::vec(-1i8..=2, WINDOW_CELLS);
+        let extra = (0i8..=1, -1i8..=2, 0i8..=127).prop_map(|(b, h, d)| [b, h, d, 0]);
         (
-            window.clone(),
-            window,
+            (window.clone(), extra.clone()),
+            (window, extra),
             0u8..3,
             0u8..4,
             0.0f32..=1.0,
@@ -253,9 +331,11 @@ mod tests {
             -1.0f32..=1.0,
         )
             .prop_map(
-                |(w, nw, action, flags, time, next_time, reward)| Transition {
+                |((w, e), (nw, ne), action, flags, time, next_time, reward)| Transition {
                     window: w.try_into().unwrap(),
                     next_window: nw.try_into().unwrap(),
+                    extra: e,
+                    next_extra: ne,
                     action,
                     flags,
                     time,
@@ -286,7 +366,7 @@ mod tests {
         fn packing_round_trips_and_every_bad_field_is_refused_by_name(
             ts in proptest::collection::vec(any_transition(), 1..4),
             which in any::<prop::sample::Index>(),
-            field in 0usize..6,
+            field in 0usize..7,
             cell in 0usize..WINDOW_CELLS,
             bad_cell in prop_oneof![-128i8..=-2, 3i8..=127],
             bad_action in 3u8..=255,
@@ -308,13 +388,14 @@ mod tests {
             let name = match field {
                 0 => { bytes[at + cell] = bad_cell as u8; "window" }
                 1 => { bytes[at + WINDOW_CELLS + cell] = bad_cell as u8; "next_window" }
-                2 => { bytes[at + 162] = bad_action; "action" }
-                3 => { bytes[at + 163] = bad_flags; "flags" }
-                4 => { bytes[at + 164..at + 168].copy_from_slice(&bad_float.to_le_bytes()); "time" }
+                2 => { bytes[at + ACTION_AT] = bad_action; "action" }
+                3 => { bytes[at + ACTION_AT + 1] = bad_flags; "flags" }
+                4 => { bytes[at + TIME_AT..at + TIME_AT + 4].copy_from_slice(&bad_float.to_le_bytes()); "time" }
+                5 => { bytes[at + EXTRA_AT + 3] = bad_flags; "extra" }
                 _ => {
                     // Any finite reward is allowed; only NaN and inf are not.
                     let v = if bad_float.is_finite() { f32::NAN } else { bad_float };
-                    bytes[at + 172..at + 176].copy_from_slice(&v.to_le_bytes());
+                    bytes[at + TIME_AT + 8..at + TIME_AT + 12].copy_from_slice(&v.to_le_bytes());
                     "reward"
                 }
             };

@@ -14,6 +14,8 @@ fn good() -> Transition {
     Transition {
         window: [0; 81],
         next_window: [0; 81],
+        extra: [0; 4],
+        next_extra: [0; 4],
         action: 1,
         flags: 0,
         time: 0.25,

@@ -29,7 +29,11 @@ fn write_checkpoint(dir: &Path, seed: u64, version: u64) {
     let tmp = dir.join("weights.sweepnet.tmp");
     std::fs::write(
         &tmp,
-        encode(&PaperMlp::init(seed), ObsLayout::Egocentric9, version),
+        encode(
+            &PaperMlp::init(seed),
+            ObsLayout::paper(shared::View::Egocentric),
+            version,
+        ),
     )
     .unwrap();
     std::fs::rename(tmp, dir.join("weights.sweepnet")).unwrap();
@@ -53,11 +57,11 @@ fn write_bouncer(dir: &Path, version: u64) {
     w2[0] = 1.0; // forward = h0
     w2[ACTIONS + 1] = 0.2; // left = 0.4 + 0.2 h1
     b2.copy_from_slice(&[0.0, 0.4, 0.5]);
-    let net = PaperMlp::from_flat(&p).unwrap();
+    let net = PaperMlp::from_flat(&ObsLayout::paper(shared::View::Egocentric), &p).unwrap();
     std::fs::create_dir_all(dir).unwrap();
     std::fs::write(
         dir.join("weights.sweepnet"),
-        encode(&net, ObsLayout::Egocentric9, version),
+        encode(&net, ObsLayout::paper(shared::View::Egocentric), version),
     )
     .unwrap();
 }

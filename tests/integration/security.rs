@@ -175,7 +175,7 @@ fn tls_and_the_token_guard_serve_and_training() {
         ckpt.join("weights.sweepnet"),
         shared::model::encode(
             &shared::model::PaperMlp::init(1),
-            shared::model::ObsLayout::Egocentric9,
+            shared::model::ObsLayout::paper(shared::View::Egocentric),
             9,
         ),
     )

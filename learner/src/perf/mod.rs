@@ -84,10 +84,11 @@ fn env_steps_per_s(seconds: f64) -> f64 {
 
 fn update_us(seconds: f64) -> f64 {
     let replay = Replay::synthetic(10_000, 1);
-    let mut dqn = Dqn::new(DqnConfig::default(), &PaperMlp::init(1));
+    let paper = shared::model::ObsLayout::paper(View::Egocentric);
+    let mut dqn = Dqn::new(DqnConfig::default(), paper, &PaperMlp::init(1));
     let mut rng = SweepRng::new(2);
     let mut batch = Batch::default();
-    replay.sample(64, &mut rng, &mut batch);
+    replay.sample(64, &paper, &mut rng, &mut batch);
     1e6 * median_time(seconds, || {
         black_box(dqn.update(&batch));
     })
@@ -123,7 +124,7 @@ pub fn policy_server() -> anyhow::Result<(tokio::runtime::Runtime, String)> {
         .build()?;
     let served = Served {
         net: PaperMlp::init(1),
-        view: View::Egocentric,
+        layout: shared::model::ObsLayout::paper(View::Egocentric),
         version: 1,
         source: "bench-suite".into(),
     };

@@ -24,7 +24,8 @@ fn info(run: &str, shm: Option<ShmNames>) -> RunInfo {
     RunInfo {
         run_id: run.into(),
         seed: 1,
-        view: View::Egocentric,
+        layout: ObsLayout::paper(View::Egocentric),
+        step_penalty: 0.0,
         envs: 8,
         max_steps: 1800,
         grpc_batch: 256,
@@ -36,7 +37,7 @@ fn first_weights() -> Published {
     Published {
         version: 1,
         epsilon: 0.5,
-        weights: encode(&PaperMlp::init(1), ObsLayout::Egocentric9, 1).into(),
+        weights: encode(&PaperMlp::init(1), ObsLayout::paper(View::Egocentric), 1).into(),
         run_over: false,
     }
 }

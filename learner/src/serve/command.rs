@@ -201,10 +201,8 @@ async fn serve(c: ServeConfig, security: super::security::Security) -> anyhow::R
         let s = served.borrow();
         tracing::info!(config = ?c, "serve");
         eprintln!(
-            "serving {} (weights version {}, {} view) on {addr}",
-            s.source,
-            s.version,
-            s.view.name()
+            "serving {} (weights version {}, {} observation) on {addr}",
+            s.source, s.version, s.layout
         );
     }
     let (mut server, auth) = secured(security)?;

@@ -137,18 +137,21 @@ impl Session {
         // The network of the session's start answers the whole session, so
         // that an episode is one policy's.
         let served = self.served.borrow().clone();
+        // The session's tracker rebuilds the paper's window; the search hint
+        // of wider layouts needs the planner, which runs on the simulator.
+        super::policy::paper_only(&served, "Drive")?;
         let view = match start.view.as_str() {
-            "" => served.view,
+            "" => served.layout.view,
             v => v
                 .parse::<View>()
                 .map_err(|e| self.invalid(format!("start.view: {e}")))?,
         };
-        if view != served.view {
+        if view != served.layout.view {
             return Err(Status::failed_precondition(format!(
                 "start.view: {}, but the served network ({}) takes {} observations",
                 view.name(),
                 served.source,
-                served.view.name()
+                served.layout.view.name()
             )));
         }
         let max_steps = match start.max_steps {

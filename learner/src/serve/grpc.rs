@@ -113,11 +113,11 @@ fn check_registration(hub: &Hub, r: &v1::RegisterRequest) -> Result<&'static str
             layout.observation_len
         ));
     }
-    if !layout.view.is_empty() && layout.view != info.view.name() {
+    if !layout.view.is_empty() && layout.view != info.layout.view.name() {
         differs.push(format!(
             "view {} (learner: {})",
             layout.view,
-            info.view.name()
+            info.layout.view.name()
         ));
     }
     let settings = r.settings.clone().unwrap_or_default();
@@ -137,9 +137,12 @@ fn check_registration(hub: &Hub, r: &v1::RegisterRequest) -> Result<&'static str
         differs.push(format!("max_steps {m} (learner: {})", info.max_steps));
     }
     if let Some(v) = &settings.view
-        && v != info.view.name()
+        && v != info.layout.view.name()
     {
-        differs.push(format!("settings.view {v} (learner: {})", info.view.name()));
+        differs.push(format!(
+            "settings.view {v} (learner: {})",
+            info.layout.view.name()
+        ));
     }
     if !differs.is_empty() {
         return Err(Status::failed_precondition(format!(
@@ -203,7 +206,8 @@ impl Learner for LearnerService {
             actor_id: id,
             envs: info.envs,
             max_steps: info.max_steps,
-            view: info.view.name().into(),
+            view: info.layout.name(),
+            step_penalty: info.step_penalty,
             seed: shared::rng::derive_seed(info.seed, &[0x6163_746f, u64::from(id)]),
             batch_size: if transport == "shm" {
                 actor::shm::RECORD_TRANSITIONS as u32
@@ -406,7 +410,7 @@ pub async fn serve(
 ) -> Result<(), tonic::transport::Error> {
     use tonic::server::NamedService;
     use tonic::service::interceptor::InterceptedService;
-    let served = super::live::follow_training(hub.weights.subscribe(), hub.info.view);
+    let served = super::live::follow_training(hub.weights.subscribe(), hub.info.layout);
     let (stop_tx, stopping) = tokio::sync::watch::channel(false);
     let policy = super::policy::PolicyService::new(served, Default::default(), stopping);
     let (health, reflection) = health_and_reflection(&[

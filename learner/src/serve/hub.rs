@@ -4,7 +4,7 @@
 use actor::EpisodeReport;
 use bytes::Bytes;
 use proto::v1;
-use shared::View;
+use shared::model::ObsLayout;
 use shared::transition::Transition;
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU32, Ordering};
@@ -115,7 +115,9 @@ pub struct Progress {
 pub struct RunInfo {
     pub run_id: String,
     pub seed: u64,
-    pub view: View,
+    pub layout: ObsLayout,
+    /// Subtracted from every step's reward.
+    pub step_penalty: f32,
     pub envs: u32,
     pub max_steps: u32,
     /// Transitions per gRPC message.
@@ -331,7 +333,8 @@ mod tests {
         let info = RunInfo {
             run_id: "t".into(),
             seed: 0,
-            view: View::Egocentric,
+            layout: ObsLayout::paper(shared::View::Egocentric),
+            step_penalty: 0.0,
             envs: 8,
             max_steps: 1800,
             grpc_batch: 256,

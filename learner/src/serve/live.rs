@@ -4,8 +4,7 @@
 
 use super::hub::Published;
 use crate::agent_spec::WEIGHTS_FILE;
-use shared::View;
-use shared::model::{PaperMlp, decode};
+use shared::model::{ObsLayout, PaperMlp, decode};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, SystemTime};
@@ -15,7 +14,7 @@ use tokio::sync::watch;
 #[derive(Debug)]
 pub struct Served {
     pub net: PaperMlp,
-    pub view: View,
+    pub layout: ObsLayout,
     pub version: u64,
     /// A checkpoint path, or "training".
     pub source: String,
@@ -41,7 +40,7 @@ pub fn load(path: &Path) -> anyhow::Result<Served> {
     let (header, net) = decode(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
     Ok(Served {
         net,
-        view: header.layout.view(),
+        layout: header.layout,
         version: header.version,
         source: path.display().to_string(),
     })
@@ -76,7 +75,7 @@ pub fn watch_checkpoint(path: &Path, every: Duration) -> anyhow::Result<ServedRx
     let file = weights_file(path);
     let mut seen = stamp(&file);
     let first = load(path)?;
-    tracing::info!(path = %file.display(), version = first.version, view = first.view.name(), "serving");
+    tracing::info!(path = %file.display(), version = first.version, layout = %first.layout, "serving");
     let (tx, rx) = watch::channel(Arc::new(first));
     let path = path.to_path_buf();
     tokio::spawn(async move {
@@ -114,10 +113,10 @@ pub fn watch_checkpoint(path: &Path, every: Duration) -> anyhow::Result<ServedRx
 
 /// Serves what a training learner publishes: each new weights version is
 /// decoded once, when it arrives.
-pub fn follow_training(mut published: watch::Receiver<Published>, view: View) -> ServedRx {
+pub fn follow_training(mut published: watch::Receiver<Published>, layout: ObsLayout) -> ServedRx {
     let first = to_served(&published.borrow_and_update()).unwrap_or_else(|| Served {
-        net: PaperMlp::init(0),
-        view,
+        net: PaperMlp::init_for(&layout, 0),
+        layout,
         version: 0,
         source: "training".into(),
     });
@@ -144,7 +143,7 @@ fn to_served(p: &Published) -> Option<Served> {
     match decode(&p.weights) {
         Ok((header, net)) => Some(Served {
             net,
-            view: header.layout.view(),
+            layout: header.layout,
             version: header.version,
             source: "training".into(),
         }),
@@ -166,7 +165,11 @@ mod tests {
         let tmp = path.with_extension("tmp");
         std::fs::write(
             &tmp,
-            encode(&PaperMlp::init(seed), ObsLayout::Egocentric9, version),
+            encode(
+                &PaperMlp::init(seed),
+                ObsLayout::paper(shared::View::Egocentric),
+                version,
+            ),
         )
         .unwrap();
         std::fs::rename(tmp, path).unwrap();
@@ -202,13 +205,14 @@ mod tests {
     #[tokio::test]
     async fn training_publications_are_served_by_version() {
         let (tx, rx) = watch::channel(Published::default());
-        let mut served = follow_training(rx, View::Allocentric);
-        assert_eq!(served.borrow().view, View::Allocentric);
+        let allo = ObsLayout::paper(shared::View::Allocentric);
+        let mut served = follow_training(rx, allo);
+        assert_eq!(served.borrow().layout, allo);
         let net = PaperMlp::init(5);
         tx.send_replace(Published {
             version: 7,
             epsilon: 0.5,
-            weights: encode(&net, ObsLayout::Allocentric9, 7).into(),
+            weights: encode(&net, ObsLayout::paper(shared::View::Allocentric), 7).into(),
             run_over: false,
         });
         version_becomes(&mut served, 7).await;

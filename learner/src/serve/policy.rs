@@ -107,6 +107,19 @@ impl PolicyService {
     }
 }
 
+/// Act and ActBatch carry the paper's observation (81 cells and the time);
+/// a network trained on a wider layout cannot be asked with it.
+pub fn paper_only(served: &super::live::Served, rpc: &str) -> Result<(), Status> {
+    if served.layout.is_paper() {
+        return Ok(());
+    }
+    Err(Status::failed_precondition(format!(
+        "{rpc}: the served network ({}) takes the {} observation, and {rpc} carries only \
+         the paper's (81 cells and the time)",
+        served.source, served.layout
+    )))
+}
+
 type DriveStream = Pin<Box<dyn Stream<Item = Result<v1::DriveResponse, Status>> + Send>>;
 
 #[tonic::async_trait]
@@ -120,6 +133,7 @@ impl Policy for PolicyService {
         let mut x = [0f32; OBS_LEN];
         fill(r.observation.as_ref(), || "observation", &mut x).map_err(|e| self.invalid(e))?;
         let served = self.served.borrow().clone();
+        paper_only(&served, "Act")?;
         let q = served.net.q_values(&x);
         Ok(Response::new(v1::ActResponse {
             action: argmax(&q) as u32,
@@ -165,6 +179,7 @@ impl Policy for PolicyService {
             }
         }
         let served = self.served.borrow().clone();
+        paper_only(&served, "ActBatch")?;
         let mut q = vec![0f32; n * ACTIONS];
         served.net.q_batch(&x, &mut q);
         Ok(Response::new(v1::ActBatchResponse {
@@ -215,7 +230,7 @@ impl Policy for PolicyService {
         let open = self.limits.max_sessions - self.sessions.available_permits();
         Ok(Response::new(v1::InfoResponse {
             model: "paper-mlp".into(),
-            view: served.view.name().into(),
+            view: served.layout.name(),
             weights_version: served.version,
             source: served.source.clone(),
             max_batch: self.limits.max_batch as u32,

@@ -6,6 +6,7 @@ use clap::Args;
 use serde::{Deserialize, Serialize};
 use shared::View;
 use shared::epsilon::Sinusoidal;
+use shared::observation::{Features, ObsLayout};
 use std::path::PathBuf;
 
 /// How transitions travel from actors to the learner.
@@ -65,6 +66,12 @@ pub struct TrainArgs {
     /// Observation orientation [paper preset: egocentric].
     #[arg(long)]
     pub view: Option<View>,
+    /// The whole observation layout: a view, then options joined by `+`
+    /// (split, frontier, bump, hint=nearest, hint=planner, mask), e.g.
+    /// `egocentric+split+hint=planner+mask` [paper: egocentric; hybrid:
+    /// egocentric+split+frontier+bump+hint=planner+mask].
+    #[arg(long, conflicts_with = "view")]
+    pub observation: Option<ObsLayout>,
     /// One environment, lock-step: the same seed gives bit-identical results.
     #[arg(long)]
     pub deterministic: bool,
@@ -99,6 +106,13 @@ pub struct TrainConfig {
     pub envs: usize,
     pub deterministic: bool,
     pub view: View,
+    /// The observation's options beyond the paper's window and time.
+    #[serde(default)]
+    pub observation: Features,
+    /// Subtracted from every step's reward (0: the paper's +1 new cell,
+    /// -1 collision, 0 else).
+    #[serde(default)]
+    pub step_penalty: f32,
     pub max_steps: u32,
     pub replay_capacity: usize,
     pub batch_size: usize,
@@ -137,6 +151,8 @@ impl TrainConfig {
             envs: 8,
             deterministic: false,
             view: View::Egocentric,
+            observation: Features::default(),
+            step_penalty: 0.0,
             max_steps: shared::env::DEFAULT_MAX_STEPS,
             replay_capacity: 500_000,
             batch_size: 64,
@@ -151,12 +167,35 @@ impl TrainConfig {
         }
     }
 
+    /// The best agent found (BENCHMARKS.md, "Beyond the paper"): the paper's
+    /// network shown one-hot channels, the frontier, the bump and the
+    /// planner's search hint, `forward` into known obstacles masked.
+    pub fn hybrid() -> TrainConfig {
+        let layout: ObsLayout = "egocentric+split+frontier+bump+hint=planner+mask"
+            .parse()
+            .expect("a valid layout");
+        TrainConfig {
+            preset: "hybrid".into(),
+            observation: layout.features,
+            ..TrainConfig::paper()
+        }
+    }
+
     fn preset(name: &str) -> Result<TrainConfig, ConfigError> {
         match name {
             "paper" => Ok(TrainConfig::paper()),
+            "hybrid" => Ok(TrainConfig::hybrid()),
             other => Err(ConfigError::Value(format!(
-                "unknown preset {other:?}: expected paper"
+                "unknown preset {other:?}: expected paper or hybrid"
             ))),
+        }
+    }
+
+    /// The observation layout the run's network takes.
+    pub fn layout(&self) -> ObsLayout {
+        ObsLayout {
+            view: self.view,
+            features: self.observation,
         }
     }
 
@@ -177,6 +216,15 @@ impl TrainConfig {
         if !(self.samples_per_insert > 0.0 && self.samples_per_insert.is_finite()) {
             return bad("samples_per_insert must be positive".into());
         }
+        if !(self.step_penalty >= 0.0 && self.step_penalty.is_finite()) {
+            return bad(format!(
+                "step_penalty must be a number >= 0, not {}",
+                self.step_penalty
+            ));
+        }
+        self.layout()
+            .check()
+            .map_err(|e| ConfigError::Value(e.to_string()))?;
         self.epsilon.validate().map_err(ConfigError::Value)
     }
 }
@@ -198,6 +246,8 @@ struct TrainFile {
     envs: Option<usize>,
     deterministic: Option<bool>,
     view: Option<View>,
+    observation: Option<Features>,
+    step_penalty: Option<f32>,
     max_steps: Option<u32>,
     replay_capacity: Option<usize>,
     batch_size: Option<usize>,
@@ -228,6 +278,8 @@ impl TrainArgs {
                 envs,
                 deterministic,
                 view,
+                observation,
+                step_penalty,
                 max_steps,
                 replay_capacity,
                 batch_size,
@@ -258,6 +310,10 @@ impl TrainArgs {
         }
         if let Some(v) = self.view {
             c.view = v;
+        }
+        if let Some(l) = self.observation {
+            c.view = l.view;
+            c.observation = l.features;
         }
         if self.deterministic {
             c.deterministic = true;

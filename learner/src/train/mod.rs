@@ -93,7 +93,8 @@ impl Run {
         RolloutConfig {
             envs: c.envs,
             max_steps: c.max_steps,
-            view: c.view,
+            layout: c.layout(),
+            step_penalty: c.step_penalty,
             seed: derive_seed(c.seed, &[0x726f_6c6c]),
         }
     }
@@ -102,12 +103,12 @@ impl Run {
         std::fs::create_dir_all(dir.join("checkpoints"))
             .with_context(|| format!("{}: cannot create the run directory", dir.display()))?;
         write_atomic(&dir.join(CONFIG_FILE), toml::to_string(&config)?.as_bytes())?;
-        let init = PaperMlp::init(derive_seed(config.seed, &[0x006e_6574]));
+        let init = PaperMlp::init_for(&config.layout(), derive_seed(config.seed, &[0x006e_6574]));
         let metrics = std::fs::File::create(dir.join(METRICS_FILE))
             .with_context(|| format!("{}: cannot create", dir.join(METRICS_FILE).display()))?;
         Ok(Run {
-            layout: ObsLayout::of_view(config.view),
-            dqn: Dqn::new(config.dqn, &init),
+            layout: config.layout(),
+            dqn: Dqn::new(config.dqn, config.layout(), &init),
             replay: Replay::new(config.replay_capacity),
             rollout: VecRollout::new(Self::rollout_config(&config)),
             sampler: SweepRng::new(derive_seed(config.seed, &[0x7361_6d70])),
@@ -156,7 +157,7 @@ impl Run {
         std::io::Seek::seek(&mut metrics, std::io::SeekFrom::End(0))?;
         tracing::info!(episodes = s.counters.episodes, "resuming");
         Ok(Run {
-            layout: ObsLayout::of_view(config.view),
+            layout: config.layout(),
             dqn: s.dqn,
             replay: s.replay,
             rollout,
@@ -232,7 +233,7 @@ impl Run {
             return Ok(());
         }
         let threads = crate::eval::default_threads();
-        let score = self.validation.score(&net, self.config.view, threads);
+        let score = self.validation.score(&net, self.layout, threads);
         let best = self.validation.improves(score);
         let line = json!({
             "kind": "validation",
@@ -433,7 +434,7 @@ impl Loop {
         while run.counters.credit >= c.batch_size as f64 {
             run.counters.credit -= c.batch_size as f64;
             run.replay
-                .sample(c.batch_size, &mut run.sampler, &mut self.batch);
+                .sample(c.batch_size, &run.layout, &mut run.sampler, &mut self.batch);
             let s = run.dqn.update(&self.batch);
             self.window.0 += f64::from(s.loss);
             self.window.1 += f64::from(s.mean_q);

@@ -66,7 +66,8 @@ pub(super) fn with_actor_processes(
     let info = RunInfo {
         run_id: run_id.clone(),
         seed: run.config.seed,
-        view: run.config.view,
+        layout: run.config.layout(),
+        step_penalty: run.config.step_penalty,
         envs: run.config.envs as u32,
         max_steps: run.config.max_steps,
         grpc_batch: GRPC_BATCH,

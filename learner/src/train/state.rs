@@ -6,12 +6,12 @@
 
 use crate::dqn::{Dqn, DqnConfig};
 use crate::replay::Replay;
-use shared::model::{ObsLayout, PaperMlp, decode, encode};
+use shared::model::{PaperMlp, decode, encode};
 use shared::transition::{PACKED_SIZE, Transition};
 use thiserror::Error;
 
 const MAGIC: &[u8; 8] = b"SWEEPRUN";
-const VERSION: u32 = 1;
+const VERSION: u32 = 2;
 
 #[derive(Debug, Error)]
 pub enum StateError {
@@ -91,11 +91,7 @@ impl StateRef<'_> {
         put_bytes(&mut out, &self.dqn.save_state()?);
         put_bytes(
             &mut out,
-            &encode(
-                self.published,
-                ObsLayout::Egocentric9,
-                self.published_version,
-            ),
+            &encode(self.published, self.dqn.layout(), self.published_version),
         );
         out.extend_from_slice(&(self.replay.capacity() as u64).to_le_bytes());
         out.extend_from_slice(&self.replay.inserted().to_le_bytes());

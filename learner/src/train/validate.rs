@@ -4,7 +4,7 @@
 
 use actor::{EpisodeJob, run_pool};
 use shared::agents::DqnAgent;
-use shared::model::PaperMlp;
+use shared::model::{ObsLayout, PaperMlp};
 use shared::rng::derive_seed;
 use shared::room::Room;
 use std::sync::Arc;
@@ -58,14 +58,14 @@ impl Validation {
     }
 
     /// Greedy coverage and collisions of `net` on the validation rooms.
-    pub fn score(&self, net: &Arc<PaperMlp>, view: shared::View, threads: usize) -> Score {
+    pub fn score(&self, net: &Arc<PaperMlp>, layout: ObsLayout, threads: usize) -> Score {
         let cancel = AtomicBool::new(false);
         let results = run_pool(
             &self.rooms,
             &self.jobs,
             self.max_steps,
             threads,
-            || Box::new(DqnAgent::new(net.clone(), view, 0.0)),
+            || Box::new(DqnAgent::new(net.clone(), layout, 0.0)),
             |_| {},
             &cancel,
         );
@@ -102,8 +102,8 @@ mod tests {
         // Not the training rooms' nor a plain generated:N@3 set.
         assert_ne!(a.rooms[0], shared::generator::generate(3, 0).room);
         let net = Arc::new(PaperMlp::init(1));
-        let s1 = a.score(&net, shared::View::Egocentric, 1);
-        let s2 = a.score(&net, shared::View::Egocentric, 2);
+        let s1 = a.score(&net, ObsLayout::paper(shared::View::Egocentric), 1);
+        let s2 = a.score(&net, ObsLayout::paper(shared::View::Egocentric), 2);
         assert_eq!(s1, s2, "independent of threads");
         assert!(s1.coverage > 0.0 && s1.coverage <= 1.0);
         let mut v = a;

@@ -114,6 +114,26 @@ impl Frontier {
         self.record = Some(Vec::new());
     }
 
+    /// The action the plan takes next and the steps left to its probe
+    /// (`None`: no probe left), replanning exactly when [`Agent::act`] would.
+    /// With [`Frontier::follow`] this is the planner as a search hint for
+    /// another policy.
+    pub fn peek(&mut self, p: &Percept<'_>) -> Option<(Action, usize)> {
+        if self.plan.is_empty() || p.bumped() {
+            self.replan(p);
+        }
+        self.plan.last().map(|&a| (a, self.plan.len()))
+    }
+
+    /// Moves the plan on by `a`; a step off the plan drops it.
+    pub fn follow(&mut self, a: Action) {
+        if self.plan.last() == Some(&a) {
+            self.plan.pop();
+        } else {
+            self.plan.clear();
+        }
+    }
+
     /// The probes recorded since the last call.
     pub fn take_recorded(&mut self) -> Vec<Recorded> {
         self.record.as_mut().map(std::mem::take).unwrap_or_default()

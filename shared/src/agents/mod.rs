@@ -12,7 +12,7 @@ mod roomba;
 mod roomba_wall;
 mod spiral;
 
-pub use dqn::DqnAgent;
+pub use dqn::{DqnAgent, random_action};
 pub use frontier::{Frontier, Recorded};
 pub use random::RandomAgent;
 pub use roomba::Roomba;

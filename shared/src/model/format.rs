@@ -6,8 +6,8 @@
 //! |---|---|
 //! | 8 | magic `SWEEPNET` |
 //! | 4 | format version (1) |
-//! | 4 | model kind (1: the paper's MLP, 82-64-3) |
-//! | 4 | observation layout (1: 9x9 egocentric + time; 2: 9x9 allocentric + time) |
+//! | 4 | model kind (1: the paper's MLP, N-64-3, N the layout's input count) |
+//! | 4 | observation layout (1: the paper's 9x9 egocentric + time; 2: allocentric; options in bits 8 and up, see [`ObsLayout::code`]) |
 //! | 4 | reserved, 0 |
 //! | 8 | weights version (the learner's update count when they were published) |
 //! | 8 | parameter count N |
@@ -15,6 +15,7 @@
 //! | 4 | CRC-32 (IEEE) of everything before it |
 
 use super::mlp::PaperMlp;
+pub use crate::observation::ObsLayout;
 use thiserror::Error;
 
 pub const FORMAT_VERSION: u32 = 1;
@@ -24,30 +25,6 @@ const HEADER_LEN: usize = 8 + 4 + 4 + 4 + 4 + 8 + 8;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ModelKind {
     PaperMlp = 1,
-}
-
-/// How observations are laid out for the network; a network only makes sense
-/// with the layout it was trained on.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum ObsLayout {
-    Egocentric9 = 1,
-    Allocentric9 = 2,
-}
-
-impl ObsLayout {
-    pub fn view(self) -> crate::View {
-        match self {
-            ObsLayout::Egocentric9 => crate::View::Egocentric,
-            ObsLayout::Allocentric9 => crate::View::Allocentric,
-        }
-    }
-
-    pub fn of_view(view: crate::View) -> ObsLayout {
-        match view {
-            crate::View::Egocentric => ObsLayout::Egocentric9,
-            crate::View::Allocentric => ObsLayout::Allocentric9,
-        }
-    }
 }
 
 /// What the header says.
@@ -70,8 +47,8 @@ pub enum WeightsError {
     Version(u32),
     #[error("unknown model kind {0}")]
     Kind(u32),
-    #[error("unknown observation layout {0}")]
-    Layout(u32),
+    #[error(transparent)]
+    Layout(#[from] crate::observation::LayoutError),
     #[error("the model has {expected} parameters, the weights {got}")]
     ParamCount { expected: u64, got: u64 },
     #[error("corrupted weights: checksum {got:#010x}, expected {expected:#010x}")]
@@ -87,7 +64,7 @@ pub fn encode(net: &PaperMlp, layout: ObsLayout, version: u64) -> Vec<u8> {
     out.extend_from_slice(MAGIC);
     out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
     out.extend_from_slice(&(ModelKind::PaperMlp as u32).to_le_bytes());
-    out.extend_from_slice(&(layout as u32).to_le_bytes());
+    out.extend_from_slice(&layout.code().to_le_bytes());
     out.extend_from_slice(&0u32.to_le_bytes());
     out.extend_from_slice(&version.to_le_bytes());
     out.extend_from_slice(&(params.len() as u64).to_le_bytes());
@@ -126,21 +103,18 @@ pub fn decode(bytes: &[u8]) -> Result<(Header, PaperMlp), WeightsError> {
         1 => ModelKind::PaperMlp,
         k => return Err(WeightsError::Kind(k)),
     };
-    let layout = match u32_at(bytes, 16) {
-        1 => ObsLayout::Egocentric9,
-        2 => ObsLayout::Allocentric9,
-        l => return Err(WeightsError::Layout(l)),
-    };
+    let layout = ObsLayout::from_code(u32_at(bytes, 16))?;
     let weights_version = u64_at(bytes, 24);
     let count = u64_at(bytes, 32);
-    let expected = PaperMlp::PARAMS as u64;
+    let params_len = PaperMlp::params_for(layout.inputs());
+    let expected = params_len as u64;
     if count != expected {
         return Err(WeightsError::ParamCount {
             expected,
             got: count,
         });
     }
-    let need = HEADER_LEN + 4 * PaperMlp::PARAMS + 4;
+    let need = HEADER_LEN + 4 * params_len + 4;
     if bytes.len() != need {
         return Err(WeightsError::Truncated {
             got: bytes.len(),
@@ -163,7 +137,7 @@ pub fn decode(bytes: &[u8]) -> Result<(Header, PaperMlp), WeightsError> {
     if let Some(i) = params.iter().position(|p| !p.is_finite()) {
         return Err(WeightsError::NotFinite(i));
     }
-    let net = PaperMlp::from_flat(&params).expect("the count was checked");
+    let net = PaperMlp::from_flat(&layout, &params).expect("the count was checked");
     Ok((
         Header {
             kind,
@@ -182,11 +156,18 @@ mod tests {
     #[test]
     fn round_trips_and_refuses_damage() {
         let net = PaperMlp::init(1);
-        let bytes = encode(&net, ObsLayout::Allocentric9, 42);
+        let allo = ObsLayout::paper(crate::View::Allocentric);
+        let bytes = encode(&net, allo, 42);
         let (h, back) = decode(&bytes).unwrap();
         assert_eq!(back, net);
         assert_eq!(h.version, 42);
-        assert_eq!(h.layout, ObsLayout::Allocentric9);
+        assert_eq!(h.layout, allo);
+        // A wider layout carries its own parameter count.
+        let wide: ObsLayout = "egocentric+split+hint=nearest".parse().unwrap();
+        let net = PaperMlp::init_for(&wide, 2);
+        let (h, back) = decode(&encode(&net, wide, 3)).unwrap();
+        assert_eq!((h.layout, back.inputs), (wide, wide.inputs()));
+        assert_eq!(back, net);
         let mut bad = bytes.clone();
         bad[100] ^= 1;
         assert!(matches!(decode(&bad), Err(WeightsError::Checksum { .. })));

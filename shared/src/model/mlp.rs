@@ -1,8 +1,11 @@
-//! The paper's network, 82 → 64 ReLU → 3, as parameters and a forward pass.
+//! The paper's network, 82 → 64 ReLU → 3, as parameters and a forward pass;
+//! wider observation layouts give it more inputs, nothing else changes.
 
 use crate::SweepRng;
 use crate::env::OBS_LEN;
+use crate::observation::ObsLayout;
 
+/// Inputs of the paper's layout.
 pub const INPUTS: usize = OBS_LEN;
 pub const HIDDEN: usize = 64;
 pub const ACTIONS: usize = 3;
@@ -17,6 +20,10 @@ const HALF: usize = HIDDEN / 2;
 /// PyTorch's layout is the transpose.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PaperMlp {
+    /// Inputs (the layout's flat length).
+    pub inputs: usize,
+    /// The leading inputs whose values are small integers (see `q_batch`).
+    pub exact: usize,
     pub w1: Vec<f32>,
     pub b1: Vec<f32>,
     pub w2: Vec<f32>,
@@ -24,11 +31,22 @@ pub struct PaperMlp {
 }
 
 impl PaperMlp {
-    /// Number of parameters, in the order w1, b1, w2, b2.
-    pub const PARAMS: usize = INPUTS * HIDDEN + HIDDEN + HIDDEN * ACTIONS + ACTIONS;
+    /// Number of parameters of the paper's layout, in the order w1, b1, w2, b2.
+    pub const PARAMS: usize = Self::params_for(INPUTS);
 
-    /// A network with Kaiming-uniform weights and zero biases, from `seed`.
+    /// Number of parameters with `inputs` inputs.
+    pub const fn params_for(inputs: usize) -> usize {
+        inputs * HIDDEN + HIDDEN + HIDDEN * ACTIONS + ACTIONS
+    }
+
+    /// The paper's network with Kaiming-uniform weights and zero biases, from `seed`.
     pub fn init(seed: u64) -> PaperMlp {
+        Self::init_for(&ObsLayout::paper(crate::View::Egocentric), seed)
+    }
+
+    /// A network for `layout`'s observations, initialised as [`PaperMlp::init`].
+    pub fn init_for(layout: &ObsLayout, seed: u64) -> PaperMlp {
+        let inputs = layout.inputs();
         let mut rng = SweepRng::new(seed);
         let mut uniform = |fan_in: usize, n: usize| -> Vec<f32> {
             let bound = (6.0 / fan_in as f64).sqrt();
@@ -37,7 +55,9 @@ impl PaperMlp {
                 .collect()
         };
         PaperMlp {
-            w1: uniform(INPUTS, INPUTS * HIDDEN),
+            inputs,
+            exact: layout.exact_inputs(),
+            w1: uniform(inputs, inputs * HIDDEN),
             b1: vec![0.0; HIDDEN],
             w2: uniform(HIDDEN, HIDDEN * ACTIONS),
             b2: vec![0.0; ACTIONS],
@@ -49,15 +69,19 @@ impl PaperMlp {
         [&self.w1[..], &self.b1, &self.w2, &self.b2].concat()
     }
 
-    /// The network of a flat parameter vector; `None` if its length is wrong.
-    pub fn from_flat(p: &[f32]) -> Option<PaperMlp> {
-        if p.len() != Self::PARAMS {
+    /// The network for `layout` of a flat parameter vector; `None` if its
+    /// length is wrong.
+    pub fn from_flat(layout: &ObsLayout, p: &[f32]) -> Option<PaperMlp> {
+        let inputs = layout.inputs();
+        if p.len() != Self::params_for(inputs) {
             return None;
         }
-        let (w1, rest) = p.split_at(INPUTS * HIDDEN);
+        let (w1, rest) = p.split_at(inputs * HIDDEN);
         let (b1, rest) = rest.split_at(HIDDEN);
         let (w2, b2) = rest.split_at(HIDDEN * ACTIONS);
         Some(PaperMlp {
+            inputs,
+            exact: layout.exact_inputs(),
             w1: w1.to_vec(),
             b1: b1.to_vec(),
             w2: w2.to_vec(),
@@ -68,18 +92,19 @@ impl PaperMlp {
     /// Q-values of one observation.
     pub fn q_values(&self, obs: &[f32]) -> [f32; ACTIONS] {
         let mut q = [0f32; ACTIONS];
-        self.q_batch(&obs[..INPUTS], &mut q);
+        self.q_batch(&obs[..self.inputs], &mut q);
         q
     }
 
-    /// Q-values of `obs.len() / INPUTS` observations into `out` (3 per row).
+    /// Q-values of `obs.len() / self.inputs` observations into `out` (3 per row).
     ///
     /// On x86-64 with AVX2 and FMA the same sums run eight lanes wide with
-    /// fused multiply-adds. That changes no bit: window inputs are -1, 0, 1
-    /// or 2, so each product is exact and rounding it first (as the portable
-    /// path does) is a no-op; the time input, the only other one, is always
-    /// multiplied and added separately. Every machine gets the same Q-values
-    /// and so the same greedy actions.
+    /// fused multiply-adds. That changes no bit: the leading `exact` inputs
+    /// (window cells, channels, flags) are -1, 0, 1 or 2, so each product is
+    /// exact and rounding it first (as the portable path does) is a no-op;
+    /// the others (time, hint distance), laid out last, are always multiplied
+    /// and added separately. Every machine gets the same Q-values and so the
+    /// same greedy actions.
     #[allow(unsafe_code)] // runtime feature dispatch, checked just before
     pub fn q_batch(&self, obs: &[f32], out: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
@@ -95,7 +120,7 @@ impl PaperMlp {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     fn q_batch_fma(&self, obs: &[f32], out: &mut [f32]) {
-        let mut obs = obs.chunks_exact(INPUTS);
+        let mut obs = obs.chunks_exact(self.inputs);
         let mut out = out.chunks_exact_mut(ACTIONS);
         let mut h = [[0f32; HIDDEN]; TILE];
         loop {
@@ -112,7 +137,7 @@ impl PaperMlp {
                     return;
                 }
             };
-            fma::hidden(&self.w1, &self.b1, xs, &mut h);
+            fma::hidden(&self.w1, &self.b1, self.exact, xs, &mut h);
             for hk in &h {
                 if let Some(q) = out.next() {
                     q.copy_from_slice(&self.head(hk));
@@ -122,7 +147,10 @@ impl PaperMlp {
     }
 
     fn q_batch_portable(&self, obs: &[f32], out: &mut [f32]) {
-        for (x, q) in obs.chunks_exact(INPUTS).zip(out.chunks_exact_mut(ACTIONS)) {
+        for (x, q) in obs
+            .chunks_exact(self.inputs)
+            .zip(out.chunks_exact_mut(ACTIONS))
+        {
             let mut h = [[0f32; HIDDEN]; 1];
             self.hidden::<1>([x], &mut h);
             q.copy_from_slice(&self.head(&h[0]));
@@ -134,7 +162,7 @@ impl PaperMlp {
     fn hidden<const N: usize>(&self, xs: [&[f32]; N], h: &mut [[f32; HIDDEN]; N]) {
         for (hk, x) in h.iter_mut().zip(xs) {
             hk.copy_from_slice(&self.b1);
-            for (&xi, row) in x[..INPUTS].iter().zip(self.w1.chunks_exact(HIDDEN)) {
+            for (&xi, row) in x[..self.inputs].iter().zip(self.w1.chunks_exact(HIDDEN)) {
                 // Adding x · w for x = 0 changes no value, so skip the work.
                 if xi != 0.0 {
                     for (hj, &w) in hk.iter_mut().zip(row) {
@@ -169,8 +197,7 @@ impl PaperMlp {
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)] // SIMD intrinsics; callers have checked the CPU features
 mod fma {
-    use super::{HALF, HIDDEN, INPUTS, TILE};
-    use crate::env::WINDOW_CELLS;
+    use super::{HALF, HIDDEN, TILE};
     use std::arch::x86_64::{
         __m256, _mm256_add_ps, _mm256_fmadd_ps, _mm256_loadu_ps, _mm256_mul_ps, _mm256_set1_ps,
         _mm256_storeu_ps,
@@ -179,19 +206,22 @@ mod fma {
     const LANES: usize = 8;
     const VECS: usize = HALF / LANES;
 
-    /// Pre-activations `h[k] = b1 + x_k · w1` of TILE observations. Half the
-    /// hidden units at a time: 3 × 4 accumulators and 3 broadcasts fill the
-    /// 16 vector registers, and each weight vector is loaded once per tile.
+    /// Pre-activations `h[k] = b1 + x_k · w1` of TILE observations, the first
+    /// `exact` inputs fused. Half the hidden units at a time: 3 × 4
+    /// accumulators and 3 broadcasts fill the 16 vector registers, and each
+    /// weight vector is loaded once per tile.
     #[target_feature(enable = "avx2,fma")]
     #[allow(clippy::needless_range_loop)] // register blocking reads best with indices
     pub(super) fn hidden(
         w1: &[f32],
         b1: &[f32],
+        exact: usize,
         xs: [&[f32]; TILE],
         h: &mut [[f32; HIDDEN]; TILE],
     ) {
-        assert!(w1.len() == INPUTS * HIDDEN && b1.len() == HIDDEN);
-        assert!(xs.iter().all(|x| x.len() >= INPUTS));
+        let inputs = w1.len() / HIDDEN;
+        assert!(w1.len() == inputs * HIDDEN && b1.len() == HIDDEN && exact <= inputs);
+        assert!(xs.iter().all(|x| x.len() >= inputs));
         for lo in (0..HIDDEN).step_by(HALF) {
             // SAFETY: every load and store below stays inside w1, b1 and h,
             // whose lengths were checked above; the features are enabled.
@@ -199,7 +229,7 @@ mod fma {
                 let load = |p: &[f32], at: usize| _mm256_loadu_ps(p.as_ptr().add(at));
                 let bias: [__m256; VECS] = std::array::from_fn(|v| load(b1, lo + v * LANES));
                 let mut acc = [bias; TILE];
-                for i in 0..WINDOW_CELLS {
+                for i in 0..exact {
                     let row = i * HIDDEN + lo;
                     let x: [__m256; TILE] = std::array::from_fn(|k| _mm256_set1_ps(xs[k][i]));
                     for v in 0..VECS {
@@ -209,14 +239,20 @@ mod fma {
                         }
                     }
                 }
-                // The time input is not a small integer: no fusing here.
-                let row = WINDOW_CELLS * HIDDEN + lo;
+                // The rest are not small integers: no fusing here.
+                for i in exact..inputs {
+                    let row = i * HIDDEN + lo;
+                    for k in 0..TILE {
+                        let x = _mm256_set1_ps(xs[k][i]);
+                        for v in 0..VECS {
+                            let w = load(w1, row + v * LANES);
+                            acc[k][v] = _mm256_add_ps(acc[k][v], _mm256_mul_ps(x, w));
+                        }
+                    }
+                }
                 for k in 0..TILE {
-                    let x = _mm256_set1_ps(xs[k][WINDOW_CELLS]);
                     for v in 0..VECS {
-                        let w = load(w1, row + v * LANES);
-                        let sum = _mm256_add_ps(acc[k][v], _mm256_mul_ps(x, w));
-                        _mm256_storeu_ps(h[k].as_mut_ptr().add(lo + v * LANES), sum);
+                        _mm256_storeu_ps(h[k].as_mut_ptr().add(lo + v * LANES), acc[k][v]);
                     }
                 }
             }
@@ -262,9 +298,10 @@ mod tests {
                     .sum::<f64>();
             assert!((f64::from(qa) - expect).abs() < 1e-4, "{qa} vs {expect}");
         }
-        let round = PaperMlp::from_flat(&net.to_flat()).unwrap();
+        let paper = ObsLayout::paper(crate::View::Egocentric);
+        let round = PaperMlp::from_flat(&paper, &net.to_flat()).unwrap();
         assert_eq!(round, net);
-        assert!(PaperMlp::from_flat(&[0.0; 3]).is_none());
+        assert!(PaperMlp::from_flat(&paper, &[0.0; 3]).is_none());
         let other: Vec<f32> = obs.iter().rev().copied().collect();
         let mut out = vec![0f32; 9];
         net.q_batch(
@@ -280,28 +317,41 @@ mod tests {
     #[test]
     fn every_path_gives_the_same_bits() {
         let mut rng = SweepRng::new(9);
-        for seed in 0..4 {
-            let mut net = PaperMlp::init(seed);
-            // Biases too, so that no path gets a zero start for free.
-            net.b1
-                .iter_mut()
-                .for_each(|b| *b = rng.unit_f64() as f32 - 0.5);
-            for n in [1, 2, 3, 4, 5, 7, 64] {
-                let obs: Vec<f32> = (0..n * INPUTS)
-                    .map(|i| {
-                        if i % INPUTS == INPUTS - 1 {
-                            rng.unit_f64() as f32
-                        } else {
-                            [-1.0, 0.0, 1.0, 2.0][rng.below(4) as usize]
-                        }
-                    })
-                    .collect();
-                let mut fast = vec![0f32; n * ACTIONS];
-                let mut portable = vec![0f32; n * ACTIONS];
-                net.q_batch(&obs, &mut fast);
-                net.q_batch_portable(&obs, &mut portable);
-                let bits = |v: &[f32]| v.iter().map(|q| q.to_bits()).collect::<Vec<_>>();
-                assert_eq!(bits(&fast), bits(&portable), "seed {seed}, batch {n}");
+        let layouts: [ObsLayout; 2] = [
+            ObsLayout::paper(crate::View::Egocentric),
+            "egocentric+split+frontier+bump+hint=planner"
+                .parse()
+                .unwrap(),
+        ];
+        for layout in layouts {
+            let (inputs, exact) = (layout.inputs(), layout.exact_inputs());
+            for seed in 0..4 {
+                let mut net = PaperMlp::init_for(&layout, seed);
+                // Biases too, so that no path gets a zero start for free.
+                net.b1
+                    .iter_mut()
+                    .for_each(|b| *b = rng.unit_f64() as f32 - 0.5);
+                for n in [1, 2, 3, 4, 5, 7, 64] {
+                    let obs: Vec<f32> = (0..n * inputs)
+                        .map(|i| {
+                            if i % inputs >= exact {
+                                rng.unit_f64() as f32 * 3.0
+                            } else {
+                                [-1.0, 0.0, 1.0, 2.0][rng.below(4) as usize]
+                            }
+                        })
+                        .collect();
+                    let mut fast = vec![0f32; n * ACTIONS];
+                    let mut portable = vec![0f32; n * ACTIONS];
+                    net.q_batch(&obs, &mut fast);
+                    net.q_batch_portable(&obs, &mut portable);
+                    let bits = |v: &[f32]| v.iter().map(|q| q.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(
+                        bits(&fast),
+                        bits(&portable),
+                        "{layout}, seed {seed}, batch {n}"
+                    );
+                }
             }
         }
     }

@@ -1,10 +1,11 @@
 //! Export to safetensors, so that numpy or PyTorch can load a trained policy.
 
-use super::mlp::{ACTIONS, HIDDEN, INPUTS, PaperMlp};
+use super::mlp::{ACTIONS, HIDDEN, PaperMlp};
 
 /// The safetensors bytes of `net`, named and shaped as PyTorch's
 /// `nn.Sequential(nn.Linear(82, 64), nn.ReLU(), nn.Linear(64, 3))` would
-/// store them (`0.weight` is `[64, 82]`: the transpose of our layout).
+/// store them (`0.weight` is `[64, 82]`: the transpose of our layout; a wider
+/// layout widens it).
 pub fn to_safetensors(net: &PaperMlp) -> Vec<u8> {
     let transpose = |w: &[f32], rows: usize, cols: usize| -> Vec<f32> {
         let mut t = vec![0.0; w.len()];
@@ -19,8 +20,8 @@ pub fn to_safetensors(net: &PaperMlp) -> Vec<u8> {
         ("0.bias", vec![HIDDEN], net.b1.clone()),
         (
             "0.weight",
-            vec![HIDDEN, INPUTS],
-            transpose(&net.w1, INPUTS, HIDDEN),
+            vec![HIDDEN, net.inputs],
+            transpose(&net.w1, net.inputs, HIDDEN),
         ),
         ("2.bias", vec![ACTIONS], net.b2.clone()),
         (
