@@ -213,8 +213,14 @@ fn session(
         Ok(v) => v,
         Err(e) => return Ended::Lost(format!("the learner's observation layout: {e}")),
     };
-    if !(r.step_penalty.is_finite() && r.step_penalty >= 0.0) {
-        return Ended::Lost(format!("the learner's step penalty {}", r.step_penalty));
+    if ![r.step_penalty, r.hint_bonus]
+        .iter()
+        .all(|v| v.is_finite() && *v >= 0.0)
+    {
+        return Ended::Lost(format!(
+            "the learner's reward settings (step penalty {}, hint bonus {})",
+            r.step_penalty, r.hint_bonus
+        ));
     }
     // Wait for the first weights: acting before them would waste episodes.
     let start = Instant::now();
@@ -239,6 +245,7 @@ fn session(
         max_steps: r.max_steps,
         layout,
         step_penalty: r.step_penalty,
+        hint_bonus: r.hint_bonus,
         seed: r.seed,
     });
     let batch = (r.batch_size.max(1) as usize).max(r.envs as usize);

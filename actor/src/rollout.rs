@@ -46,6 +46,12 @@ pub struct RolloutConfig {
     pub layout: ObsLayout,
     /// Subtracted from every step's reward (0: the paper's reward).
     pub step_penalty: f32,
+    /// Added to the reward of a step that takes the search hint's action
+    /// (0: none). The coverage reward alone separates following the hint
+    /// from a detour by a couple of steps' discount, too little for the
+    /// network to see; the bonus makes the hint worth learning, and the
+    /// coverage and collision rewards still say when it is worth leaving.
+    pub hint_bonus: f32,
     /// Seeds this actor's rooms and exploration; distinct actors take
     /// distinct seeds.
     pub seed: u64,
@@ -207,7 +213,10 @@ impl VecRollout {
                 Status::TimedOut => flags |= Transition::TRUNCATED,
                 Status::Running => {}
             }
-            let reward = r.reward - self.config.step_penalty;
+            let mut reward = r.reward - self.config.step_penalty;
+            if slot.current.extra[1] == action as i8 {
+                reward += self.config.hint_bonus;
+            }
             slot.reward += reward;
             transitions.push(Transition::between(
                 &slot.current,
@@ -246,6 +255,7 @@ mod tests {
             max_steps: 50,
             layout: ObsLayout::paper(shared::View::Egocentric),
             step_penalty: 0.0,
+            hint_bonus: 0.0,
             seed,
         }
     }

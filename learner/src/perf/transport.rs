@@ -26,6 +26,7 @@ fn info(run: &str, shm: Option<ShmNames>) -> RunInfo {
         seed: 1,
         layout: ObsLayout::paper(View::Egocentric),
         step_penalty: 0.0,
+        hint_bonus: 0.0,
         envs: 8,
         max_steps: 1800,
         grpc_batch: 256,

@@ -208,6 +208,7 @@ impl Learner for LearnerService {
             max_steps: info.max_steps,
             view: info.layout.name(),
             step_penalty: info.step_penalty,
+            hint_bonus: info.hint_bonus,
             seed: shared::rng::derive_seed(info.seed, &[0x6163_746f, u64::from(id)]),
             batch_size: if transport == "shm" {
                 actor::shm::RECORD_TRANSITIONS as u32

@@ -118,6 +118,8 @@ pub struct RunInfo {
     pub layout: ObsLayout,
     /// Subtracted from every step's reward.
     pub step_penalty: f32,
+    /// Added to the reward of a step that takes the search hint's action.
+    pub hint_bonus: f32,
     pub envs: u32,
     pub max_steps: u32,
     /// Transitions per gRPC message.
@@ -335,6 +337,7 @@ mod tests {
             seed: 0,
             layout: ObsLayout::paper(shared::View::Egocentric),
             step_penalty: 0.0,
+            hint_bonus: 0.0,
             envs: 8,
             max_steps: 1800,
             grpc_batch: 256,

@@ -39,7 +39,8 @@ pub fn default_actors() -> usize {
 /// `sweep train` flags, as typed; unset ones come from `--config`, then the preset.
 #[derive(Debug, Clone, Default, Args)]
 pub struct TrainArgs {
-    /// Named defaults: `paper` (the paper's DQN).
+    /// Named defaults: `paper` (the paper's DQN) or `hybrid` (the paper's
+    /// network with the planner's search hint: the best agent).
     #[arg(long, default_value = "paper")]
     pub preset: String,
     /// Training episodes X (the ε schedule spans them) [paper: 10000].
@@ -113,6 +114,10 @@ pub struct TrainConfig {
     /// -1 collision, 0 else).
     #[serde(default)]
     pub step_penalty: f32,
+    /// Added to the reward of a step that takes the search hint's action
+    /// (0: none; needs an observation with a hint).
+    #[serde(default)]
+    pub hint_bonus: f32,
     pub max_steps: u32,
     pub replay_capacity: usize,
     pub batch_size: usize,
@@ -153,6 +158,7 @@ impl TrainConfig {
             view: View::Egocentric,
             observation: Features::default(),
             step_penalty: 0.0,
+            hint_bonus: 0.0,
             max_steps: shared::env::DEFAULT_MAX_STEPS,
             replay_capacity: 500_000,
             batch_size: 64,
@@ -169,15 +175,28 @@ impl TrainConfig {
 
     /// The best agent found (BENCHMARKS.md, "Beyond the paper"): the paper's
     /// network shown one-hot channels, the frontier, the bump and the
-    /// planner's search hint, `forward` into known obstacles masked.
+    /// `frontier` planner's search hint, with `forward` into known obstacles
+    /// masked, a bonus of 2 for taking the hint's action and γ = 0.9 (the
+    /// coverage reward over a short horizon says when leaving the hint pays;
+    /// the planner carries the long one). Lock-step, so that the same seed
+    /// gives the same network everywhere: it trains in well under a minute.
+    /// `--actors` or `--transport` give it actor processes instead.
     pub fn hybrid() -> TrainConfig {
         let layout: ObsLayout = "egocentric+split+frontier+bump+hint=planner+mask"
             .parse()
             .expect("a valid layout");
+        let paper = TrainConfig::paper();
         TrainConfig {
             preset: "hybrid".into(),
+            episodes: 2_000,
+            deterministic: true,
             observation: layout.features,
-            ..TrainConfig::paper()
+            hint_bonus: 2.0,
+            dqn: DqnConfig {
+                gamma: 0.9,
+                ..paper.dqn
+            },
+            ..paper
         }
     }
 
@@ -222,6 +241,15 @@ impl TrainConfig {
                 self.step_penalty
             ));
         }
+        if !(self.hint_bonus >= 0.0 && self.hint_bonus.is_finite()) {
+            return bad(format!(
+                "hint_bonus must be a number >= 0, not {}",
+                self.hint_bonus
+            ));
+        }
+        if self.hint_bonus > 0.0 && self.observation.hint == shared::observation::Hint::None {
+            return bad("hint_bonus needs an observation with a search hint".into());
+        }
         self.layout()
             .check()
             .map_err(|e| ConfigError::Value(e.to_string()))?;
@@ -248,6 +276,7 @@ struct TrainFile {
     view: Option<View>,
     observation: Option<Features>,
     step_penalty: Option<f32>,
+    hint_bonus: Option<f32>,
     max_steps: Option<u32>,
     replay_capacity: Option<usize>,
     batch_size: Option<usize>,
@@ -280,6 +309,7 @@ impl TrainArgs {
                 view,
                 observation,
                 step_penalty,
+                hint_bonus,
                 max_steps,
                 replay_capacity,
                 batch_size,
@@ -317,6 +347,9 @@ impl TrainArgs {
         }
         if self.deterministic {
             c.deterministic = true;
+        } else if self.actors.is_some() || self.transport.is_some_and(|t| t != Transport::Thread) {
+            // Asking for actors means actors, even where a preset is lock-step.
+            c.deterministic = false;
         }
         if c.deterministic {
             // Lock-step needs the environment inside the learner's loop.
@@ -364,6 +397,43 @@ mod tests {
             c.checkpoint_every > 0,
             "a killed pod must have a state to resume"
         );
+    }
+
+    #[test]
+    fn the_hybrid_preset_is_lock_step_unless_actors_are_asked_for() {
+        let hybrid = |actors, transport| {
+            TrainArgs {
+                preset: "hybrid".into(),
+                actors,
+                transport,
+                ..TrainArgs::default()
+            }
+            .resolve()
+            .unwrap()
+        };
+        let c = hybrid(None, None);
+        assert!(c.deterministic && c.hint_bonus > 0.0);
+        assert_eq!((c.actors, c.envs, c.transport), (1, 1, Transport::Thread));
+        assert_eq!(
+            c.layout().name(),
+            "egocentric+split+frontier+bump+hint=planner+mask"
+        );
+        let c = hybrid(Some(3), None);
+        assert!(!c.deterministic);
+        assert_eq!((c.actors, c.envs, c.transport), (3, 8, Transport::Shm));
+        assert!(!hybrid(None, Some(Transport::Grpc)).deterministic);
+        // A bonus for a hint the observation does not carry is refused.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.toml");
+        std::fs::write(&path, "hint_bonus = 1.0\n").unwrap();
+        let e = TrainArgs {
+            preset: "paper".into(),
+            config: Some(path),
+            ..TrainArgs::default()
+        }
+        .resolve()
+        .unwrap_err();
+        assert!(e.to_string().contains("hint_bonus needs"), "{e}");
     }
 
     #[test]

@@ -95,6 +95,7 @@ impl Run {
             max_steps: c.max_steps,
             layout: c.layout(),
             step_penalty: c.step_penalty,
+            hint_bonus: c.hint_bonus,
             seed: derive_seed(c.seed, &[0x726f_6c6c]),
         }
     }

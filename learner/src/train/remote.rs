@@ -68,6 +68,7 @@ pub(super) fn with_actor_processes(
         seed: run.config.seed,
         layout: run.config.layout(),
         step_penalty: run.config.step_penalty,
+        hint_bonus: run.config.hint_bonus,
         envs: run.config.envs as u32,
         max_steps: run.config.max_steps,
         grpc_batch: GRPC_BATCH,
