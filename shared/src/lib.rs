@@ -13,6 +13,7 @@ pub mod generator;
 pub mod geometry;
 pub mod model;
 pub mod observation;
+pub mod ood;
 pub mod rng;
 pub mod room;
 pub mod room_file;

@@ -13,6 +13,9 @@ use thiserror::Error;
 pub enum RoomSpec {
     /// `N` rooms of the paper's generator; room `i` is stream `i` of `seed`.
     Generated { count: usize, seed: u64 },
+    /// `N` out-of-distribution rooms (`ood:N@SEED`, see [`crate::ood`]):
+    /// rooms joined by doors, L and U shapes, clutter, a 28x28 hall, in turn.
+    Ood { count: usize, seed: u64 },
     /// One `.room` file, or every `*.room` file of a directory (sorted by name).
     Path(PathBuf),
 }
@@ -37,26 +40,34 @@ pub enum RoomSetError {
 impl FromStr for RoomSpec {
     type Err = RoomSetError;
     fn from_str(s: &str) -> Result<RoomSpec, RoomSetError> {
-        let Some(rest) = s.strip_prefix("generated:") else {
+        let (kind, rest) = if let Some(rest) = s.strip_prefix("generated:") {
+            ("generated", rest)
+        } else if let Some(rest) = s.strip_prefix("ood:") {
+            ("ood", rest)
+        } else {
             return Ok(RoomSpec::Path(PathBuf::from(s)));
         };
-        let bad = |reason: &str| RoomSetError::Spec {
+        let bad = |reason: String| RoomSetError::Spec {
             spec: s.to_string(),
-            reason: reason.to_string(),
+            reason,
         };
         let (count, seed) = rest
             .split_once('@')
-            .ok_or_else(|| bad("expected generated:N@SEED, e.g. generated:1000@1"))?;
+            .ok_or_else(|| bad(format!("expected {kind}:N@SEED, e.g. {kind}:1000@1")))?;
         let count: usize = count
             .parse()
-            .map_err(|_| bad("N must be a whole number of rooms"))?;
+            .map_err(|_| bad("N must be a whole number of rooms".into()))?;
         if count == 0 {
-            return Err(bad("N must be at least 1"));
+            return Err(bad("N must be at least 1".into()));
         }
         let seed: u64 = seed
             .parse()
-            .map_err(|_| bad("SEED must be a whole number (0 to 2^64 - 1)"))?;
-        Ok(RoomSpec::Generated { count, seed })
+            .map_err(|_| bad("SEED must be a whole number (0 to 2^64 - 1)".into()))?;
+        Ok(if kind == "ood" {
+            RoomSpec::Ood { count, seed }
+        } else {
+            RoomSpec::Generated { count, seed }
+        })
     }
 }
 
@@ -64,6 +75,7 @@ impl fmt::Display for RoomSpec {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             RoomSpec::Generated { count, seed } => write!(f, "generated:{count}@{seed}"),
+            RoomSpec::Ood { count, seed } => write!(f, "ood:{count}@{seed}"),
             RoomSpec::Path(p) => write!(f, "{}", p.display()),
         }
     }
@@ -78,6 +90,12 @@ impl RoomSpec {
                 .map(|i| NamedRoom {
                     name: format!("generated:{seed}/{i}"),
                     room: generate(*seed, i).room,
+                })
+                .collect()),
+            RoomSpec::Ood { count, seed } => Ok((0..*count as u64)
+                .map(|i| NamedRoom {
+                    name: format!("ood:{seed}/{i}:{}", crate::ood::family(i)),
+                    room: crate::ood::ood_room(*seed, i),
                 })
                 .collect()),
             RoomSpec::Path(path) => load_path(path),
@@ -140,6 +158,7 @@ mod tests {
             "generated:x@1",
             "generated:0@1",
             "generated:5@-1",
+            "ood:7",
         ] {
             let e = bad.parse::<RoomSpec>().unwrap_err().to_string();
             assert!(e.contains(bad), "{e}");
@@ -147,6 +166,12 @@ mod tests {
         let rooms = "generated:3@9".parse::<RoomSpec>().unwrap().load().unwrap();
         assert_eq!(rooms.len(), 3);
         assert_eq!(rooms[2].room, generate(9, 2).room);
+        let ood: RoomSpec = "ood:6@2".parse().unwrap();
+        assert_eq!(ood, RoomSpec::Ood { count: 6, seed: 2 });
+        assert_eq!(ood.to_string(), "ood:6@2");
+        let rooms = ood.load().unwrap();
+        assert_eq!(rooms[4].name, "ood:2/4:hall");
+        assert_eq!(rooms[5].room, crate::ood::ood_room(2, 5));
     }
 
     #[test]
