@@ -78,14 +78,8 @@ impl Grid {
                 *w = true;
             }
         }
-        Room::new(
-            self.rows,
-            self.cols,
-            self.wall.clone(),
-            base,
-            Heading::N,
-        )
-        .expect("ood rooms are enclosed and connected by construction")
+        Room::new(self.rows, self.cols, self.wall.clone(), base, Heading::N)
+            .expect("ood rooms are enclosed and connected by construction")
     }
 }
 
@@ -132,7 +126,10 @@ fn doors(rng: &mut SweepRng) -> Grid {
 fn l_shape(rng: &mut SweepRng) -> Grid {
     let (rows, cols) = (between(rng, 14, 24), between(rng, 14, 24));
     let mut g = Grid::open(rows, cols);
-    let (cut_r, cut_c) = (between(rng, rows * 2 / 5, rows * 3 / 5), between(rng, cols * 2 / 5, cols * 3 / 5));
+    let (cut_r, cut_c) = (
+        between(rng, rows * 2 / 5, rows * 3 / 5),
+        between(rng, cols * 2 / 5, cols * 3 / 5),
+    );
     if rng.index(2) == 0 {
         g.fill(1..cut_r, 1..cut_c);
     } else {
@@ -200,7 +197,11 @@ mod tests {
             assert!(room.free_cells() >= 60, "room {i}: {}", room.free_cells());
             sizes.push((family(i), room.rows(), room.cols()));
         }
-        assert!(sizes.iter().any(|&(f, r, c)| f == "hall" && (r, c) == (28, 28)));
+        assert!(
+            sizes
+                .iter()
+                .any(|&(f, r, c)| f == "hall" && (r, c) == (28, 28))
+        );
         assert_ne!(ood_room(7, 0), ood_room(8, 0));
     }
 }

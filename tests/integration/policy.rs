@@ -593,3 +593,53 @@ fn the_python_client_drives_episodes_as_eval_counts_them() {
         assert!(text.contains(says), "{args:?}: {text}");
     }
 }
+
+#[test]
+fn a_network_of_a_wider_layout_is_refused_where_its_input_cannot_be_sent() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("hybrid");
+    std::fs::create_dir_all(&ckpt).unwrap();
+    let layout: ObsLayout = "egocentric+split+frontier+bump+hint=planner+mask"
+        .parse()
+        .unwrap();
+    std::fs::write(
+        ckpt.join("weights.sweepnet"),
+        encode(&PaperMlp::init_for(&layout, 1), layout, 5),
+    )
+    .unwrap();
+    let server = serve(&ckpt, &[]);
+    runtime().block_on(async {
+        let mut c = PolicyClient::new(connect(&server.addr).await);
+        let info = c.info(v1::InfoRequest {}).await.unwrap().into_inner();
+        assert_eq!(info.view, layout.name());
+        let e = act(&mut c, observation(0)).await.unwrap_err();
+        assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
+        assert!(e.message().contains(&layout.name()), "{e:?}");
+        let e = c
+            .act_batch(v1::ActBatchRequest {
+                observations: vec![observation(1)],
+                packed: None,
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
+        let start = v1::DriveStart {
+            start_heading: 0,
+            ..v1::DriveStart::default()
+        };
+        let e = match try_drive(&mut c, start, None).await {
+            Err(e) => e,
+            Ok((_tx, mut stream)) => stream.message().await.unwrap_err(),
+        };
+        assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
+        // Refused calls are not the client's bad input: the server still answers.
+        assert_eq!(
+            c.info(v1::InfoRequest {})
+                .await
+                .unwrap()
+                .into_inner()
+                .invalid_requests,
+            0
+        );
+    });
+}

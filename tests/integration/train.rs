@@ -114,3 +114,101 @@ fn a_stopped_deterministic_run_resumes_exactly() {
     };
     assert_eq!(episodes(metrics(&whole)), episodes(metrics(&parts)));
 }
+
+/// The summary `sweep eval --format json` prints for `agent` on `rooms`.
+fn eval_json(agent: &str, rooms: &str) -> serde_json::Value {
+    let out = sweep_ok(&[
+        "eval", "--agent", agent, "--rooms", rooms, "--format", "json",
+    ]);
+    serde_json::from_str(&out).unwrap()
+}
+
+#[test]
+fn the_hybrid_preset_learns_to_cover_like_the_planner() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("hybrid");
+    sweep_ok(&[
+        "train",
+        "--preset",
+        "hybrid",
+        "--episodes",
+        "300",
+        "--seed",
+        "1",
+        "--run-dir",
+        path_str(&run),
+    ]);
+    let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    assert!(config.contains("hint = \"planner\""), "{config}");
+    // Rooms neither training nor validation used, in and out of distribution.
+    let f = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap();
+    for rooms in ["generated:40@4242", "ood:20@4242"] {
+        let initial = eval_json(
+            &format!("dqn:{}", run.join("checkpoints/initial").display()),
+            rooms,
+        );
+        let best = eval_json(
+            &format!("dqn:{}", run.join("checkpoints/best").display()),
+            rooms,
+        );
+        // The hint is in the untrained network's input, but it has not
+        // learned to take it.
+        assert!(f(&initial, "coverage_mean") < 20.0, "{rooms}: {initial}");
+        assert!(f(&best, "coverage_mean") >= 95.0, "{rooms}: {best}");
+    }
+    // In distribution, this short run already meets the preset's targets.
+    let rooms = "generated:40@4242";
+    let best = eval_json(
+        &format!("dqn:{}", run.join("checkpoints/best").display()),
+        rooms,
+    );
+    let planner = eval_json("frontier", rooms);
+    assert!(f(&best, "coverage_mean") >= 99.0, "{best}");
+    assert!(f(&best, "complete_fraction") >= 0.95, "{best}");
+    assert!(
+        f(&best, "steps_mean") <= 1.3 * f(&planner, "steps_mean"),
+        "{best} against {planner}"
+    );
+    assert!(
+        f(&best, "collisions_mean") <= 1.1 * f(&planner, "collisions_mean"),
+        "{best} against {planner}"
+    );
+}
+
+#[test]
+fn hybrid_actor_processes_take_the_layout_and_reward_from_the_learner() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("hybrid-grpc");
+    // Asking for actors turns the lock-step preset into a multi-process run;
+    // the actor learns the observation layout and the hint bonus when it
+    // registers.
+    sweep_ok(&[
+        "train",
+        "--preset",
+        "hybrid",
+        "--episodes",
+        "120",
+        "--actors",
+        "1",
+        "--transport",
+        "grpc",
+        "--run-dir",
+        path_str(&run),
+    ]);
+    let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    assert!(config.contains("deterministic = false"), "{config}");
+    let lines = crate::metrics(&run);
+    let episodes = crate::of_kind(&lines, "episode");
+    assert_eq!(episodes.len(), 120);
+    // Only the bonus makes an episode's return exceed its new cells.
+    assert!(
+        episodes
+            .iter()
+            .any(|e| e["reward"].as_f64().unwrap() > e["coverage"].as_f64().unwrap() * 400.0),
+        "no episode earned a hint bonus"
+    );
+    let rooms = "generated:20@4242";
+    let before = coverage(&run.join("checkpoints/initial"), rooms);
+    let after = coverage(&run.join("checkpoints/best"), rooms);
+    assert!(after > before + 50.0, "{before:.1} % -> {after:.1} %");
+}
