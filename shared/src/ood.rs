@@ -17,7 +17,7 @@ pub const FAMILIES: [&str; 5] = ["doors", "l-shape", "u-shape", "clutter", "hall
 
 /// Room `index` of the set seeded `seed`: family `index % 5`.
 pub fn ood_room(seed: u64, index: u64) -> Room {
-    let mut rng = SweepRng::new(derive_seed(seed, &[0x6f6f_64, index]));
+    let mut rng = SweepRng::new(derive_seed(seed, &[0x006f_6f64, index]));
     let mut g = match index % FAMILIES.len() as u64 {
         0 => doors(&mut rng),
         1 => l_shape(&mut rng),
