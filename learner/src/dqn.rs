@@ -1,5 +1,5 @@
 //! The DQN update: the paper's network in burn, Huber loss on the taken
-//! action, Adam, a target network, Double DQN as an option.
+//! action, Adam, a target network; Double and Dueling DQN as options.
 
 use crate::replay::Batch;
 use burn::module::{Module, Param};
@@ -19,6 +19,11 @@ use thiserror::Error;
 /// constant 1 appended to each observation: the same function, one fewer
 /// parameter for Adam and one fewer broadcast add per update, which matter
 /// at this size (burn's cost is per operation, not per FLOP).
+///
+/// Dueling (Wang et al. 2016): the head has a fourth output, the state's
+/// value V, and Q = V + A - mean(A). That is still linear in the hidden
+/// layer, so [`QNet::params`] folds it into an ordinary 3-output head: actors,
+/// checkpoints and the target network never know the difference.
 #[derive(Module, Debug)]
 pub struct QNet {
     l1: Linear,
@@ -27,16 +32,31 @@ pub struct QNet {
 
 impl QNet {
     /// An untrained network for `layout`, to load a record into.
-    fn template(layout: &ObsLayout, device: &Device) -> QNet {
+    fn template(layout: &ObsLayout, dueling: bool, device: &Device) -> QNet {
         QNet {
             l1: LinearConfig::new(layout.inputs() + 1, HIDDEN)
                 .with_bias(false)
                 .init(device),
-            l2: LinearConfig::new(HIDDEN, ACTIONS).init(device),
+            l2: LinearConfig::new(HIDDEN, head_outputs(dueling)).init(device),
         }
     }
 
-    fn from_params(p: &PaperMlp, device: &Device) -> QNet {
+    /// The network computing exactly `p`'s Q-values; with `dueling`, V is
+    /// the mean of `p`'s head, A the head itself (so A - mean(A) + V = Q).
+    fn from_params(p: &PaperMlp, dueling: bool, device: &Device) -> QNet {
+        let (w2, b2) = if dueling {
+            let mut w = Vec::with_capacity(HIDDEN * (ACTIONS + 1));
+            for row in p.w2.chunks_exact(ACTIONS) {
+                w.push(row.iter().sum::<f32>() / ACTIONS as f32);
+                w.extend_from_slice(row);
+            }
+            let mut b = vec![p.b2.iter().sum::<f32>() / ACTIONS as f32];
+            b.extend_from_slice(&p.b2);
+            (w, b)
+        } else {
+            (p.w2.clone(), p.b2.clone())
+        };
+        let outputs = head_outputs(dueling);
         let tensor = |v: Vec<f32>, shape: Vec<usize>| {
             Param::from_tensor(Tensor::from_data(TensorData::new(v, shape), device))
         };
@@ -46,9 +66,9 @@ impl QNet {
                 bias: None,
             },
             l2: Linear {
-                weight: tensor(p.w2.clone(), vec![HIDDEN, ACTIONS]),
+                weight: tensor(w2, vec![HIDDEN, outputs]),
                 bias: Some(Param::from_tensor(Tensor::from_data(
-                    TensorData::new(p.b2.clone(), [ACTIONS]),
+                    TensorData::new(b2, [outputs]),
                     device,
                 ))),
             },
@@ -68,6 +88,16 @@ impl QNet {
         match (l1, w2, b2) {
             (Ok(mut w1), Ok(w2), Some(Ok(b2))) => {
                 let b1 = w1.split_off(layout.inputs() * HIDDEN);
+                let (w2, b2) = if b2.len() == ACTIONS {
+                    (w2, b2)
+                } else {
+                    (
+                        w2.chunks_exact(ACTIONS + 1)
+                            .flat_map(fold_dueling)
+                            .collect(),
+                        fold_dueling(&b2).to_vec(),
+                    )
+                };
                 PaperMlp {
                     inputs: layout.inputs(),
                     exact: layout.exact_inputs(),
@@ -83,8 +113,25 @@ impl QNet {
 
     /// Q-values of `x`, whose rows are observations followed by a 1.
     fn forward(&self, x: Tensor<2>) -> Tensor<2> {
-        self.l2.forward(relu(self.l1.forward(x)))
+        let y = self.l2.forward(relu(self.l1.forward(x)));
+        if y.dims()[1] == ACTIONS {
+            return y;
+        }
+        let v = y.clone().narrow(1, 0, 1);
+        let a = y.narrow(1, 1, ACTIONS);
+        a.clone() - a.mean_dim(1) + v
     }
+}
+
+fn head_outputs(dueling: bool) -> usize {
+    if dueling { ACTIONS + 1 } else { ACTIONS }
+}
+
+/// One row of a dueling head (V, A...) as the Q head it computes.
+fn fold_dueling(row: &[f32]) -> [f32; ACTIONS] {
+    let (v, a) = (row[0], &row[1..]);
+    let mean = a.iter().sum::<f32>() / ACTIONS as f32;
+    std::array::from_fn(|k| v + a[k] - mean)
 }
 
 /// Observations as rows with the constant 1 appended, for [`QNet::forward`].
@@ -112,6 +159,9 @@ pub struct DqnConfig {
     pub target_sync: u64,
     /// Double DQN: the online network picks the next action, the target rates it.
     pub double: bool,
+    /// Dueling DQN: a value and an advantage head (folded into one for actors).
+    #[serde(default)]
+    pub dueling: bool,
 }
 
 impl Default for DqnConfig {
@@ -123,6 +173,7 @@ impl Default for DqnConfig {
             huber_delta: 1.0,
             target_sync: 500,
             double: false,
+            dueling: false,
         }
     }
 }
@@ -188,7 +239,7 @@ impl Dqn {
         Dqn {
             config,
             layout,
-            online: Some(QNet::from_params(init, &device)),
+            online: Some(QNet::from_params(init, config.dueling, &device)),
             target: init.clone(),
             optim: optimizer(&config),
             device,
@@ -345,7 +396,7 @@ impl Dqn {
         let layout = header.layout;
         let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(parts.remove(0)))
             .map_err(|e| DqnStateError::Damaged(e.to_string()))?;
-        let online = QNet::template(&layout, &device)
+        let online = QNet::template(&layout, config.dueling, &device)
             .try_load_record(record)
             .map_err(|e| DqnStateError::Damaged(e.to_string()))?;
         let optim = optimizer(&config)
@@ -483,6 +534,59 @@ mod tests {
             .fold(0f32, f32::max);
         assert!(moved > 0.05, "the networks should move: {moved}");
         assert!(worst < 1e-5, "parameters differ by up to {worst}");
+    }
+
+    #[test]
+    fn a_dueling_network_starts_as_its_init_learns_and_folds_for_actors() {
+        let init = PaperMlp::init(3);
+        let config = DqnConfig {
+            gamma: 0.0,
+            learning_rate: 1e-3,
+            dueling: true,
+            ..DqnConfig::default()
+        };
+        let mut dqn = Dqn::new(config, PAPER, &init);
+        let start = dqn.params();
+        let worst = start
+            .to_flat()
+            .iter()
+            .zip(init.to_flat())
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(worst < 1e-5, "the folded head is the initial one: {worst}");
+        let r = replay();
+        let mut batch = Batch::default();
+        r.sample(64, &PAPER, &mut SweepRng::new(1), &mut batch);
+        let first = dqn.update(&batch);
+        for _ in 0..300 {
+            dqn.update(&batch);
+        }
+        let last = dqn.update(&batch);
+        assert!(
+            last.loss < first.loss * 0.5,
+            "{} -> {}",
+            first.loss,
+            last.loss
+        );
+        // The folded network (what actors run) gives burn's Q-values.
+        let net = dqn.params();
+        let mut x = Vec::new();
+        augmented(&batch.obs[..INPUTS], INPUTS, &mut x);
+        let x = Tensor::<2>::from_data(TensorData::new(x, [1, INPUTS + 1]), &dqn.device);
+        let burn_q = dqn
+            .online()
+            .forward(x)
+            .into_data()
+            .try_into_vec::<f32>()
+            .unwrap();
+        let q = net.q_values(&batch.obs[..INPUTS]);
+        for (a, b) in q.iter().zip(&burn_q) {
+            assert!((a - b).abs() < 1e-4, "{q:?} vs {burn_q:?}");
+        }
+        // And it resumes as a dueling network.
+        let state = dqn.save_state().unwrap();
+        let back = Dqn::load_state(config, &state).unwrap();
+        assert_eq!(back.params(), net);
     }
 
     #[test]
