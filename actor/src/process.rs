@@ -213,13 +213,15 @@ fn session(
         Ok(v) => v,
         Err(e) => return Ended::Lost(format!("the learner's observation layout: {e}")),
     };
-    if ![r.step_penalty, r.hint_bonus]
+    if ![r.step_penalty, r.hint_bonus, r.gamma]
         .iter()
         .all(|v| v.is_finite() && *v >= 0.0)
+        || r.gamma > 1.0
+        || r.n_steps as usize > shared::transition::Transition::MAX_STEPS
     {
         return Ended::Lost(format!(
-            "the learner's reward settings (step penalty {}, hint bonus {})",
-            r.step_penalty, r.hint_bonus
+            "the learner's reward settings (step penalty {}, hint bonus {}, {} steps, gamma {})",
+            r.step_penalty, r.hint_bonus, r.n_steps, r.gamma
         ));
     }
     // Wait for the first weights: acting before them would waste episodes.
@@ -246,6 +248,8 @@ fn session(
         layout,
         step_penalty: r.step_penalty,
         hint_bonus: r.hint_bonus,
+        n_steps: r.n_steps.max(1) as usize,
+        gamma: r.gamma,
         seed: r.seed,
     });
     let batch = (r.batch_size.max(1) as usize).max(r.envs as usize);

@@ -52,6 +52,12 @@ pub struct RolloutConfig {
     /// network to see; the bonus makes the hint worth learning, and the
     /// coverage and collision rewards still say when it is worth leaving.
     pub hint_bonus: f32,
+    /// Steps summed into one transition's return (1: one-step Q-learning).
+    /// Transitions come out `n_steps - 1` steps late, all of an episode's by
+    /// its end, so every step still gives exactly one transition.
+    pub n_steps: usize,
+    /// The learner's discount γ, for n-step returns.
+    pub gamma: f32,
     /// Seeds this actor's rooms and exploration; distinct actors take
     /// distinct seeds.
     pub seed: u64,
@@ -66,6 +72,8 @@ struct Slot {
     weights_version: u64,
     reward: f32,
     observer: Observer,
+    /// Steps not yet sent (n-step returns): (s, action, reward).
+    pending: std::collections::VecDeque<(PackedObs, u8, f32)>,
     /// The packed observation of the environment as it stands: the next
     /// transition's `s`, kept from the last one's `s'`.
     current: PackedObs,
@@ -98,6 +106,23 @@ impl std::fmt::Debug for VecRollout {
     }
 }
 
+/// The transition from the first of `pending` to `next`: the discounted sum
+/// of their rewards, the count of steps in the flags.
+fn n_step(
+    pending: &std::collections::VecDeque<(PackedObs, u8, f32)>,
+    gamma: f32,
+    flags: u8,
+    next: &PackedObs,
+) -> Transition {
+    let (s, action, _) = pending[0];
+    let mut ret = 0.0;
+    for &(_, _, r) in pending.iter().rev() {
+        ret = r + gamma * ret;
+    }
+    let steps = Transition::steps_flags(pending.len());
+    Transition::between(&s, action, flags | steps, ret, next)
+}
+
 /// The room of `slot`'s `episode`-th episode under `seed`.
 fn room_for(seed: u64, slot: usize, episode: u64) -> Room {
     generate(derive_seed(seed, &[0x726f_6f6d, slot as u64]), episode).room
@@ -114,6 +139,7 @@ impl VecRollout {
                 observer.begin(&Percept::new(&env));
                 Slot {
                     current: observer.observe(&Percept::new(&env)),
+                    pending: std::collections::VecDeque::with_capacity(config.n_steps),
                     observer,
                     env,
                     room,
@@ -218,13 +244,18 @@ impl VecRollout {
                 reward += self.config.hint_bonus;
             }
             slot.reward += reward;
-            transitions.push(Transition::between(
-                &slot.current,
-                action as u8,
-                flags,
-                reward,
-                &next,
-            ));
+            slot.pending.push_back((slot.current, action as u8, reward));
+            let n = self.config.n_steps.max(1);
+            if slot.pending.len() == n {
+                transitions.push(n_step(&slot.pending, self.config.gamma, flags, &next));
+                slot.pending.pop_front();
+            }
+            if r.done {
+                while !slot.pending.is_empty() {
+                    transitions.push(n_step(&slot.pending, self.config.gamma, flags, &next));
+                    slot.pending.pop_front();
+                }
+            }
             slot.current = next;
             if r.done {
                 finished.push(EpisodeReport {
@@ -256,6 +287,8 @@ mod tests {
             layout: ObsLayout::paper(shared::View::Egocentric),
             step_penalty: 0.0,
             hint_bonus: 0.0,
+            n_steps: 1,
+            gamma: 0.99,
             seed,
         }
     }
@@ -308,6 +341,41 @@ mod tests {
             b.step(&net, 0, 0.5, &mut tb, &mut done);
         }
         assert_eq!(ta, tb);
+    }
+
+    #[test]
+    fn n_step_transitions_sum_the_one_step_rewards() {
+        let net = PaperMlp::init(1);
+        let run = |n_steps| {
+            let mut r = VecRollout::new(RolloutConfig {
+                envs: 1,
+                n_steps,
+                ..config(4)
+            });
+            let (mut ts, mut done) = (Vec::new(), Vec::new());
+            for _ in 0..130 {
+                r.step(&net, 0, 0.5, &mut ts, &mut done);
+            }
+            ts
+        };
+        let (one, three) = (run(1), run(3));
+        // The last two steps of the episode in progress are still pending.
+        assert_eq!(three.len(), one.len() - 2);
+        assert!(one.iter().all(|t| t.steps() == 1));
+        for (i, t) in three.iter().enumerate() {
+            let end = (i..one.len())
+                .find(|&j| one[j].terminal() || one[j].truncated())
+                .unwrap_or(one.len());
+            let k = t.steps() as usize;
+            assert_eq!(k, 3.min(end - i + 1), "transition {i}");
+            assert_eq!((t.obs(), t.action), (one[i].obs(), one[i].action));
+            assert_eq!(t.next_obs(), one[i + k - 1].next_obs());
+            assert_eq!(t.flags & 3, one[i + k - 1].flags & 3);
+            let want: f32 = (0..k)
+                .map(|j| 0.99f32.powi(j as i32) * one[i + j].reward)
+                .sum();
+            assert!((t.reward - want).abs() < 1e-5, "{} vs {want}", t.reward);
+        }
     }
 
     #[test]

@@ -296,8 +296,9 @@ impl Dqn {
                 }
                 None => next[choose(next, blocked)],
             };
+            let discount = c.gamma.powi(i32::from(batch.steps[i]));
             self.targets
-                .push(batch.rewards[i] + c.gamma * batch.not_terminal[i] * best);
+                .push(batch.rewards[i] + discount * batch.not_terminal[i] * best);
         }
         let dev = self.device.clone();
         let mut x = Vec::with_capacity(n * (inputs + 1));

@@ -26,6 +26,8 @@ pub struct Batch {
     /// Where `forward` is masked in s' (the layout masks it and a known
     /// obstacle is ahead): bootstrapping leaves it out.
     pub next_blocked: Vec<bool>,
+    /// Steps between s and s' (n-step returns): the bootstrap's discount is γ to this power.
+    pub steps: Vec<u8>,
 }
 
 impl Batch {
@@ -119,12 +121,14 @@ impl Replay {
         batch.rewards.clear();
         batch.not_terminal.clear();
         batch.next_blocked.clear();
+        batch.steps.clear();
         for i in 0..size {
             let t = &self.items[rng.index(self.items.len())];
             let next = t.next_obs();
             t.write_obs(layout, &mut batch.obs[i * n..(i + 1) * n]);
             layout.write_flat(&next, &mut batch.next_obs[i * n..(i + 1) * n]);
             batch.next_blocked.push(forward_blocked(layout, &next));
+            batch.steps.push(t.steps());
             batch.actions.push(i64::from(t.action));
             batch.rewards.push(t.reward);
             batch

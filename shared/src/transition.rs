@@ -15,7 +15,8 @@ pub struct Transition {
     pub extra: [i8; EXTRA],
     pub next_extra: [i8; EXTRA],
     pub action: u8,
-    /// Bit 0: terminal (the room is covered); bit 1: truncated (time ran out).
+    /// Bit 0: terminal (the room is covered); bit 1: truncated (time ran
+    /// out); bits 2 to 5: steps between s and s', minus one.
     pub flags: u8,
     pub time: f32,
     pub next_time: f32,
@@ -25,6 +26,22 @@ pub struct Transition {
 impl Transition {
     pub const TERMINAL: u8 = 1;
     pub const TRUNCATED: u8 = 2;
+    /// Bits 2 to 5: the steps the reward sums, minus one (n-step returns).
+    const STEPS_SHIFT: u8 = 2;
+    /// The most steps one transition may sum.
+    pub const MAX_STEPS: usize = 16;
+
+    /// The flag bits saying that a transition sums `steps` rewards.
+    pub fn steps_flags(steps: usize) -> u8 {
+        assert!((1..=Self::MAX_STEPS).contains(&steps), "1 to 16 steps");
+        ((steps - 1) as u8) << Self::STEPS_SHIFT
+    }
+
+    /// Steps between `s` and `s'`: the reward is their discounted sum, and
+    /// the bootstrap is discounted by γ to this power.
+    pub fn steps(&self) -> u8 {
+        1 + (self.flags >> Self::STEPS_SHIFT)
+    }
 
     /// The transition from `s` by `action` to `s'`.
     pub fn between(
@@ -215,11 +232,11 @@ impl Transition {
         if usize::from(t.action) >= crate::Action::ALL.len() {
             return Err(bad("action", t.action.to_string(), "expected 0, 1 or 2"));
         }
-        if t.flags & !(Self::TERMINAL | Self::TRUNCATED) != 0 {
+        if t.flags >> 6 != 0 {
             return Err(bad(
                 "flags",
                 t.flags.to_string(),
-                "expected bits 0 and 1 only",
+                "expected bits 0 to 5 only",
             ));
         }
         for (field, v) in [("time", t.time), ("next_time", t.next_time)] {
@@ -370,7 +387,7 @@ mod tests {
             cell in 0usize..WINDOW_CELLS,
             bad_cell in prop_oneof![-128i8..=-2, 3i8..=127],
             bad_action in 3u8..=255,
-            bad_flags in 4u8..=255,
+            bad_flags in 64u8..=255,
             bad_float in prop_oneof![
                 Just(f32::NAN), Just(f32::INFINITY), Just(f32::NEG_INFINITY),
                 1.0001f32..1e30, -1e30f32..-0.0001,

@@ -27,6 +27,8 @@ fn info(run: &str, shm: Option<ShmNames>) -> RunInfo {
         layout: ObsLayout::paper(View::Egocentric),
         step_penalty: 0.0,
         hint_bonus: 0.0,
+        n_steps: 1,
+        gamma: 0.99,
         envs: 8,
         max_steps: 1800,
         grpc_batch: 256,

@@ -209,6 +209,8 @@ impl Learner for LearnerService {
             view: info.layout.name(),
             step_penalty: info.step_penalty,
             hint_bonus: info.hint_bonus,
+            n_steps: info.n_steps,
+            gamma: info.gamma,
             seed: shared::rng::derive_seed(info.seed, &[0x6163_746f, u64::from(id)]),
             batch_size: if transport == "shm" {
                 actor::shm::RECORD_TRANSITIONS as u32

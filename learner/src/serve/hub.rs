@@ -120,6 +120,9 @@ pub struct RunInfo {
     pub step_penalty: f32,
     /// Added to the reward of a step that takes the search hint's action.
     pub hint_bonus: f32,
+    /// n-step returns: steps per transition, and the discount.
+    pub n_steps: u32,
+    pub gamma: f32,
     pub envs: u32,
     pub max_steps: u32,
     /// Transitions per gRPC message.
@@ -338,6 +341,8 @@ mod tests {
             layout: ObsLayout::paper(shared::View::Egocentric),
             step_penalty: 0.0,
             hint_bonus: 0.0,
+            n_steps: 1,
+            gamma: 0.99,
             envs: 8,
             max_steps: 1800,
             grpc_batch: 256,

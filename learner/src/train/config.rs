@@ -118,6 +118,10 @@ pub struct TrainConfig {
     /// (0: none; needs an observation with a hint).
     #[serde(default)]
     pub hint_bonus: f32,
+    /// Steps summed into one transition's return (n-step Q-learning; 1: the
+    /// paper's one step).
+    #[serde(default = "one_step")]
+    pub n_steps: usize,
     pub max_steps: u32,
     pub replay_capacity: usize,
     pub batch_size: usize,
@@ -159,6 +163,7 @@ impl TrainConfig {
             observation: Features::default(),
             step_penalty: 0.0,
             hint_bonus: 0.0,
+            n_steps: 1,
             max_steps: shared::env::DEFAULT_MAX_STEPS,
             replay_capacity: 500_000,
             batch_size: 64,
@@ -247,6 +252,9 @@ impl TrainConfig {
                 self.hint_bonus
             ));
         }
+        if !(1..=shared::transition::Transition::MAX_STEPS).contains(&self.n_steps) {
+            return bad(format!("n_steps must be 1 to 16, not {}", self.n_steps));
+        }
         if self.hint_bonus > 0.0 && self.observation.hint == shared::observation::Hint::None {
             return bad("hint_bonus needs an observation with a search hint".into());
         }
@@ -255,6 +263,10 @@ impl TrainConfig {
             .map_err(|e| ConfigError::Value(e.to_string()))?;
         self.epsilon.validate().map_err(ConfigError::Value)
     }
+}
+
+fn one_step() -> usize {
+    1
 }
 
 /// Validation rooms of a run unless configured: enough to rank checkpoints
@@ -277,6 +289,7 @@ struct TrainFile {
     observation: Option<Features>,
     step_penalty: Option<f32>,
     hint_bonus: Option<f32>,
+    n_steps: Option<usize>,
     max_steps: Option<u32>,
     replay_capacity: Option<usize>,
     batch_size: Option<usize>,
@@ -310,6 +323,7 @@ impl TrainArgs {
                 observation,
                 step_penalty,
                 hint_bonus,
+                n_steps,
                 max_steps,
                 replay_capacity,
                 batch_size,

@@ -96,6 +96,8 @@ impl Run {
             layout: c.layout(),
             step_penalty: c.step_penalty,
             hint_bonus: c.hint_bonus,
+            n_steps: c.n_steps,
+            gamma: c.dqn.gamma,
             seed: derive_seed(c.seed, &[0x726f_6c6c]),
         }
     }

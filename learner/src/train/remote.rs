@@ -69,6 +69,8 @@ pub(super) fn with_actor_processes(
         layout: run.config.layout(),
         step_penalty: run.config.step_penalty,
         hint_bonus: run.config.hint_bonus,
+        n_steps: run.config.n_steps as u32,
+        gamma: run.config.dqn.gamma,
         envs: run.config.envs as u32,
         max_steps: run.config.max_steps,
         grpc_batch: GRPC_BATCH,
