@@ -9,7 +9,7 @@ use burn::store::ModuleRecord;
 use burn::tensor::activation::relu;
 use burn::tensor::{Bytes, Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
-use shared::model::{ACTIONS, HIDDEN, ObsLayout, PaperMlp};
+use shared::model::{ACTIONS, ObsLayout, PaperMlp};
 use shared::observation::choose;
 use thiserror::Error;
 
@@ -32,12 +32,12 @@ pub struct QNet {
 
 impl QNet {
     /// An untrained network for `layout`, to load a record into.
-    fn template(layout: &ObsLayout, dueling: bool, device: &Device) -> QNet {
+    fn template(layout: &ObsLayout, hidden: usize, dueling: bool, device: &Device) -> QNet {
         QNet {
-            l1: LinearConfig::new(layout.inputs() + 1, HIDDEN)
+            l1: LinearConfig::new(layout.inputs() + 1, hidden)
                 .with_bias(false)
                 .init(device),
-            l2: LinearConfig::new(HIDDEN, head_outputs(dueling)).init(device),
+            l2: LinearConfig::new(hidden, head_outputs(dueling)).init(device),
         }
     }
 
@@ -45,7 +45,7 @@ impl QNet {
     /// the mean of `p`'s head, A the head itself (so A - mean(A) + V = Q).
     fn from_params(p: &PaperMlp, dueling: bool, device: &Device) -> QNet {
         let (w2, b2) = if dueling {
-            let mut w = Vec::with_capacity(HIDDEN * (ACTIONS + 1));
+            let mut w = Vec::with_capacity(p.hidden * (ACTIONS + 1));
             for row in p.w2.chunks_exact(ACTIONS) {
                 w.push(row.iter().sum::<f32>() / ACTIONS as f32);
                 w.extend_from_slice(row);
@@ -62,11 +62,11 @@ impl QNet {
         };
         QNet {
             l1: Linear {
-                weight: tensor([&p.w1[..], &p.b1].concat(), vec![p.inputs + 1, HIDDEN]),
+                weight: tensor([&p.w1[..], &p.b1].concat(), vec![p.inputs + 1, p.hidden]),
                 bias: None,
             },
             l2: Linear {
-                weight: tensor(w2, vec![HIDDEN, outputs]),
+                weight: tensor(w2, vec![p.hidden, outputs]),
                 bias: Some(Param::from_tensor(Tensor::from_data(
                     TensorData::new(b2, [outputs]),
                     device,
@@ -76,6 +76,7 @@ impl QNet {
     }
 
     fn params(&self, layout: &ObsLayout) -> PaperMlp {
+        let hidden = self.l1.weight.val().dims()[1];
         let values = |t: Tensor<2>| t.into_data().try_into_vec::<f32>();
         let (l1, w2, b2) = (
             values(self.l1.weight.val()),
@@ -87,7 +88,7 @@ impl QNet {
         );
         match (l1, w2, b2) {
             (Ok(mut w1), Ok(w2), Some(Ok(b2))) => {
-                let b1 = w1.split_off(layout.inputs() * HIDDEN);
+                let b1 = w1.split_off(layout.inputs() * hidden);
                 let (w2, b2) = if b2.len() == ACTIONS {
                     (w2, b2)
                 } else {
@@ -101,6 +102,7 @@ impl QNet {
                 PaperMlp {
                     inputs: layout.inputs(),
                     exact: layout.exact_inputs(),
+                    hidden,
                     w1,
                     b1,
                     w2,
@@ -397,7 +399,7 @@ impl Dqn {
         let layout = header.layout;
         let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(parts.remove(0)))
             .map_err(|e| DqnStateError::Damaged(e.to_string()))?;
-        let online = QNet::template(&layout, config.dueling, &device)
+        let online = QNet::template(&layout, target.hidden, config.dueling, &device)
             .try_load_record(record)
             .map_err(|e| DqnStateError::Damaged(e.to_string()))?;
         let optim = optimizer(&config)
@@ -588,6 +590,30 @@ mod tests {
         let state = dqn.save_state().unwrap();
         let back = Dqn::load_state(config, &state).unwrap();
         assert_eq!(back.params(), net);
+    }
+
+    #[test]
+    fn a_larger_network_trains_matches_the_kernel_and_resumes() {
+        let init = PaperMlp::init_sized(&PAPER, 128, 5);
+        let config = DqnConfig {
+            gamma: 0.0,
+            learning_rate: 1e-3,
+            ..DqnConfig::default()
+        };
+        let mut dqn = Dqn::new(config, PAPER, &init);
+        assert_eq!(dqn.params(), init);
+        let r = replay();
+        let mut batch = Batch::default();
+        r.sample(64, &PAPER, &mut SweepRng::new(1), &mut batch);
+        let first = dqn.update(&batch);
+        for _ in 0..200 {
+            dqn.update(&batch);
+        }
+        assert!(dqn.update(&batch).loss < first.loss * 0.5);
+        let net = dqn.params();
+        assert_eq!(net.hidden, 128);
+        let state = dqn.save_state().unwrap();
+        assert_eq!(Dqn::load_state(config, &state).unwrap().params(), net);
     }
 
     #[test]

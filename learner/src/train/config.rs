@@ -122,6 +122,10 @@ pub struct TrainConfig {
     /// paper's one step).
     #[serde(default = "one_step")]
     pub n_steps: usize,
+    /// Hidden units of the network (the paper: 64; a larger MLP: a multiple
+    /// of 32 up to 256).
+    #[serde(default = "paper_hidden")]
+    pub hidden_units: usize,
     pub max_steps: u32,
     pub replay_capacity: usize,
     pub batch_size: usize,
@@ -164,6 +168,7 @@ impl TrainConfig {
             step_penalty: 0.0,
             hint_bonus: 0.0,
             n_steps: 1,
+            hidden_units: shared::model::HIDDEN,
             max_steps: shared::env::DEFAULT_MAX_STEPS,
             replay_capacity: 500_000,
             batch_size: 64,
@@ -255,6 +260,12 @@ impl TrainConfig {
         if !(1..=shared::transition::Transition::MAX_STEPS).contains(&self.n_steps) {
             return bad(format!("n_steps must be 1 to 16, not {}", self.n_steps));
         }
+        if !shared::model::PaperMlp::hidden_ok(self.hidden_units) {
+            return bad(format!(
+                "hidden_units must be a multiple of 32 from 32 to 256, not {}",
+                self.hidden_units
+            ));
+        }
         if self.hint_bonus > 0.0 && self.observation.hint == shared::observation::Hint::None {
             return bad("hint_bonus needs an observation with a search hint".into());
         }
@@ -267,6 +278,10 @@ impl TrainConfig {
 
 fn one_step() -> usize {
     1
+}
+
+fn paper_hidden() -> usize {
+    shared::model::HIDDEN
 }
 
 /// Validation rooms of a run unless configured: enough to rank checkpoints
@@ -290,6 +305,7 @@ struct TrainFile {
     step_penalty: Option<f32>,
     hint_bonus: Option<f32>,
     n_steps: Option<usize>,
+    hidden_units: Option<usize>,
     max_steps: Option<u32>,
     replay_capacity: Option<usize>,
     batch_size: Option<usize>,
@@ -324,6 +340,7 @@ impl TrainArgs {
                 step_penalty,
                 hint_bonus,
                 n_steps,
+                hidden_units,
                 max_steps,
                 replay_capacity,
                 batch_size,

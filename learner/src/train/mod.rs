@@ -106,7 +106,11 @@ impl Run {
         std::fs::create_dir_all(dir.join("checkpoints"))
             .with_context(|| format!("{}: cannot create the run directory", dir.display()))?;
         write_atomic(&dir.join(CONFIG_FILE), toml::to_string(&config)?.as_bytes())?;
-        let init = PaperMlp::init_for(&config.layout(), derive_seed(config.seed, &[0x006e_6574]));
+        let init = PaperMlp::init_sized(
+            &config.layout(),
+            config.hidden_units,
+            derive_seed(config.seed, &[0x006e_6574]),
+        );
         let metrics = std::fs::File::create(dir.join(METRICS_FILE))
             .with_context(|| format!("{}: cannot create", dir.join(METRICS_FILE).display()))?;
         Ok(Run {

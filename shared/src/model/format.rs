@@ -8,7 +8,7 @@
 //! | 4 | format version (1) |
 //! | 4 | model kind (1: the paper's MLP, N-64-3, N the layout's input count) |
 //! | 4 | observation layout (1: the paper's 9x9 egocentric + time; 2: allocentric; options in bits 8 and up, see [`ObsLayout::code`]) |
-//! | 4 | reserved, 0 |
+//! | 4 | hidden units (0: the paper's 64) |
 //! | 8 | weights version (the learner's update count when they were published) |
 //! | 8 | parameter count N |
 //! | 4 N | parameters, f32, in the model's flat order |
@@ -49,6 +49,8 @@ pub enum WeightsError {
     Kind(u32),
     #[error(transparent)]
     Layout(#[from] crate::observation::LayoutError),
+    #[error("{0} hidden units: expected a multiple of 32, at most 256")]
+    Hidden(u32),
     #[error("the model has {expected} parameters, the weights {got}")]
     ParamCount { expected: u64, got: u64 },
     #[error("corrupted weights: checksum {got:#010x}, expected {expected:#010x}")]
@@ -65,7 +67,13 @@ pub fn encode(net: &PaperMlp, layout: ObsLayout, version: u64) -> Vec<u8> {
     out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
     out.extend_from_slice(&(ModelKind::PaperMlp as u32).to_le_bytes());
     out.extend_from_slice(&layout.code().to_le_bytes());
-    out.extend_from_slice(&0u32.to_le_bytes());
+    // 0 for the paper's 64, so that its files are what they always were.
+    let hidden = if net.hidden == super::mlp::HIDDEN {
+        0
+    } else {
+        net.hidden as u32
+    };
+    out.extend_from_slice(&hidden.to_le_bytes());
     out.extend_from_slice(&version.to_le_bytes());
     out.extend_from_slice(&(params.len() as u64).to_le_bytes());
     for p in params {
@@ -106,7 +114,12 @@ pub fn decode(bytes: &[u8]) -> Result<(Header, PaperMlp), WeightsError> {
     let layout = ObsLayout::from_code(u32_at(bytes, 16))?;
     let weights_version = u64_at(bytes, 24);
     let count = u64_at(bytes, 32);
-    let params_len = PaperMlp::params_for(layout.inputs());
+    let hidden = match u32_at(bytes, 20) {
+        0 => super::mlp::HIDDEN,
+        h if PaperMlp::hidden_ok(h as usize) => h as usize,
+        h => return Err(WeightsError::Hidden(h)),
+    };
+    let params_len = PaperMlp::params_for(layout.inputs(), hidden);
     let expected = params_len as u64;
     if count != expected {
         return Err(WeightsError::ParamCount {
@@ -168,6 +181,13 @@ mod tests {
         let (h, back) = decode(&encode(&net, wide, 3)).unwrap();
         assert_eq!((h.layout, back.inputs), (wide, wide.inputs()));
         assert_eq!(back, net);
+        // So does a larger network its hidden size.
+        let big = PaperMlp::init_sized(&wide, 128, 3);
+        let bytes = encode(&big, wide, 4);
+        assert_eq!(decode(&bytes).unwrap().1, big);
+        let mut odd = bytes.clone();
+        odd[20] = 33;
+        assert_eq!(decode(&odd), Err(WeightsError::Hidden(33)));
         let mut bad = bytes.clone();
         bad[100] ^= 1;
         assert!(matches!(decode(&bad), Err(WeightsError::Checksum { .. })));

@@ -1,5 +1,6 @@
 //! The paper's network, 82 → 64 ReLU → 3, as parameters and a forward pass;
-//! wider observation layouts give it more inputs, nothing else changes.
+//! wider observation layouts give it more inputs, and a larger MLP more
+//! hidden units (a multiple of 32, up to 256); nothing else changes.
 
 use crate::SweepRng;
 use crate::env::OBS_LEN;
@@ -7,15 +8,18 @@ use crate::observation::ObsLayout;
 
 /// Inputs of the paper's layout.
 pub const INPUTS: usize = OBS_LEN;
+/// Hidden units of the paper's network.
 pub const HIDDEN: usize = 64;
+/// The most hidden units a network may have.
+pub const MAX_HIDDEN: usize = 256;
 pub const ACTIONS: usize = 3;
 
 /// Observations evaluated together by the batched kernel.
 const TILE: usize = 3;
-/// Hidden units summed together (half the layer).
-const HALF: usize = HIDDEN / 2;
+/// Hidden units summed together (four vectors of eight).
+const BLOCK: usize = 32;
 
-/// Parameters of the paper's MLP. Weights are input-major (`w1[i * HIDDEN + j]`
+/// Parameters of the paper's MLP. Weights are input-major (`w1[i * hidden + j]`
 /// connects input `i` to hidden unit `j`), as burn's `Linear` stores them;
 /// PyTorch's layout is the transpose.
 #[derive(Debug, Clone, PartialEq)]
@@ -24,6 +28,8 @@ pub struct PaperMlp {
     pub inputs: usize,
     /// The leading inputs whose values are small integers (see `q_batch`).
     pub exact: usize,
+    /// Hidden units: 64 (the paper), or a multiple of 32 up to [`MAX_HIDDEN`].
+    pub hidden: usize,
     pub w1: Vec<f32>,
     pub b1: Vec<f32>,
     pub w2: Vec<f32>,
@@ -31,12 +37,17 @@ pub struct PaperMlp {
 }
 
 impl PaperMlp {
-    /// Number of parameters of the paper's layout, in the order w1, b1, w2, b2.
-    pub const PARAMS: usize = Self::params_for(INPUTS);
+    /// Number of parameters of the paper's network, in the order w1, b1, w2, b2.
+    pub const PARAMS: usize = Self::params_for(INPUTS, HIDDEN);
 
-    /// Number of parameters with `inputs` inputs.
-    pub const fn params_for(inputs: usize) -> usize {
-        inputs * HIDDEN + HIDDEN + HIDDEN * ACTIONS + ACTIONS
+    /// Number of parameters with `inputs` inputs and `hidden` hidden units.
+    pub const fn params_for(inputs: usize, hidden: usize) -> usize {
+        inputs * hidden + hidden + hidden * ACTIONS + ACTIONS
+    }
+
+    /// Whether the kernel runs `hidden` hidden units.
+    pub const fn hidden_ok(hidden: usize) -> bool {
+        hidden > 0 && hidden <= MAX_HIDDEN && hidden.is_multiple_of(BLOCK)
     }
 
     /// The paper's network with Kaiming-uniform weights and zero biases, from `seed`.
@@ -46,6 +57,12 @@ impl PaperMlp {
 
     /// A network for `layout`'s observations, initialised as [`PaperMlp::init`].
     pub fn init_for(layout: &ObsLayout, seed: u64) -> PaperMlp {
+        Self::init_sized(layout, HIDDEN, seed)
+    }
+
+    /// A network for `layout` with `hidden` hidden units (see [`PaperMlp::hidden_ok`]).
+    pub fn init_sized(layout: &ObsLayout, hidden: usize, seed: u64) -> PaperMlp {
+        assert!(Self::hidden_ok(hidden), "{hidden} hidden units");
         let inputs = layout.inputs();
         let mut rng = SweepRng::new(seed);
         let mut uniform = |fan_in: usize, n: usize| -> Vec<f32> {
@@ -57,9 +74,10 @@ impl PaperMlp {
         PaperMlp {
             inputs,
             exact: layout.exact_inputs(),
-            w1: uniform(inputs, inputs * HIDDEN),
-            b1: vec![0.0; HIDDEN],
-            w2: uniform(HIDDEN, HIDDEN * ACTIONS),
+            hidden,
+            w1: uniform(inputs, inputs * hidden),
+            b1: vec![0.0; hidden],
+            w2: uniform(hidden, hidden * ACTIONS),
             b2: vec![0.0; ACTIONS],
         }
     }
@@ -69,19 +87,21 @@ impl PaperMlp {
         [&self.w1[..], &self.b1, &self.w2, &self.b2].concat()
     }
 
-    /// The network for `layout` of a flat parameter vector; `None` if its
-    /// length is wrong.
+    /// The network for `layout` of a flat parameter vector, its hidden size
+    /// told by the length; `None` if no supported size fits.
     pub fn from_flat(layout: &ObsLayout, p: &[f32]) -> Option<PaperMlp> {
         let inputs = layout.inputs();
-        if p.len() != Self::params_for(inputs) {
+        let hidden = p.len().checked_sub(ACTIONS)? / (inputs + 1 + ACTIONS);
+        if !Self::hidden_ok(hidden) || p.len() != Self::params_for(inputs, hidden) {
             return None;
         }
-        let (w1, rest) = p.split_at(inputs * HIDDEN);
-        let (b1, rest) = rest.split_at(HIDDEN);
-        let (w2, b2) = rest.split_at(HIDDEN * ACTIONS);
+        let (w1, rest) = p.split_at(inputs * hidden);
+        let (b1, rest) = rest.split_at(hidden);
+        let (w2, b2) = rest.split_at(hidden * ACTIONS);
         Some(PaperMlp {
             inputs,
             exact: layout.exact_inputs(),
+            hidden,
             w1: w1.to_vec(),
             b1: b1.to_vec(),
             w2: w2.to_vec(),
@@ -122,14 +142,14 @@ impl PaperMlp {
     fn q_batch_fma(&self, obs: &[f32], out: &mut [f32]) {
         let mut obs = obs.chunks_exact(self.inputs);
         let mut out = out.chunks_exact_mut(ACTIONS);
-        let mut h = [[0f32; HIDDEN]; TILE];
+        let mut h = [[0f32; MAX_HIDDEN]; TILE];
         loop {
             let xs: [&[f32]; TILE] = match [obs.next(), obs.next(), obs.next()] {
                 [Some(a), Some(b), Some(c)] => [a, b, c],
                 rest => {
                     for x in rest.into_iter().flatten() {
-                        let mut one = [[0f32; HIDDEN]; 1];
-                        self.hidden::<1>([x], &mut one);
+                        let mut one = [[0f32; MAX_HIDDEN]; 1];
+                        self.hidden_layer::<1>([x], &mut one);
                         if let Some(q) = out.next() {
                             q.copy_from_slice(&self.head(&one[0]));
                         }
@@ -137,7 +157,7 @@ impl PaperMlp {
                     return;
                 }
             };
-            fma::hidden(&self.w1, &self.b1, self.exact, xs, &mut h);
+            fma::hidden(&self.w1, &self.b1, self.hidden, self.exact, xs, &mut h);
             for hk in &h {
                 if let Some(q) = out.next() {
                     q.copy_from_slice(&self.head(hk));
@@ -151,18 +171,22 @@ impl PaperMlp {
             .chunks_exact(self.inputs)
             .zip(out.chunks_exact_mut(ACTIONS))
         {
-            let mut h = [[0f32; HIDDEN]; 1];
-            self.hidden::<1>([x], &mut h);
+            let mut h = [[0f32; MAX_HIDDEN]; 1];
+            self.hidden_layer::<1>([x], &mut h);
             q.copy_from_slice(&self.head(&h[0]));
         }
     }
 
     /// Hidden pre-activations of `N` observations, the portable way.
     #[inline(always)]
-    fn hidden<const N: usize>(&self, xs: [&[f32]; N], h: &mut [[f32; HIDDEN]; N]) {
+    fn hidden_layer<const N: usize>(&self, xs: [&[f32]; N], h: &mut [[f32; MAX_HIDDEN]; N]) {
         for (hk, x) in h.iter_mut().zip(xs) {
+            let hk = &mut hk[..self.hidden];
             hk.copy_from_slice(&self.b1);
-            for (&xi, row) in x[..self.inputs].iter().zip(self.w1.chunks_exact(HIDDEN)) {
+            for (&xi, row) in x[..self.inputs]
+                .iter()
+                .zip(self.w1.chunks_exact(self.hidden))
+            {
                 // Adding x · w for x = 0 changes no value, so skip the work.
                 if xi != 0.0 {
                     for (hj, &w) in hk.iter_mut().zip(row) {
@@ -174,10 +198,10 @@ impl PaperMlp {
     }
 
     #[inline(always)]
-    fn head(&self, h: &[f32; HIDDEN]) -> [f32; ACTIONS] {
+    fn head(&self, h: &[f32; MAX_HIDDEN]) -> [f32; ACTIONS] {
         let mut q = [0f32; ACTIONS];
         q.copy_from_slice(&self.b2);
-        for (j, &hj) in h.iter().enumerate() {
+        for (j, &hj) in h[..self.hidden].iter().enumerate() {
             let hj = hj.max(0.0);
             let row = &self.w2[j * ACTIONS..(j + 1) * ACTIONS];
             for (qa, &w) in q.iter_mut().zip(row) {
@@ -197,32 +221,34 @@ impl PaperMlp {
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)] // SIMD intrinsics; callers have checked the CPU features
 mod fma {
-    use super::{HALF, HIDDEN, TILE};
+    use super::{BLOCK, MAX_HIDDEN, TILE};
     use std::arch::x86_64::{
         __m256, _mm256_add_ps, _mm256_fmadd_ps, _mm256_loadu_ps, _mm256_mul_ps, _mm256_set1_ps,
         _mm256_storeu_ps,
     };
 
     const LANES: usize = 8;
-    const VECS: usize = HALF / LANES;
+    const VECS: usize = BLOCK / LANES;
 
     /// Pre-activations `h[k] = b1 + x_k · w1` of TILE observations, the first
-    /// `exact` inputs fused. Half the hidden units at a time: 3 × 4
-    /// accumulators and 3 broadcasts fill the 16 vector registers, and each
-    /// weight vector is loaded once per tile.
+    /// `exact` inputs fused. 32 hidden units at a time: 3 × 4 accumulators
+    /// and 3 broadcasts fill the 16 vector registers, and each weight vector
+    /// is loaded once per tile.
     #[target_feature(enable = "avx2,fma")]
     #[allow(clippy::needless_range_loop)] // register blocking reads best with indices
     pub(super) fn hidden(
         w1: &[f32],
         b1: &[f32],
+        hidden: usize,
         exact: usize,
         xs: [&[f32]; TILE],
-        h: &mut [[f32; HIDDEN]; TILE],
+        h: &mut [[f32; MAX_HIDDEN]; TILE],
     ) {
-        let inputs = w1.len() / HIDDEN;
-        assert!(w1.len() == inputs * HIDDEN && b1.len() == HIDDEN && exact <= inputs);
+        let inputs = w1.len() / hidden;
+        assert!(hidden.is_multiple_of(BLOCK) && hidden <= MAX_HIDDEN);
+        assert!(w1.len() == inputs * hidden && b1.len() == hidden && exact <= inputs);
         assert!(xs.iter().all(|x| x.len() >= inputs));
-        for lo in (0..HIDDEN).step_by(HALF) {
+        for lo in (0..hidden).step_by(BLOCK) {
             // SAFETY: every load and store below stays inside w1, b1 and h,
             // whose lengths were checked above; the features are enabled.
             unsafe {
@@ -230,7 +256,7 @@ mod fma {
                 let bias: [__m256; VECS] = std::array::from_fn(|v| load(b1, lo + v * LANES));
                 let mut acc = [bias; TILE];
                 for i in 0..exact {
-                    let row = i * HIDDEN + lo;
+                    let row = i * hidden + lo;
                     let x: [__m256; TILE] = std::array::from_fn(|k| _mm256_set1_ps(xs[k][i]));
                     for v in 0..VECS {
                         let w = load(w1, row + v * LANES);
@@ -241,7 +267,7 @@ mod fma {
                 }
                 // The rest are not small integers: no fusing here.
                 for i in exact..inputs {
-                    let row = i * HIDDEN + lo;
+                    let row = i * hidden + lo;
                     for k in 0..TILE {
                         let x = _mm256_set1_ps(xs[k][i]);
                         for v in 0..VECS {
@@ -323,10 +349,10 @@ mod tests {
                 .parse()
                 .unwrap(),
         ];
-        for layout in layouts {
+        for (layout, hidden) in layouts.into_iter().zip([HIDDEN, 96]) {
             let (inputs, exact) = (layout.inputs(), layout.exact_inputs());
             for seed in 0..4 {
-                let mut net = PaperMlp::init_for(&layout, seed);
+                let mut net = PaperMlp::init_sized(&layout, hidden, seed);
                 // Biases too, so that no path gets a zero start for free.
                 net.b1
                     .iter_mut()

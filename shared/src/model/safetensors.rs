@@ -1,6 +1,6 @@
 //! Export to safetensors, so that numpy or PyTorch can load a trained policy.
 
-use super::mlp::{ACTIONS, HIDDEN, PaperMlp};
+use super::mlp::{ACTIONS, PaperMlp};
 
 /// The safetensors bytes of `net`, named and shaped as PyTorch's
 /// `nn.Sequential(nn.Linear(82, 64), nn.ReLU(), nn.Linear(64, 3))` would
@@ -17,17 +17,17 @@ pub fn to_safetensors(net: &PaperMlp) -> Vec<u8> {
         t
     };
     let tensors: [(&str, Vec<usize>, Vec<f32>); 4] = [
-        ("0.bias", vec![HIDDEN], net.b1.clone()),
+        ("0.bias", vec![net.hidden], net.b1.clone()),
         (
             "0.weight",
-            vec![HIDDEN, net.inputs],
-            transpose(&net.w1, net.inputs, HIDDEN),
+            vec![net.hidden, net.inputs],
+            transpose(&net.w1, net.inputs, net.hidden),
         ),
         ("2.bias", vec![ACTIONS], net.b2.clone()),
         (
             "2.weight",
-            vec![ACTIONS, HIDDEN],
-            transpose(&net.w2, HIDDEN, ACTIONS),
+            vec![ACTIONS, net.hidden],
+            transpose(&net.w2, net.hidden, ACTIONS),
         ),
     ];
     let mut header = String::from("{\"__metadata__\":{\"format\":\"pt\",\"producer\":\"sweep\"}");
