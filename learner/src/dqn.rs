@@ -434,6 +434,24 @@ mod tests {
         Replay::synthetic(256, 5)
     }
 
+    /// Trains `dqn` on one batch `updates` times; the loss must halve.
+    fn fits_one_batch(dqn: &mut Dqn, updates: usize) -> Batch {
+        let mut batch = Batch::default();
+        replay().sample(64, &PAPER, &mut SweepRng::new(1), &mut batch);
+        let first = dqn.update(&batch);
+        for _ in 0..updates {
+            dqn.update(&batch);
+        }
+        let last = dqn.update(&batch);
+        assert!(
+            last.loss < first.loss * 0.5,
+            "{} -> {}",
+            first.loss,
+            last.loss
+        );
+        batch
+    }
+
     #[test]
     fn updates_reduce_the_loss_and_match_the_kernel() {
         let init = PaperMlp::init(3);
@@ -451,20 +469,7 @@ mod tests {
             init,
             "burn holds exactly the initial parameters"
         );
-        let r = replay();
-        let mut batch = Batch::default();
-        r.sample(64, &PAPER, &mut SweepRng::new(1), &mut batch);
-        let first = dqn.update(&batch);
-        for _ in 0..300 {
-            dqn.update(&batch);
-        }
-        let last = dqn.update(&batch);
-        assert!(
-            last.loss < first.loss * 0.5,
-            "{} -> {}",
-            first.loss,
-            last.loss
-        );
+        let batch = fits_one_batch(&mut dqn, 300);
         assert_eq!(dqn.updates(), 302);
         // With γ = 0 the targets are the rewards: Q of the taken action learns them.
         let net = dqn.params();
@@ -557,20 +562,7 @@ mod tests {
             .map(|(a, b)| (a - b).abs())
             .fold(0f32, f32::max);
         assert!(worst < 1e-5, "the folded head is the initial one: {worst}");
-        let r = replay();
-        let mut batch = Batch::default();
-        r.sample(64, &PAPER, &mut SweepRng::new(1), &mut batch);
-        let first = dqn.update(&batch);
-        for _ in 0..300 {
-            dqn.update(&batch);
-        }
-        let last = dqn.update(&batch);
-        assert!(
-            last.loss < first.loss * 0.5,
-            "{} -> {}",
-            first.loss,
-            last.loss
-        );
+        let batch = fits_one_batch(&mut dqn, 300);
         // The folded network (what actors run) gives burn's Q-values.
         let net = dqn.params();
         let mut x = Vec::new();
@@ -602,14 +594,7 @@ mod tests {
         };
         let mut dqn = Dqn::new(config, PAPER, &init);
         assert_eq!(dqn.params(), init);
-        let r = replay();
-        let mut batch = Batch::default();
-        r.sample(64, &PAPER, &mut SweepRng::new(1), &mut batch);
-        let first = dqn.update(&batch);
-        for _ in 0..200 {
-            dqn.update(&batch);
-        }
-        assert!(dqn.update(&batch).loss < first.loss * 0.5);
+        fits_one_batch(&mut dqn, 200);
         let net = dqn.params();
         assert_eq!(net.hidden, 128);
         let state = dqn.save_state().unwrap();

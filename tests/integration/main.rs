@@ -35,14 +35,18 @@ pub fn sweep_ok(args: &[&str]) -> String {
     String::from_utf8(out.stdout).expect("utf-8 output")
 }
 
+/// The summary `sweep eval --format json` prints for `agent` on `rooms`.
+pub fn eval_json(agent: &str, rooms: &str) -> serde_json::Value {
+    let out = sweep_ok(&[
+        "eval", "--agent", agent, "--rooms", rooms, "--format", "json",
+    ]);
+    serde_json::from_str(&out).unwrap()
+}
+
 /// Greedy mean coverage (%) of the checkpoint in `checkpoint` on `rooms`.
 pub fn coverage(checkpoint: &Path, rooms: &str) -> f64 {
     let agent = format!("dqn:{}", checkpoint.display());
-    let out = sweep_ok(&[
-        "eval", "--agent", &agent, "--rooms", rooms, "--format", "json",
-    ]);
-    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
-    v["coverage_mean"].as_f64().unwrap()
+    eval_json(&agent, rooms)["coverage_mean"].as_f64().unwrap()
 }
 
 pub fn path_str(p: &Path) -> &str {

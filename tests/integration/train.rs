@@ -1,6 +1,6 @@
 //! `sweep train` end to end: it learns, and a stopped run resumes exactly.
 
-use crate::{coverage, path_str, sweep, sweep_ok};
+use crate::{coverage, eval_json, path_str, sweep, sweep_ok};
 use std::path::Path;
 
 #[test]
@@ -113,14 +113,6 @@ fn a_stopped_deterministic_run_resumes_exactly() {
             .collect::<Vec<_>>()
     };
     assert_eq!(episodes(metrics(&whole)), episodes(metrics(&parts)));
-}
-
-/// The summary `sweep eval --format json` prints for `agent` on `rooms`.
-fn eval_json(agent: &str, rooms: &str) -> serde_json::Value {
-    let out = sweep_ok(&[
-        "eval", "--agent", agent, "--rooms", rooms, "--format", "json",
-    ]);
-    serde_json::from_str(&out).unwrap()
 }
 
 #[test]
