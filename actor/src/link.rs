@@ -188,6 +188,8 @@ fn source_chain(e: &dyn std::error::Error) -> String {
 #[derive(Debug, Clone)]
 pub struct Policy {
     pub net: Arc<PaperMlp>,
+    /// The observation layout the weights' header names.
+    pub layout: shared::model::ObsLayout,
     pub version: u64,
     pub epsilon: f64,
 }
@@ -235,15 +237,17 @@ impl PolicyCell {
             }
             let mut inner = self.inner.lock().unwrap_or_else(|e| e.into_inner());
             if inner.as_ref().is_none_or(|p| w.version >= p.version) {
-                let net = if let Some(p) = inner.as_ref().filter(|p| p.version == w.version) {
-                    p.net.clone()
-                } else {
-                    let (_, net) = shared::model::decode(&w.weights)
-                        .map_err(|e| LinkError::Weights(e.to_string()))?;
-                    Arc::new(net)
-                };
+                let (net, layout) =
+                    if let Some(p) = inner.as_ref().filter(|p| p.version == w.version) {
+                        (p.net.clone(), p.layout)
+                    } else {
+                        let (header, net) = shared::model::decode(&w.weights)
+                            .map_err(|e| LinkError::Weights(e.to_string()))?;
+                        (Arc::new(net), header.layout)
+                    };
                 *inner = Some(Policy {
                     net,
+                    layout,
                     version: w.version,
                     epsilon: w.epsilon,
                 });

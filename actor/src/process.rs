@@ -2,7 +2,7 @@
 //! environments ε-greedily and stream the transitions, reconnecting with
 //! backoff when the learner goes away.
 
-use crate::link::{self, LinkError, PolicyCell, Registration};
+use crate::link::{self, LinkError, Policy, PolicyCell, Registration};
 use crate::sink::{GrpcSink, OutBatch, Sink, SinkError};
 use crate::{EpisodeReport, RolloutConfig, VecRollout};
 use shared::View;
@@ -226,9 +226,23 @@ fn session(
     }
     // Wait for the first weights: acting before them would waste episodes.
     let start = Instant::now();
+    // Weights for another layout would be read with the wrong inputs.
+    let fits = |p: &Policy| -> Result<(), Ended> {
+        if p.layout == layout {
+            Ok(())
+        } else {
+            Err(Ended::Lost(format!(
+                "weights version {} take the {} observation, but the learner registered {layout}",
+                p.version, p.layout
+            )))
+        }
+    };
     let mut policy = loop {
         sink.poll();
         if let Some(p) = cell.get() {
+            if let Err(e) = fits(&p) {
+                return e;
+            }
             break p;
         }
         if let Some(why) = cell.lost() {
@@ -272,6 +286,9 @@ fn session(
                 return finish(sink, Ended::RunOver);
             }
             if let Some(p) = cell.get() {
+                if let Err(e) = fits(&p) {
+                    return e;
+                }
                 policy = p;
             }
         }

@@ -9,7 +9,7 @@ use shared::agents::{Percept, random_action};
 use shared::env::Env;
 use shared::generator::generate;
 use shared::model::{ACTIONS, PaperMlp};
-use shared::observation::{ObsLayout, Observer, PackedObs, choose, forward_blocked};
+use shared::observation::{Hint, ObsLayout, Observer, PackedObs, choose, forward_blocked};
 use shared::rng::derive_seed;
 use shared::room::Room;
 use shared::transition::Transition;
@@ -240,7 +240,8 @@ impl VecRollout {
                 Status::Running => {}
             }
             let mut reward = r.reward - self.config.step_penalty;
-            if slot.current.extra[1] == action as i8 {
+            // Without a hint the byte is 0 (`forward`): no bonus then.
+            if layout.features.hint != Hint::None && slot.current.extra[1] == action as i8 {
                 reward += self.config.hint_bonus;
             }
             slot.reward += reward;

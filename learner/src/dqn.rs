@@ -402,6 +402,17 @@ impl Dqn {
         let online = QNet::template(&layout, target.hidden, config.dueling, &device)
             .try_load_record(record)
             .map_err(|e| DqnStateError::Damaged(e.to_string()))?;
+        let shapes = (online.l1.weight.val().dims(), online.l2.weight.val().dims());
+        let want = (
+            [layout.inputs() + 1, target.hidden],
+            [target.hidden, head_outputs(config.dueling)],
+        );
+        if shapes != want {
+            return Err(DqnStateError::Damaged(format!(
+                "its online network is {shapes:?}, the configuration's {want:?} (dqn.dueling \
+                 or the layout changed?)"
+            )));
+        }
         let optim = optimizer(&config)
             .from_bytes(Bytes::from_bytes_vec(parts.remove(0)))
             .map_err(|e| DqnStateError::Damaged(e.to_string()))?;

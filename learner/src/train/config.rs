@@ -47,7 +47,8 @@ pub struct TrainArgs {
     #[arg(long)]
     pub episodes: Option<u64>,
     /// Actor processes to start [default: cores - 1, at least 1; 0 waits for
-    /// actors started elsewhere].
+    /// actors started elsewhere]. Given here, it also turns off a lock-step
+    /// preset's or file's `deterministic`.
     #[arg(long)]
     pub actors: Option<usize>,
     /// How actors send transitions: shm (iceoryx2, this host), grpc, or thread

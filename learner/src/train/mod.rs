@@ -155,6 +155,17 @@ impl Run {
                 path.display()
             )
         })?;
+        if s.dqn.layout() != config.layout() {
+            return Err(StateError::Mismatch {
+                path: path.display().to_string(),
+                what: format!(
+                    "its network takes the {} observation, config.toml says {}",
+                    s.dqn.layout(),
+                    config.layout()
+                ),
+            }
+            .into());
+        }
         // Metrics written after the saved state would be written again: drop them.
         let metrics = std::fs::OpenOptions::new()
             .write(true)

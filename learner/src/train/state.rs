@@ -21,6 +21,8 @@ pub enum StateError {
     Version { path: String, got: u32 },
     #[error("{path}: the run state is damaged ({what})")]
     Damaged { path: String, what: String },
+    #[error("{path}: the run state does not fit the configuration: {what}")]
+    Mismatch { path: String, what: String },
 }
 
 /// Counters of the run.

@@ -6,7 +6,7 @@
 //! |---|---|
 //! | 8 | magic `SWEEPNET` |
 //! | 4 | format version (1) |
-//! | 4 | model kind (1: the paper's MLP, N-64-3, N the layout's input count) |
+//! | 4 | model kind (1: the paper's MLP, N-H-3: N the layout's inputs, H the hidden units) |
 //! | 4 | observation layout (1: the paper's 9x9 egocentric + time; 2: allocentric; options in bits 8 and up, see [`ObsLayout::code`]) |
 //! | 4 | hidden units (0: the paper's 64) |
 //! | 8 | weights version (the learner's update count when they were published) |
