@@ -204,3 +204,39 @@ fn hybrid_actor_processes_take_the_layout_and_reward_from_the_learner() {
     let after = coverage(&run.join("checkpoints/best"), rooms);
     assert!(after > before + 50.0, "{before:.1} % -> {after:.1} %");
 }
+
+#[test]
+fn a_resume_whose_configuration_no_longer_fits_the_saved_network_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    sweep_ok(&[
+        "train",
+        "--preset",
+        "hybrid",
+        "--episodes",
+        "40",
+        "--stop-after",
+        "5",
+        "--run-dir",
+        path_str(&run),
+    ]);
+    let config = run.join("config.toml");
+    let text = std::fs::read_to_string(&config).unwrap();
+    std::fs::write(
+        &config,
+        text.replace("hint = \"planner\"", "hint = \"nearest\""),
+    )
+    .unwrap();
+    let out = sweep(&["train", "--resume", "--run-dir", path_str(&run)]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(65), "{err}");
+    assert!(
+        err.contains("resume.state")
+            && err.contains("hint=planner")
+            && err.contains("hint=nearest"),
+        "{err}"
+    );
+    // Nothing of the run was touched: the real configuration resumes.
+    std::fs::write(&config, text).unwrap();
+    sweep_ok(&["train", "--resume", "--run-dir", path_str(&run)]);
+}
