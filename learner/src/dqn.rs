@@ -207,6 +207,8 @@ pub struct Dqn {
     targets: Vec<f32>,
     q_next: Vec<f32>,
     grad_q: Vec<f32>,
+    /// Q(s, a) - target of each sample of the last update.
+    td: Vec<f32>,
 }
 
 impl std::fmt::Debug for Dqn {
@@ -249,6 +251,7 @@ impl Dqn {
             targets: Vec::new(),
             q_next: Vec::new(),
             grad_q: Vec::new(),
+            td: Vec::new(),
         }
     }
 
@@ -331,8 +334,15 @@ impl Dqn {
         }
     }
 
-    /// Fills `grad_q` with dL/dQ of the mean Huber loss on the taken actions
-    /// (zero elsewhere); returns the loss and the mean Q of those actions.
+    /// The TD errors (Q(s, a) - target) of the last update's samples, in
+    /// batch order: prioritized replay's new priorities.
+    pub fn td_errors(&self) -> &[f32] {
+        &self.td
+    }
+
+    /// Fills `grad_q` with dL/dQ of the mean Huber loss on the taken actions,
+    /// each sample weighted (zero elsewhere); returns the loss and the mean
+    /// Q of those actions.
     fn huber_gradient(&mut self, batch: &Batch, q: &[f32]) -> (f32, f32) {
         let n = batch.len();
         let delta = self.config.huber_delta;
@@ -340,17 +350,21 @@ impl Dqn {
         self.grad_q.clear();
         self.grad_q.resize(n * ACTIONS, 0.0);
         let (mut loss, mut sum_q) = (0f64, 0f64);
+        self.td.clear();
         for i in 0..n {
             let a = usize::try_from(batch.actions[i]).expect("actions are 0..3");
             let qa = q[i * ACTIONS + a];
             let d = qa - self.targets[i];
-            loss += f64::from(if d.abs() <= delta {
-                0.5 * d * d
-            } else {
-                delta * (d.abs() - 0.5 * delta)
-            });
+            self.td.push(d);
+            let w = batch.weights.get(i).copied().unwrap_or(1.0);
+            loss += f64::from(w)
+                * f64::from(if d.abs() <= delta {
+                    0.5 * d * d
+                } else {
+                    delta * (d.abs() - 0.5 * delta)
+                });
             sum_q += f64::from(qa);
-            self.grad_q[i * ACTIONS + a] = d.clamp(-delta, delta) * scale;
+            self.grad_q[i * ACTIONS + a] = d.clamp(-delta, delta) * scale * w;
         }
         ((loss / n as f64) as f32, (sum_q / n as f64) as f32)
     }
@@ -427,6 +441,7 @@ impl Dqn {
             targets: Vec::new(),
             q_next: Vec::new(),
             grad_q: Vec::new(),
+            td: Vec::new(),
         })
     }
 }

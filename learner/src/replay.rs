@@ -1,5 +1,7 @@
-//! The replay buffer: a fixed-capacity ring of transitions, sampled uniformly.
+//! The replay buffer: a fixed-capacity ring of transitions, sampled uniformly
+//! or by priority.
 
+use serde::{Deserialize, Serialize};
 use shared::SweepRng;
 use shared::observation::{ObsLayout, forward_blocked};
 use shared::transition::Transition;
@@ -11,6 +13,86 @@ pub struct Replay {
     capacity: usize,
     next: usize,
     inserted: u64,
+    priority: Option<Priorities>,
+}
+
+/// Proportional prioritized replay (Schaul et al. 2016): a transition is
+/// drawn with probability `p^alpha / sum`, `p` its last |TD error| (plus a
+/// small floor), and its update weighted by `(N P)^-beta` over the batch's
+/// largest. A new transition gets the largest priority seen so far, so it is
+/// drawn soon: the learner's estimate of its error, since a transition
+/// carries no priority of the actor's (Ape-X's initial priorities).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Prioritized {
+    pub alpha: f64,
+    pub beta: f64,
+}
+
+impl Prioritized {
+    pub fn validate(&self) -> Result<(), String> {
+        for (name, v) in [("alpha", self.alpha), ("beta", self.beta)] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(format!("prioritized.{name} must be in [0, 1], not {v}"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Priorities (as `p^alpha`) in a sum tree over the ring's slots.
+#[derive(Debug, Clone)]
+struct Priorities {
+    config: Prioritized,
+    /// Leaves at `[leaves, 2 leaves)`; each inner node the sum of its two
+    /// children, recomputed (not accumulated), so the tree is a function of
+    /// its leaves and a rebuilt one samples the same.
+    tree: Vec<f64>,
+    leaves: usize,
+    /// The largest priority `p` seen.
+    max: f64,
+}
+
+/// Added to |TD error|, so that no transition becomes undrawable.
+const PRIORITY_FLOOR: f64 = 1e-3;
+
+impl Priorities {
+    fn new(config: Prioritized, capacity: usize) -> Priorities {
+        let leaves = capacity.next_power_of_two();
+        Priorities {
+            config,
+            tree: vec![0.0; 2 * leaves],
+            leaves,
+            max: 1.0,
+        }
+    }
+
+    fn set(&mut self, slot: usize, value: f64) {
+        let mut i = self.leaves + slot;
+        self.tree[i] = value;
+        while i > 1 {
+            i /= 2;
+            self.tree[i] = self.tree[2 * i] + self.tree[2 * i + 1];
+        }
+    }
+
+    fn total(&self) -> f64 {
+        self.tree[1]
+    }
+
+    /// The slot where the running sum of leaves passes `u`.
+    fn find(&self, mut u: f64) -> usize {
+        let mut i = 1;
+        while i < self.leaves {
+            if u < self.tree[2 * i] || self.tree[2 * i + 1] == 0.0 {
+                i *= 2;
+            } else {
+                u -= self.tree[2 * i];
+                i = 2 * i + 1;
+            }
+        }
+        i - self.leaves
+    }
 }
 
 /// A sampled minibatch laid out for the network: row-major observations.
@@ -28,6 +110,10 @@ pub struct Batch {
     pub next_blocked: Vec<bool>,
     /// Steps between s and s' (n-step returns): the bootstrap's discount is γ to this power.
     pub steps: Vec<u8>,
+    /// Each sample's weight in the loss (1 unless prioritized).
+    pub weights: Vec<f32>,
+    /// The replay slot of each sample, for priority updates.
+    pub slots: Vec<usize>,
 }
 
 impl Batch {
@@ -52,6 +138,70 @@ impl Replay {
             capacity,
             next: 0,
             inserted: 0,
+            priority: None,
+        }
+    }
+
+    /// An empty buffer sampled by priority.
+    pub fn prioritized(capacity: usize, config: Prioritized) -> Replay {
+        Replay {
+            priority: Some(Priorities::new(config, capacity)),
+            ..Replay::new(capacity)
+        }
+    }
+
+    /// The priority settings, the slots' priorities (`p^alpha`) oldest
+    /// first, and the largest priority seen; `None` when sampled uniformly.
+    pub fn priorities(&self) -> Option<(Prioritized, Vec<f64>, f64)> {
+        let p = self.priority.as_ref()?;
+        let leaf = |slot: usize| p.tree[p.leaves + slot];
+        let (start, len) = self.split();
+        let values = (start..len).chain(0..start).map(leaf);
+        Some((p.config, values.collect(), p.max))
+    }
+
+    /// A rebuilt buffer ([`Replay::from_parts`]) sampled by the priorities
+    /// [`Replay::priorities`] returned.
+    pub fn with_priorities(
+        mut self,
+        config: Prioritized,
+        oldest_first: &[f64],
+        max: f64,
+    ) -> Option<Replay> {
+        if oldest_first.len() != self.items.len()
+            || !oldest_first.iter().all(|v| v.is_finite() && *v >= 0.0)
+        {
+            return None;
+        }
+        let mut p = Priorities::new(config, self.capacity);
+        p.max = max;
+        let (start, _) = self.split();
+        for (k, &v) in oldest_first.iter().enumerate() {
+            p.set((start + k) % self.items.len().max(1), v);
+        }
+        self.priority = Some(p);
+        Some(self)
+    }
+
+    /// The slot of the oldest transition, and how many are stored.
+    fn split(&self) -> (usize, usize) {
+        let start = if self.items.len() < self.capacity {
+            0
+        } else {
+            self.next
+        };
+        (start, self.items.len())
+    }
+
+    /// New priorities from the |TD errors| of the batch sampled last.
+    pub fn update_priorities(&mut self, slots: &[usize], td: &[f32]) {
+        let Some(p) = self.priority.as_mut() else {
+            return;
+        };
+        for (&slot, &d) in slots.iter().zip(td) {
+            let v = f64::from(d.abs()) + PRIORITY_FLOOR;
+            p.max = p.max.max(v);
+            p.set(slot, v.powf(p.config.alpha));
         }
     }
 
@@ -96,10 +246,15 @@ impl Replay {
             items,
             capacity,
             inserted,
+            priority: None,
         }
     }
 
     pub fn push(&mut self, t: Transition) {
+        if let Some(p) = self.priority.as_mut() {
+            let v = p.max.powf(p.config.alpha);
+            p.set(self.next, v);
+        }
         if self.items.len() < self.capacity {
             self.items.push(t);
         } else {
@@ -122,8 +277,28 @@ impl Replay {
         batch.not_terminal.clear();
         batch.next_blocked.clear();
         batch.steps.clear();
+        batch.weights.clear();
+        batch.slots.clear();
+        let total = self.priority.as_ref().map_or(0.0, Priorities::total);
         for i in 0..size {
-            let t = &self.items[rng.index(self.items.len())];
+            let slot = match &self.priority {
+                // Stratified: one draw in each of `size` equal parts of the sum.
+                Some(p) => {
+                    let u = (i as f64 + rng.unit_f64()) * total / size as f64;
+                    let slot = p.find(u).min(self.items.len() - 1);
+                    let prob = p.tree[p.leaves + slot] / total;
+                    batch
+                        .weights
+                        .push((self.items.len() as f64 * prob).powf(-p.config.beta) as f32);
+                    slot
+                }
+                None => {
+                    batch.weights.push(1.0);
+                    rng.index(self.items.len())
+                }
+            };
+            batch.slots.push(slot);
+            let t = &self.items[slot];
             let next = t.next_obs();
             t.write_obs(layout, &mut batch.obs[i * n..(i + 1) * n]);
             layout.write_flat(&next, &mut batch.next_obs[i * n..(i + 1) * n]);
@@ -134,6 +309,12 @@ impl Replay {
             batch
                 .not_terminal
                 .push(if t.terminal() { 0.0 } else { 1.0 });
+        }
+        if self.priority.is_some() {
+            let top = batch.weights.iter().copied().fold(0f32, f32::max);
+            if top > 0.0 && top.is_finite() {
+                batch.weights.iter_mut().for_each(|w| *w /= top);
+            }
         }
     }
 
@@ -224,6 +405,63 @@ mod tests {
         small.push(t(2.0, 0));
         let back = Replay::from_parts(4, small.oldest_first().copied().collect(), 2);
         assert_eq!(back.transitions(), small.transitions());
+    }
+
+    #[test]
+    fn prioritized_samples_follow_the_priorities_and_survive_a_rebuild() {
+        let config = Prioritized {
+            alpha: 1.0,
+            beta: 0.5,
+        };
+        let mut r = Replay::prioritized(5, config);
+        for i in 0..7 {
+            r.push(t(i as f32, 0));
+        }
+        // Slots hold rewards 5, 6, 2, 3, 4; give them priorities 1 to 5.
+        let slots: Vec<usize> = (0..5).collect();
+        let td: Vec<f32> = (0..5).map(|k| k as f32 + 1.0 - 1e-3).collect();
+        r.update_priorities(&slots, &td);
+        let mut seen = [0u32; 5];
+        let mut b = Batch::default();
+        let mut rng = SweepRng::new(3);
+        for _ in 0..300 {
+            r.sample(50, &PAPER, &mut rng, &mut b);
+            for &slot in &b.slots {
+                seen[slot] += 1;
+            }
+            assert!(b.weights.iter().all(|&w| w > 0.0 && w <= 1.0));
+            assert_eq!(b.weights.iter().copied().fold(0f32, f32::max), 1.0);
+        }
+        let total: u32 = seen.iter().sum();
+        for (k, &n) in seen.iter().enumerate() {
+            let want = (k + 1) as f64 / 15.0;
+            let got = f64::from(n) / f64::from(total);
+            assert!((got - want).abs() < 0.01, "slot {k}: {got} vs {want}");
+        }
+        // The rarest sample weighs most.
+        r.sample(50, &PAPER, &mut SweepRng::new(4), &mut b);
+        let w = |slot| b.weights[b.slots.iter().position(|&s| s == slot).unwrap()];
+        assert!(w(0) > w(4));
+        // Rebuilt as a resumed run rebuilds it, it draws the same batches.
+        let (c, values, max) = r.priorities().unwrap();
+        let back = Replay::from_parts(5, r.oldest_first().copied().collect(), 7)
+            .with_priorities(c, &values, max)
+            .unwrap();
+        let (mut x, mut y) = (Batch::default(), Batch::default());
+        r.sample(64, &PAPER, &mut SweepRng::new(9), &mut x);
+        back.sample(64, &PAPER, &mut SweepRng::new(9), &mut y);
+        assert_eq!(x, y);
+        // A new transition gets the largest priority seen.
+        r.push(t(9.0, 0));
+        assert!((r.priorities().unwrap().1[4] - 5.0).abs() < 1e-6);
+        assert!(
+            Prioritized {
+                alpha: 1.5,
+                beta: 0.0
+            }
+            .validate()
+            .is_err()
+        );
     }
 
     #[test]

@@ -74,14 +74,37 @@ fn a_short_run_learns_to_cover() {
 
 #[test]
 fn a_stopped_deterministic_run_resumes_exactly() {
+    resumes_exactly("paper", "");
+}
+
+#[test]
+fn a_hybrid_run_with_priorities_n_steps_and_dueling_resumes_exactly() {
+    resumes_exactly(
+        "hybrid",
+        "n_steps = 3\n[prioritized]\nalpha = 0.6\nbeta = 0.4\n[dqn]\ngamma = 0.9\n\
+         learning_rate = 2e-4\nadam_epsilon = 1e-8\nhuber_delta = 1.0\ntarget_sync = 500\n\
+         double = true\ndueling = true\n",
+    );
+}
+
+/// A lock-step run of `preset` (with `extra` configuration) stopped after 10
+/// of 24 episodes and resumed ends as the uninterrupted one: weights and
+/// every episode.
+fn resumes_exactly(preset: &str, extra: &str) {
     let dir = tempfile::tempdir().unwrap();
     let (whole, parts) = (dir.path().join("whole"), dir.path().join("parts"));
     // A replay ring smaller than the run, so that it has wrapped when the
     // run stops: the resumed ring must keep every transition in its slot.
     let config = dir.path().join("small-replay.toml");
-    std::fs::write(&config, "replay_capacity = 5000\nlearning_starts = 1000\n").unwrap();
+    std::fs::write(
+        &config,
+        format!("replay_capacity = 5000\nlearning_starts = 1000\n{extra}"),
+    )
+    .unwrap();
     let common = [
         "train",
+        "--preset",
+        preset,
         "--episodes",
         "24",
         "--seed",

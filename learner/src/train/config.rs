@@ -129,6 +129,9 @@ pub struct TrainConfig {
     pub hidden_units: usize,
     pub max_steps: u32,
     pub replay_capacity: usize,
+    /// Prioritized replay (`[prioritized] alpha, beta`); absent: uniform.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prioritized: Option<crate::replay::Prioritized>,
     pub batch_size: usize,
     /// Trained samples per inserted transition (Reverb's SampleToInsertRatio).
     pub samples_per_insert: f64,
@@ -172,6 +175,7 @@ impl TrainConfig {
             hidden_units: shared::model::HIDDEN,
             max_steps: shared::env::DEFAULT_MAX_STEPS,
             replay_capacity: 500_000,
+            prioritized: None,
             batch_size: 64,
             samples_per_insert: 4.0,
             learning_starts: 2_000,
@@ -261,6 +265,9 @@ impl TrainConfig {
         if !(1..=shared::transition::Transition::MAX_STEPS).contains(&self.n_steps) {
             return bad(format!("n_steps must be 1 to 16, not {}", self.n_steps));
         }
+        if let Some(p) = &self.prioritized {
+            p.validate().map_err(ConfigError::Value)?;
+        }
         if !shared::model::PaperMlp::hidden_ok(self.hidden_units) {
             return bad(format!(
                 "hidden_units must be a multiple of 32 from 32 to 256, not {}",
@@ -309,6 +316,7 @@ struct TrainFile {
     hidden_units: Option<usize>,
     max_steps: Option<u32>,
     replay_capacity: Option<usize>,
+    prioritized: Option<crate::replay::Prioritized>,
     batch_size: Option<usize>,
     samples_per_insert: Option<f64>,
     learning_starts: Option<usize>,
@@ -354,6 +362,9 @@ impl TrainArgs {
                 epsilon,
                 dqn
             );
+            if let Some(p) = f.prioritized {
+                c.prioritized = Some(p);
+            }
         }
         if let Some(v) = self.seed {
             c.seed = v;

@@ -116,7 +116,10 @@ impl Run {
         Ok(Run {
             layout: config.layout(),
             dqn: Dqn::new(config.dqn, config.layout(), &init),
-            replay: Replay::new(config.replay_capacity),
+            replay: match config.prioritized {
+                Some(p) => Replay::prioritized(config.replay_capacity, p),
+                None => Replay::new(config.replay_capacity),
+            },
             rollout: VecRollout::new(Self::rollout_config(&config)),
             sampler: SweepRng::new(derive_seed(config.seed, &[0x7361_6d70])),
             published: init,
@@ -155,6 +158,20 @@ impl Run {
                 path.display()
             )
         })?;
+        let saved_priority = s.replay.priorities().map(|p| p.0);
+        if saved_priority != config.prioritized {
+            return Err(StateError::Mismatch {
+                path: path.display().to_string(),
+                what: format!(
+                    "its replay is sampled {}, config.toml says {}",
+                    saved_priority.map_or("uniformly".into(), |p| format!("by priority ({p:?})")),
+                    config
+                        .prioritized
+                        .map_or("uniformly".into(), |p| format!("by priority ({p:?})"))
+                ),
+            }
+            .into());
+        }
         if s.dqn.layout() != config.layout() {
             return Err(StateError::Mismatch {
                 path: path.display().to_string(),
@@ -454,6 +471,8 @@ impl Loop {
             run.replay
                 .sample(c.batch_size, &run.layout, &mut run.sampler, &mut self.batch);
             let s = run.dqn.update(&self.batch);
+            run.replay
+                .update_priorities(&self.batch.slots, run.dqn.td_errors());
             self.window.0 += f64::from(s.loss);
             self.window.1 += f64::from(s.mean_q);
             self.window.2 += 1;

@@ -101,6 +101,15 @@ impl StateRef<'_> {
         for t in self.replay.oldest_first() {
             t.pack_into(&mut out);
         }
+        match self.replay.priorities() {
+            None => out.push(0),
+            Some((config, values, max)) => {
+                out.push(1);
+                for v in [config.alpha, config.beta, max].into_iter().chain(values) {
+                    out.extend_from_slice(&v.to_le_bytes());
+                }
+            }
+        }
         let crc = crc32fast::hash(&out);
         out.extend_from_slice(&crc.to_le_bytes());
         Ok(out)
@@ -167,6 +176,24 @@ impl RunState {
         )?;
         let mut items = Vec::with_capacity(stored);
         Transition::unpack_all(bytes, &mut items).map_err(|e| damaged(&e.to_string()))?;
+        let mut replay = Replay::from_parts(capacity, items, inserted);
+        let prioritized = take(1)?[0] == 1;
+        let mut f64_ = || -> Result<f64, StateError> {
+            Ok(f64::from_le_bytes(take(8)?.try_into().expect("8")))
+        };
+        if prioritized {
+            let config = crate::replay::Prioritized {
+                alpha: f64_()?,
+                beta: f64_()?,
+            };
+            let max = f64_()?;
+            let values = (0..replay.len())
+                .map(|_| f64_())
+                .collect::<Result<Vec<_>, _>>()?;
+            replay = replay
+                .with_priorities(config, &values, max)
+                .ok_or_else(|| damaged("replay priorities"))?;
+        }
         Ok(RunState {
             counters: Counters {
                 episodes,
@@ -180,7 +207,7 @@ impl RunState {
             dqn,
             published,
             published_version: header.version,
-            replay: Replay::from_parts(capacity, items, inserted),
+            replay,
         })
     }
 }
