@@ -147,11 +147,18 @@ impl PaperMlp {
             let xs: [&[f32]; TILE] = match [obs.next(), obs.next(), obs.next()] {
                 [Some(a), Some(b), Some(c)] => [a, b, c],
                 rest => {
+                    // The last one or two: a tile of copies is as fast as one.
                     for x in rest.into_iter().flatten() {
-                        let mut one = [[0f32; MAX_HIDDEN]; 1];
-                        self.hidden_layer::<1>([x], &mut one);
+                        fma::hidden(
+                            &self.w1,
+                            &self.b1,
+                            self.hidden,
+                            self.exact,
+                            [x; TILE],
+                            &mut h,
+                        );
                         if let Some(q) = out.next() {
-                            q.copy_from_slice(&self.head(&one[0]));
+                            q.copy_from_slice(&self.head(&h[0]));
                         }
                     }
                     return;
