@@ -206,6 +206,8 @@ pub struct Dqn {
     updates: u64,
     targets: Vec<f32>,
     q_next: Vec<f32>,
+    /// The online network's Q-values of s' (Double DQN's choice).
+    q_choose: Vec<f32>,
     grad_q: Vec<f32>,
     /// Q(s, a) - target of each sample of the last update.
     td: Vec<f32>,
@@ -250,6 +252,7 @@ impl Dqn {
             updates: 0,
             targets: Vec::new(),
             q_next: Vec::new(),
+            q_choose: Vec::new(),
             grad_q: Vec::new(),
             td: Vec::new(),
         }
@@ -287,20 +290,24 @@ impl Dqn {
         // Targets y = r + γ · (not terminal) · Q_target(s', a'), without autodiff.
         self.q_next.resize(n * ACTIONS, 0.0);
         self.target.q_batch(&batch.next_obs, &mut self.q_next);
-        let chooser = c.double.then(|| self.params());
+        // Double DQN: the online network picks the next action (one batched
+        // call, the same bits as one observation at a time).
+        if c.double {
+            self.q_choose.resize(n * ACTIONS, 0.0);
+            self.params().q_batch(&batch.next_obs, &mut self.q_choose);
+        }
         let inputs = self.layout.inputs();
         self.targets.clear();
         for i in 0..n {
             let next = &self.q_next[i * ACTIONS..(i + 1) * ACTIONS];
             // A masked `forward` is no action the policy could take in s'.
             let blocked = batch.next_blocked[i];
-            let best = match &chooser {
-                Some(online) => {
-                    let row = &batch.next_obs[i * inputs..(i + 1) * inputs];
-                    next[choose(&online.q_values(row), blocked)]
-                }
-                None => next[choose(next, blocked)],
+            let picker = if c.double {
+                &self.q_choose[i * ACTIONS..(i + 1) * ACTIONS]
+            } else {
+                next
             };
+            let best = next[choose(picker, blocked)];
             let discount = c.gamma.powi(i32::from(batch.steps[i]));
             self.targets
                 .push(batch.rewards[i] + discount * batch.not_terminal[i] * best);
@@ -440,6 +447,7 @@ impl Dqn {
             updates,
             targets: Vec::new(),
             q_next: Vec::new(),
+            q_choose: Vec::new(),
             grad_q: Vec::new(),
             td: Vec::new(),
         })

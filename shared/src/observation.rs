@@ -379,7 +379,7 @@ impl Observer {
         PackedObs {
             window,
             extra,
-            time: time_input(p),
+            time: p.time_input(),
         }
     }
 
@@ -389,14 +389,6 @@ impl Observer {
         if let Some(planner) = self.planner.as_mut() {
             planner.follow(a);
         }
-    }
-}
-
-fn time_input(p: &Percept<'_>) -> f32 {
-    if p.max_steps() == 0 {
-        1.0
-    } else {
-        p.t() as f32 / p.max_steps() as f32
     }
 }
 

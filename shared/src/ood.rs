@@ -72,7 +72,7 @@ impl Grid {
             .collect();
         let c = candidates[rng.index(candidates.len())];
         let base = Pos::new(r, c);
-        let reached = reach(self, base);
+        let reached = crate::room::flood_fill(self.rows, self.cols, &self.wall, base);
         for (w, &seen) in self.wall.iter_mut().zip(&reached) {
             if !seen {
                 *w = true;
@@ -81,21 +81,6 @@ impl Grid {
         Room::new(self.rows, self.cols, self.wall.clone(), base, Heading::N)
             .expect("ood rooms are enclosed and connected by construction")
     }
-}
-
-fn reach(g: &Grid, from: Pos) -> Vec<bool> {
-    let mut seen = vec![false; g.rows * g.cols];
-    let mut stack = vec![from.row * g.cols + from.col];
-    seen[stack[0]] = true;
-    while let Some(i) = stack.pop() {
-        for j in [i - g.cols, i + g.cols, i - 1, i + 1] {
-            if !g.wall[j] && !seen[j] {
-                seen[j] = true;
-                stack.push(j);
-            }
-        }
-    }
-    seen
 }
 
 fn between(rng: &mut SweepRng, lo: usize, hi: usize) -> usize {

@@ -463,19 +463,20 @@ fn a_run_directory_that_cannot_be_created_is_a_clear_error() {
     let file = dir.path().join("a-file");
     std::fs::write(&file, "").unwrap();
     let run = file.join("run");
-    let out = crate::sweep(&[
-        "train",
-        "--episodes",
-        "4",
-        "--transport",
-        "thread",
-        "--actors",
-        "1",
-        "--run-dir",
-        path_str(&run),
-    ]);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(74), "{err}");
+    let err = crate::sweep_fails(
+        &[
+            "train",
+            "--episodes",
+            "4",
+            "--transport",
+            "thread",
+            "--actors",
+            "1",
+            "--run-dir",
+            path_str(&run),
+        ],
+        74,
+    );
     assert!(
         err.contains(&format!(
             "{}: cannot create the run directory",
@@ -534,19 +535,20 @@ fn a_full_disk_stops_training_with_a_clear_error_and_earlier_checkpoints_intact(
     )
     .unwrap();
     let run = disk.0.join("run");
-    let out = crate::sweep(&[
-        "train",
-        "--transport",
-        "thread",
-        "--actors",
-        "1",
-        "--config",
-        path_str(&config),
-        "--run-dir",
-        path_str(&run),
-    ]);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(74), "{err}");
+    let err = crate::sweep_fails(
+        &[
+            "train",
+            "--transport",
+            "thread",
+            "--actors",
+            "1",
+            "--config",
+            path_str(&config),
+            "--run-dir",
+            path_str(&run),
+        ],
+        74,
+    );
     assert!(err.contains("No space left on device"), "{err}");
     assert!(
         err.contains(&path_str(&run).to_string()),
@@ -608,15 +610,16 @@ fn a_corrupted_checkpoint_or_resume_state_is_refused_by_name() {
     };
     let weights = run.join("checkpoints/initial/weights.sweepnet");
     flip(&weights);
-    let out = crate::sweep(&[
-        "eval",
-        "--agent",
-        &format!("dqn:{}", weights.display()),
-        "--rooms",
-        "generated:2@1",
-    ]);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(65), "{err}");
+    let err = crate::sweep_fails(
+        &[
+            "eval",
+            "--agent",
+            &format!("dqn:{}", weights.display()),
+            "--rooms",
+            "generated:2@1",
+        ],
+        65,
+    );
     assert!(
         err.contains(&format!(
             "{}: corrupted weights: checksum",
@@ -628,9 +631,7 @@ fn a_corrupted_checkpoint_or_resume_state_is_refused_by_name() {
     let state = run.join("checkpoints/resume.state");
     let before = std::fs::read(run.join("metrics.jsonl")).unwrap();
     flip(&state);
-    let out = crate::sweep(&["train", "--resume", "--run-dir", path_str(&run)]);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(65), "{err}");
+    let err = crate::sweep_fails(&["train", "--resume", "--run-dir", path_str(&run)], 65);
     assert!(
         err.contains(&format!("{}: the run state is damaged", state.display())),
         "{err}"

@@ -35,6 +35,14 @@ pub fn sweep_ok(args: &[&str]) -> String {
     String::from_utf8(out.stdout).expect("utf-8 output")
 }
 
+/// Runs `sweep`, asserts that it exits with `code` and returns its stderr.
+pub fn sweep_fails(args: &[&str], code: i32) -> String {
+    let out = sweep(args);
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_eq!(out.status.code(), Some(code), "sweep {args:?}: {err}");
+    err
+}
+
 /// The summary `sweep eval --format json` prints for `agent` on `rooms`.
 pub fn eval_json(agent: &str, rooms: &str) -> serde_json::Value {
     let out = sweep_ok(&[

@@ -31,13 +31,9 @@ fn a_short_run_learns_to_cover() {
                 .exists()
         );
     }
-    let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
-    let episodes = metrics
-        .lines()
-        .filter(|l| l.contains("\"kind\":\"episode\""))
-        .count();
-    assert_eq!(episodes, 40);
-    assert!(metrics.contains("\"kind\":\"train\""));
+    let lines = crate::metrics(&run);
+    assert_eq!(crate::of_kind(&lines, "episode").len(), 40);
+    assert!(!crate::of_kind(&lines, "train").is_empty());
     // Rooms training never saw; the untrained network barely moves.
     let rooms = "generated:40@4242";
     let before = coverage(&run.join("checkpoints/initial"), rooms);
@@ -48,11 +44,7 @@ fn a_short_run_learns_to_cover() {
     );
     // Every checkpoint was validated; `best` is the one that scored highest,
     // and re-evaluating it on its validation rooms gives its score.
-    let validations: Vec<serde_json::Value> = metrics
-        .lines()
-        .filter(|l| l.contains("\"kind\":\"validation\""))
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let validations = crate::of_kind(&lines, "validation");
     let names: Vec<&str> = validations
         .iter()
         .map(|v| v["checkpoint"].as_str().unwrap())
@@ -250,9 +242,7 @@ fn a_resume_whose_configuration_no_longer_fits_the_saved_network_is_refused() {
         text.replace("hint = \"planner\"", "hint = \"nearest\""),
     )
     .unwrap();
-    let out = sweep(&["train", "--resume", "--run-dir", path_str(&run)]);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(65), "{err}");
+    let err = crate::sweep_fails(&["train", "--resume", "--run-dir", path_str(&run)], 65);
     assert!(
         err.contains("resume.state")
             && err.contains("hint=planner")

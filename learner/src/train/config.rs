@@ -250,17 +250,13 @@ impl TrainConfig {
         if !(self.samples_per_insert > 0.0 && self.samples_per_insert.is_finite()) {
             return bad("samples_per_insert must be positive".into());
         }
-        if !(self.step_penalty >= 0.0 && self.step_penalty.is_finite()) {
-            return bad(format!(
-                "step_penalty must be a number >= 0, not {}",
-                self.step_penalty
-            ));
-        }
-        if !(self.hint_bonus >= 0.0 && self.hint_bonus.is_finite()) {
-            return bad(format!(
-                "hint_bonus must be a number >= 0, not {}",
-                self.hint_bonus
-            ));
+        for (name, v) in [
+            ("step_penalty", self.step_penalty),
+            ("hint_bonus", self.hint_bonus),
+        ] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return bad(format!("{name} must be a number >= 0, not {v}"));
+            }
         }
         if !(1..=shared::transition::Transition::MAX_STEPS).contains(&self.n_steps) {
             return bad(format!("n_steps must be 1 to 16, not {}", self.n_steps));

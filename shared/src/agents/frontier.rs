@@ -119,6 +119,9 @@ impl Frontier {
     /// With [`Frontier::follow`] this is the planner as a search hint for
     /// another policy.
     pub fn peek(&mut self, p: &Percept<'_>) -> Option<(Action, usize)> {
+        // A plan moves through visited cells and ends in its probe, the only
+        // step that can teach anything; so replan when it is used up. A bump
+        // mid-plan cannot happen, but replanning on one keeps this safe.
         if self.plan.is_empty() || p.bumped() {
             self.replan(p);
         }
@@ -255,14 +258,12 @@ impl Agent for Frontier {
     }
 
     fn act(&mut self, p: &Percept<'_>) -> Action {
-        // A plan moves through visited cells and ends in its probe, the only
-        // step that can teach anything; so replan when it is used up. A bump
-        // mid-plan cannot happen, but replanning on one keeps this safe.
-        if self.plan.is_empty() || p.bumped() {
-            self.replan(p);
-        }
         // No probe left: every free cell is covered and the episode is over.
-        self.plan.pop().unwrap_or(Action::Left)
+        let Some((a, _)) = self.peek(p) else {
+            return Action::Left;
+        };
+        self.plan.pop();
+        a
     }
 }
 

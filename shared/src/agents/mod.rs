@@ -70,8 +70,9 @@ impl<'a> Percept<'a> {
         self.env.window(view, out)
     }
 
-    pub fn observe(&self, view: View, out: &mut [f32]) {
-        self.env.observe(view, out)
+    /// `t / max_steps`, the observations' time input.
+    pub fn time_input(&self) -> f32 {
+        self.env.time_input()
     }
 }
 
