@@ -264,6 +264,7 @@ fn session(
         hint_bonus: r.hint_bonus,
         n_steps: r.n_steps.max(1) as usize,
         gamma: r.gamma,
+        priorities: r.actor_priorities,
         seed: r.seed,
     });
     let batch = (r.batch_size.max(1) as usize).max(r.envs as usize);

@@ -58,9 +58,23 @@ pub struct RolloutConfig {
     pub n_steps: usize,
     /// The learner's discount γ, for n-step returns.
     pub gamma: f32,
+    /// Whether each transition carries this actor's |TD error| as its
+    /// initial priority (Ape-X): the learner replays by priority and would
+    /// otherwise give every new transition the largest priority seen.
+    pub priorities: bool,
     /// Seeds this actor's rooms and exploration; distinct actors take
     /// distinct seeds.
     pub seed: u64,
+}
+
+/// A step whose transition waits for its n-step return.
+#[derive(Debug, Clone, Copy)]
+struct Pending {
+    s: PackedObs,
+    action: u8,
+    reward: f32,
+    /// Q(s, action) by the network that chose it, for the initial priority.
+    q: f32,
 }
 
 struct Slot {
@@ -72,8 +86,8 @@ struct Slot {
     weights_version: u64,
     reward: f32,
     observer: Observer,
-    /// Steps not yet sent (n-step returns): (s, action, reward).
-    pending: std::collections::VecDeque<(PackedObs, u8, f32)>,
+    /// Steps not yet sent (n-step returns).
+    pending: std::collections::VecDeque<Pending>,
     /// The packed observation of the environment as it stands: the next
     /// transition's `s`, kept from the last one's `s'`.
     current: PackedObs,
@@ -96,6 +110,11 @@ pub struct VecRollout {
     rng: SweepRng,
     obs: Vec<f32>,
     q: Vec<f32>,
+    /// Q(s, a) of the transitions emitted in this step, for priorities.
+    emitted_q: Vec<f32>,
+    /// Their s' laid out flat, and its Q-values.
+    next_obs: Vec<f32>,
+    next_q: Vec<f32>,
 }
 
 impl std::fmt::Debug for VecRollout {
@@ -109,18 +128,36 @@ impl std::fmt::Debug for VecRollout {
 /// The transition from the first of `pending` to `next`: the discounted sum
 /// of their rewards, the count of steps in the flags.
 fn n_step(
-    pending: &std::collections::VecDeque<(PackedObs, u8, f32)>,
+    pending: &std::collections::VecDeque<Pending>,
     gamma: f32,
     flags: u8,
     next: &PackedObs,
 ) -> Transition {
-    let (s, action, _) = pending[0];
+    let first = pending[0];
     let mut ret = 0.0;
-    for &(_, _, r) in pending.iter().rev() {
-        ret = r + gamma * ret;
+    for p in pending.iter().rev() {
+        ret = p.reward + gamma * ret;
     }
     let steps = Transition::steps_flags(pending.len());
-    Transition::between(&s, action, flags | steps, ret, next)
+    Transition::between(&first.s, first.action, flags | steps, ret, next)
+}
+
+/// |R + γⁿ max Q(s', ·) − Q(s, a)| with `q_next` the network's values of
+/// s' (`forward` left out where the layout masks it, no bootstrap where s'
+/// is terminal): the TD error the learner would see with this network as
+/// its target too.
+fn td_error(t: &Transition, layout: &ObsLayout, gamma: f32, q_sa: f32, q_next: &[f32]) -> f32 {
+    let bootstrap = if t.terminal() {
+        0.0
+    } else {
+        let from = usize::from(forward_blocked(layout, &t.next_obs()));
+        let best = q_next[from..]
+            .iter()
+            .copied()
+            .fold(f32::NEG_INFINITY, f32::max);
+        gamma.powi(i32::from(t.steps())) * best
+    };
+    (t.reward + bootstrap - q_sa).abs()
 }
 
 /// The room of `slot`'s `episode`-th episode under `seed`.
@@ -156,6 +193,9 @@ impl VecRollout {
             rng: SweepRng::new(derive_seed(config.seed, &[0x6578_706c])),
             obs: vec![0.0; config.envs * config.layout.inputs()],
             q: vec![0.0; config.envs * ACTIONS],
+            emitted_q: Vec::new(),
+            next_obs: Vec::new(),
+            next_q: Vec::new(),
         }
     }
 
@@ -214,6 +254,8 @@ impl VecRollout {
             layout.write_flat(&slot.current, obs);
         }
         net.q_batch(&self.obs, &mut self.q);
+        let first = transitions.len();
+        self.emitted_q.clear();
         for (i, slot) in self.slots.iter_mut().enumerate() {
             if slot.env.t() == 0 {
                 slot.epsilon = epsilon;
@@ -245,17 +287,17 @@ impl VecRollout {
                 reward += self.config.hint_bonus;
             }
             slot.reward += reward;
-            slot.pending.push_back((slot.current, action as u8, reward));
+            slot.pending.push_back(Pending {
+                s: slot.current,
+                action: action as u8,
+                reward,
+                q: self.q[i * ACTIONS + action],
+            });
             let n = self.config.n_steps.max(1);
-            if slot.pending.len() == n {
+            while slot.pending.len() == n || (r.done && !slot.pending.is_empty()) {
                 transitions.push(n_step(&slot.pending, self.config.gamma, flags, &next));
+                self.emitted_q.push(slot.pending[0].q);
                 slot.pending.pop_front();
-            }
-            if r.done {
-                while !slot.pending.is_empty() {
-                    transitions.push(n_step(&slot.pending, self.config.gamma, flags, &next));
-                    slot.pending.pop_front();
-                }
             }
             slot.current = next;
             if r.done {
@@ -274,6 +316,33 @@ impl VecRollout {
                 slot.start(room, self.config.max_steps);
             }
         }
+        if self.config.priorities {
+            self.prioritize(net, &mut transitions[first..]);
+        }
+    }
+
+    /// Sets each of `emitted`'s initial priority: one batched inference over
+    /// their s' (Ape-X's actors do the same with their copy of the network).
+    fn prioritize(&mut self, net: &PaperMlp, emitted: &mut [Transition]) {
+        let layout = self.config.layout;
+        let n = layout.inputs();
+        self.next_obs.resize(emitted.len() * n, 0.0);
+        self.next_q.resize(emitted.len() * ACTIONS, 0.0);
+        for (t, obs) in emitted.iter().zip(self.next_obs.chunks_exact_mut(n)) {
+            t.write_next_obs(&layout, obs);
+        }
+        net.q_batch(&self.next_obs, &mut self.next_q);
+        for ((t, &q_sa), q_next) in emitted
+            .iter_mut()
+            .zip(&self.emitted_q)
+            .zip(self.next_q.chunks_exact(ACTIONS))
+        {
+            let p = td_error(t, &layout, self.config.gamma, q_sa, q_next);
+            // A network gone non-finite leaves the learner's default.
+            if p.is_finite() {
+                t.set_priority(p);
+            }
+        }
     }
 }
 
@@ -290,8 +359,57 @@ mod tests {
             hint_bonus: 0.0,
             n_steps: 1,
             gamma: 0.99,
+            priorities: false,
             seed,
         }
+    }
+
+    #[test]
+    fn actor_priorities_are_the_td_errors_of_its_network() {
+        let net = PaperMlp::init(3);
+        let layout: ObsLayout = "egocentric+mask".parse().unwrap();
+        let run = |priorities| {
+            let mut r = VecRollout::new(RolloutConfig {
+                envs: 3,
+                n_steps: 3,
+                layout,
+                priorities,
+                ..config(6)
+            });
+            let (mut ts, mut done) = (Vec::new(), Vec::new());
+            for _ in 0..120 {
+                r.step(&net, 0, 0.4, &mut ts, &mut done);
+            }
+            ts
+        };
+        let (plain, prioritized) = (run(false), run(true));
+        assert!(plain.iter().all(|t| t.actor_priority().is_none()));
+        assert_eq!(plain.len(), prioritized.len());
+        let n = layout.inputs();
+        let (mut obs, mut next) = (vec![0.0; n], vec![0.0; n]);
+        let mut bootstrapped = 0;
+        for (a, b) in plain.iter().zip(&prioritized) {
+            // The same experience, only the priority added.
+            let mut stripped = *b;
+            stripped.flags &= !Transition::PRIORITIZED;
+            stripped.priority = 0.0;
+            assert_eq!(*a, stripped);
+            b.write_obs(&layout, &mut obs);
+            b.write_next_obs(&layout, &mut next);
+            let q = net.q_values(&obs)[usize::from(b.action)];
+            let q_next = net.q_values(&next);
+            let best = if b.terminal() {
+                0.0
+            } else {
+                bootstrapped += 1;
+                let from = usize::from(forward_blocked(&layout, &b.next_obs()));
+                q_next[from..].iter().copied().fold(f32::MIN, f32::max)
+            };
+            let want = (b.reward + 0.99f32.powi(i32::from(b.steps())) * best - q).abs();
+            let got = b.actor_priority().expect("a priority");
+            assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+        }
+        assert!(bootstrapped > 300);
     }
 
     #[test]

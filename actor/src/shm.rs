@@ -67,7 +67,7 @@ impl ShmRecord {
 #[allow(unsafe_code)]
 unsafe impl ZeroCopySend for ShmRecord {
     unsafe fn type_name() -> &'static str {
-        "sweep.v1.ShmRecord.2"
+        "sweep.v1.ShmRecord.3"
     }
 }
 
@@ -493,6 +493,7 @@ const EMPTY: Transition = Transition {
     time: 0.0,
     next_time: 0.0,
     reward: 0.0,
+    priority: 0.0,
 };
 
 impl Sink for ShmSink {

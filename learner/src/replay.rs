@@ -19,14 +19,28 @@ pub struct Replay {
 /// Proportional prioritized replay (Schaul et al. 2016): a transition is
 /// drawn with probability `p^alpha / sum`, `p` its last |TD error| (plus a
 /// small floor), and its update weighted by `(N P)^-beta` over the batch's
-/// largest. A new transition gets the largest priority seen so far, so it is
-/// drawn soon: the learner's estimate of its error, since a transition
-/// carries no priority of the actor's (Ape-X's initial priorities).
+/// largest. A new transition starts at the |TD error| its actor computed
+/// (Ape-X), or, with `initial = "max"` or where the actor sent none, at the
+/// largest priority seen so far, so that it is drawn soon.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Prioritized {
     pub alpha: f64,
     pub beta: f64,
+    #[serde(default)]
+    pub initial: Initial,
+}
+
+/// Where a new transition's priority comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Initial {
+    /// The actor's |TD error| by its copy of the network (Ape-X).
+    #[default]
+    Actor,
+    /// The largest priority seen (Schaul et al.): every new transition is
+    /// drawn soon, however little it would teach.
+    Max,
 }
 
 impl Prioritized {
@@ -252,8 +266,15 @@ impl Replay {
 
     pub fn push(&mut self, t: Transition) {
         if let Some(p) = self.priority.as_mut() {
-            let v = p.max.powf(p.config.alpha);
-            p.set(self.next, v);
+            let v = match (p.config.initial, t.actor_priority()) {
+                (Initial::Actor, Some(d)) => {
+                    let v = f64::from(d) + PRIORITY_FLOOR;
+                    p.max = p.max.max(v);
+                    v
+                }
+                _ => p.max,
+            };
+            p.set(self.next, v.powf(p.config.alpha));
         }
         if self.items.len() < self.capacity {
             self.items.push(t);
@@ -338,6 +359,7 @@ impl Replay {
                 time: 0.1,
                 next_time: 0.2,
                 reward: if i % 3 == 0 { 1.0 } else { -1.0 },
+                priority: 0.0,
             });
         }
         r
@@ -372,6 +394,7 @@ mod tests {
             time: 0.5,
             next_time: 0.6,
             reward,
+            priority: 0.0,
         }
     }
 
@@ -412,6 +435,7 @@ mod tests {
         let config = Prioritized {
             alpha: 1.0,
             beta: 0.5,
+            initial: Initial::Actor,
         };
         let mut r = Replay::prioritized(5, config);
         for i in 0..7 {
@@ -451,13 +475,34 @@ mod tests {
         r.sample(64, &PAPER, &mut SweepRng::new(9), &mut x);
         back.sample(64, &PAPER, &mut SweepRng::new(9), &mut y);
         assert_eq!(x, y);
-        // A new transition gets the largest priority seen.
+        // A new transition without the actor's priority gets the largest seen.
         r.push(t(9.0, 0));
         assert!((r.priorities().unwrap().1[4] - 5.0).abs() < 1e-6);
+        // One with it starts there (plus the floor), and may raise the largest.
+        let mut low = t(9.0, 0);
+        low.set_priority(0.5);
+        r.push(low);
+        assert!((r.priorities().unwrap().1[4] - 0.501).abs() < 1e-6);
+        let mut high = t(9.0, 0);
+        high.set_priority(8.0);
+        r.push(high);
+        let (_, values, max) = r.priorities().unwrap();
+        assert!((values[4] - 8.001).abs() < 1e-6 && (max - 8.001).abs() < 1e-9);
+        // Told to ignore it, the learner starts every one at the largest.
+        let mut m = Replay::prioritized(
+            4,
+            Prioritized {
+                initial: Initial::Max,
+                ..config
+            },
+        );
+        m.push(low);
+        assert_eq!(m.priorities().unwrap().1, [1.0]);
         assert!(
             Prioritized {
                 alpha: 1.5,
-                beta: 0.0
+                beta: 0.0,
+                initial: Initial::Actor,
             }
             .validate()
             .is_err()

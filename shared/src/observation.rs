@@ -508,6 +508,59 @@ mod tests {
         }
     }
 
+    /// A real robot's observations (a `Drive` session) are rebuilt from its
+    /// reports alone: for every layout with a hint, at every step, exactly
+    /// the simulator's, search hint included, while the tracker's frame
+    /// grows and moves under the planner.
+    #[test]
+    fn a_tracked_robot_observes_what_the_simulator_shows() {
+        use crate::tracker::{Outcome, Tracker};
+        let mut rng = crate::SweepRng::new(3);
+        for (k, layout) in [
+            "egocentric+split+frontier+bump+hint=planner+mask",
+            "allocentric+bump+hint=nearest",
+        ]
+        .iter()
+        .enumerate()
+        {
+            let layout: ObsLayout = layout.parse().unwrap();
+            for i in 0..25 {
+                let room = generate(7 + k as u64, i).room;
+                let mut env = Env::new(&room, 1800);
+                let mut tracker =
+                    Tracker::new(room.heading(), 1800, Some(room.free_cells() as u32));
+                let (mut sim, mut robot) = (Observer::new(layout), Observer::new(layout));
+                sim.begin(&Percept::new(&env));
+                robot.begin(&Percept::tracked(&tracker));
+                let mut flat = vec![0f32; layout.inputs()];
+                while !env.is_done() {
+                    let want = sim.observe(&Percept::new(&env));
+                    let got = robot.observe(&Percept::tracked(&tracker));
+                    assert_eq!(got, want, "room {i}, t = {}", env.t());
+                    layout.write_flat(&got, &mut flat);
+                    // The hint, mostly; now and then something else, so
+                    // that the plan is dropped and made again.
+                    let hint = &flat[layout.exact_inputs() - 3..layout.exact_inputs()];
+                    let a = if rng.index(8) == 0 {
+                        Action::from_index(rng.index(3)).unwrap()
+                    } else {
+                        Action::from_index(crate::model::argmax(hint)).unwrap()
+                    };
+                    sim.taken(a);
+                    robot.taken(a);
+                    let r = env.step(a).unwrap();
+                    let outcome = match a {
+                        Action::Forward if r.collided => Outcome::Bumped,
+                        Action::Forward => Outcome::Moved,
+                        _ => Outcome::Turned,
+                    };
+                    tracker.apply(a, outcome).unwrap();
+                }
+                assert_eq!(tracker.status(), env.status(), "room {i}");
+            }
+        }
+    }
+
     #[test]
     fn split_and_frontier_channels_mark_the_right_cells() {
         let layout: ObsLayout = "egocentric+split+frontier".parse().unwrap();

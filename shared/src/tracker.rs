@@ -66,6 +66,10 @@ pub struct Tracker {
     collisions: u32,
     free_cells: Option<u32>,
     status: Status,
+    /// Whether the last command bumped.
+    bumped: bool,
+    /// Rows and columns of the known cells: (min row, max row, min col, max col).
+    bounds: (i64, i64, i64, i64),
 }
 
 impl Tracker {
@@ -91,6 +95,8 @@ impl Tracker {
             collisions: 0,
             free_cells,
             status: Status::Running,
+            bumped: false,
+            bounds: (0, 0, 0, 0),
         };
         t.update_status();
         t
@@ -123,6 +129,16 @@ impl Tracker {
         };
         let (dr, dc) = self.heading.delta();
         let ahead = (self.row + dr as i64, self.col + dc as i64);
+        self.bumped = outcome == Outcome::Bumped;
+        if action == Action::Forward {
+            let b = &mut self.bounds;
+            *b = (
+                b.0.min(ahead.0),
+                b.1.max(ahead.0),
+                b.2.min(ahead.1),
+                b.3.max(ahead.1),
+            );
+        }
         match (action, outcome) {
             (Action::Left, _) => self.heading = self.heading.left(),
             (Action::Right, _) => self.heading = self.heading.right(),
@@ -246,6 +262,45 @@ impl Tracker {
     /// Cells the map holds: what a session costs in memory.
     pub fn known_cells(&self) -> usize {
         self.cells.len()
+    }
+
+    /// Whether the last command bumped.
+    pub fn bumped(&self) -> bool {
+        self.bumped
+    }
+
+    /// `t / max_steps`, as [`Env::time_input`](crate::Env::time_input).
+    pub fn time_input(&self) -> f32 {
+        if self.max_steps == 0 {
+            1.0
+        } else {
+            self.t as f32 / self.max_steps as f32
+        }
+    }
+
+    /// The dense frame a planner sees the map in: every known cell and a
+    /// ring of unknown ones around them (so that the planner can probe
+    /// past each known edge, as it can in the simulator, whose border is
+    /// always wall). Its corner, relative to the base, and its size; a
+    /// frame grows (and its corner moves) as the robot learns cells.
+    pub fn frame(&self) -> ((i64, i64), (usize, usize)) {
+        let (r0, r1, c0, c1) = self.bounds;
+        (
+            (r0 - 1, c0 - 1),
+            ((r1 - r0 + 3) as usize, (c1 - c0 + 3) as usize),
+        )
+    }
+
+    /// The robot's cell in [`Tracker::frame`].
+    pub fn frame_pos(&self) -> crate::geometry::Pos {
+        let ((r0, c0), _) = self.frame();
+        crate::geometry::Pos::new((self.row - r0) as usize, (self.col - c0) as usize)
+    }
+
+    /// What the robot believes about `p`, a cell of [`Tracker::frame`].
+    pub fn frame_belief(&self, p: crate::geometry::Pos) -> Belief {
+        let ((r0, c0), _) = self.frame();
+        self.belief_at(r0 + p.row as i64, c0 + p.col as i64)
     }
 }
 

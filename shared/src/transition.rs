@@ -5,7 +5,8 @@ use crate::observation::{EXTRA, ObsLayout, PackedObs};
 
 /// A transition (s, a, r, s', terminal, truncated) with each observation
 /// packed as the 81 window values (i8), the layout's extra bytes (bump flag,
-/// search hint; zero in the paper's layout) and the time input.
+/// search hint; zero in the paper's layout) and the time input, and the
+/// actor's estimate of its priority where it made one.
 /// Fixed-size and `#[repr(C)]` so that it can travel as plain bytes.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -16,16 +17,22 @@ pub struct Transition {
     pub next_extra: [i8; EXTRA],
     pub action: u8,
     /// Bit 0: terminal (the room is covered); bit 1: truncated (time ran
-    /// out); bits 2 to 5: steps between s and s', minus one.
+    /// out); bits 2 to 5: steps between s and s', minus one; bit 6: the
+    /// actor computed `priority`.
     pub flags: u8,
     pub time: f32,
     pub next_time: f32,
     pub reward: f32,
+    /// |TD error| by the actor's copy of the network (Ape-X's initial
+    /// priority) where bit 6 of `flags` says so; 0 otherwise.
+    pub priority: f32,
 }
 
 impl Transition {
     pub const TERMINAL: u8 = 1;
     pub const TRUNCATED: u8 = 2;
+    /// Bit 6: `priority` holds the actor's estimate.
+    pub const PRIORITIZED: u8 = 64;
     /// Bits 2 to 5: the steps the reward sums, minus one (n-step returns).
     const STEPS_SHIFT: u8 = 2;
     /// The most steps one transition may sum.
@@ -40,7 +47,18 @@ impl Transition {
     /// Steps between `s` and `s'`: the reward is their discounted sum, and
     /// the bootstrap is discounted by γ to this power.
     pub fn steps(&self) -> u8 {
-        1 + (self.flags >> Self::STEPS_SHIFT)
+        1 + ((self.flags >> Self::STEPS_SHIFT) & 15)
+    }
+
+    /// The actor's initial priority, if it computed one.
+    pub fn actor_priority(&self) -> Option<f32> {
+        (self.flags & Self::PRIORITIZED != 0).then_some(self.priority)
+    }
+
+    /// Records the actor's initial priority `p` (finite, >= 0).
+    pub fn set_priority(&mut self, p: f32) {
+        self.priority = p;
+        self.flags |= Self::PRIORITIZED;
     }
 
     /// The transition from `s` by `action` to `s'`.
@@ -61,6 +79,7 @@ impl Transition {
             time: s.time,
             next_time: next.time,
             reward,
+            priority: 0.0,
         }
     }
 
@@ -102,9 +121,9 @@ impl Transition {
 }
 
 /// Version of the packed byte layout below (and of the `#[repr(C)]` record).
-pub const LAYOUT_VERSION: u32 = 2;
+pub const LAYOUT_VERSION: u32 = 3;
 /// Bytes per packed transition.
-pub const PACKED_SIZE: usize = 184;
+pub const PACKED_SIZE: usize = 188;
 
 const EXTRA_AT: usize = 2 * WINDOW_CELLS;
 const ACTION_AT: usize = EXTRA_AT + 2 * EXTRA;
@@ -137,10 +156,12 @@ impl Transition {
         out.extend_from_slice(&self.time.to_le_bytes());
         out.extend_from_slice(&self.next_time.to_le_bytes());
         out.extend_from_slice(&self.reward.to_le_bytes());
+        out.extend_from_slice(&self.priority.to_le_bytes());
     }
 
     /// The transitions packed in `bytes`, each checked: cells in -1..=2, an
-    /// action below 3, known flags, times in [0, 1] and a finite reward.
+    /// action below 3, known flags, times in [0, 1], a finite reward and a
+    /// priority that is finite and >= 0 (0 unless flagged).
     pub fn unpack_all(bytes: &[u8], out: &mut Vec<Transition>) -> Result<(), DecodeError> {
         if !bytes.len().is_multiple_of(PACKED_SIZE) {
             return Err(DecodeError::Length { len: bytes.len() });
@@ -172,6 +193,7 @@ impl Transition {
             time: f32_at(TIME_AT),
             next_time: f32_at(TIME_AT + 4),
             reward: f32_at(TIME_AT + 8),
+            priority: f32_at(TIME_AT + 12),
         };
         t.check(index)?;
         Ok(t)
@@ -232,11 +254,11 @@ impl Transition {
         if usize::from(t.action) >= crate::Action::ALL.len() {
             return Err(bad("action", t.action.to_string(), "expected 0, 1 or 2"));
         }
-        if t.flags >> 6 != 0 {
+        if t.flags >> 7 != 0 {
             return Err(bad(
                 "flags",
                 t.flags.to_string(),
-                "expected bits 0 to 5 only",
+                "expected bits 0 to 6 only",
             ));
         }
         for (field, v) in [("time", t.time), ("next_time", t.next_time)] {
@@ -249,6 +271,22 @@ impl Transition {
                 "reward",
                 t.reward.to_string(),
                 "expected a finite number",
+            ));
+        }
+        let p = t.priority;
+        if t.actor_priority().is_some() {
+            if !(p >= 0.0 && p.is_finite()) {
+                return Err(bad(
+                    "priority",
+                    p.to_string(),
+                    "expected a finite number >= 0",
+                ));
+            }
+        } else if p.to_bits() != 0 {
+            return Err(bad(
+                "priority",
+                p.to_string(),
+                "expected 0 where flags bit 6 is not set",
             ));
         }
         Ok(())
@@ -302,6 +340,7 @@ mod tests {
             time: 0.5,
             next_time: 0.6,
             reward: -1.0,
+            priority: 0.0,
         };
         let mut good = Vec::new();
         t.pack_into(&mut good);
@@ -333,6 +372,16 @@ mod tests {
         let mut b = good.clone();
         b[TIME_AT + 8..TIME_AT + 12].copy_from_slice(&f32::INFINITY.to_le_bytes());
         assert!(err(&b).contains("reward is inf"));
+        let mut b = good.clone();
+        b[TIME_AT + 12..TIME_AT + 16].copy_from_slice(&0.5f32.to_le_bytes());
+        assert!(err(&b).contains("priority is 0.5, expected 0 where flags bit 6"));
+        b[ACTION_AT + 1] = Transition::PRIORITIZED;
+        let mut back = Vec::new();
+        Transition::unpack_all(&b, &mut back).unwrap();
+        assert_eq!(back[0].actor_priority(), Some(0.5));
+        assert_eq!(back[1].actor_priority(), None);
+        b[TIME_AT + 12..TIME_AT + 16].copy_from_slice(&(-0.5f32).to_le_bytes());
+        assert!(err(&b).contains("priority is -0.5, expected a finite number >= 0"));
     }
 
     fn any_transition() -> impl Strategy<Value = Transition> {
@@ -342,22 +391,29 @@ mod tests {
             (window.clone(), extra.clone()),
             (window, extra),
             0u8..3,
-            0u8..4,
-            0.0f32..=1.0,
-            0.0f32..=1.0,
+            0u8..128,
+            (0.0f32..=1.0, 0.0f32..=1.0),
             -1.0f32..=1.0,
+            0.0f32..1e6,
         )
             .prop_map(
-                |((w, e), (nw, ne), action, flags, time, next_time, reward)| Transition {
-                    window: w.try_into().unwrap(),
-                    next_window: nw.try_into().unwrap(),
-                    extra: e,
-                    next_extra: ne,
-                    action,
-                    flags,
-                    time,
-                    next_time,
-                    reward,
+                |((w, e), (nw, ne), action, flags, (time, next_time), reward, priority)| {
+                    Transition {
+                        window: w.try_into().unwrap(),
+                        next_window: nw.try_into().unwrap(),
+                        extra: e,
+                        next_extra: ne,
+                        action,
+                        flags,
+                        time,
+                        next_time,
+                        reward,
+                        priority: if flags & Transition::PRIORITIZED != 0 {
+                            priority
+                        } else {
+                            0.0
+                        },
+                    }
                 },
             )
     }
@@ -383,11 +439,11 @@ mod tests {
         fn packing_round_trips_and_every_bad_field_is_refused_by_name(
             ts in proptest::collection::vec(any_transition(), 1..4),
             which in any::<prop::sample::Index>(),
-            field in 0usize..7,
+            field in 0usize..8,
             cell in 0usize..WINDOW_CELLS,
             bad_cell in prop_oneof![-128i8..=-2, 3i8..=127],
             bad_action in 3u8..=255,
-            bad_flags in 64u8..=255,
+            bad_flags in 128u8..=255,
             bad_float in prop_oneof![
                 Just(f32::NAN), Just(f32::INFINITY), Just(f32::NEG_INFINITY),
                 1.0001f32..1e30, -1e30f32..-0.0001,
@@ -409,6 +465,12 @@ mod tests {
                 3 => { bytes[at + ACTION_AT + 1] = bad_flags; "flags" }
                 4 => { bytes[at + TIME_AT..at + TIME_AT + 4].copy_from_slice(&bad_float.to_le_bytes()); "time" }
                 5 => { bytes[at + EXTRA_AT + 3] = bad_flags; "extra" }
+                6 => {
+                    // Negative (or NaN): refused flagged or not.
+                    let v = -bad_float.abs() - 1.0;
+                    bytes[at + TIME_AT + 12..at + TIME_AT + 16].copy_from_slice(&v.to_le_bytes());
+                    "priority"
+                }
                 _ => {
                     // Any finite reward is allowed; only NaN and inf are not.
                     let v = if bad_float.is_finite() { f32::NAN } else { bad_float };

@@ -21,6 +21,7 @@ fn good() -> Transition {
         time: 0.25,
         next_time: 0.26,
         reward: 1.0,
+        priority: 0.0,
     }
 }
 

@@ -594,27 +594,76 @@ fn the_python_client_drives_episodes_as_eval_counts_them() {
     }
 }
 
+/// A hand-made network of the hybrid layout that takes the search hint's
+/// action: the `frontier` planner, as a network.
+fn write_hint_follower(dir: &Path, layout: &ObsLayout) {
+    use shared::model::{ACTIONS, HIDDEN};
+    let inputs = layout.inputs();
+    let hint = layout.exact_inputs() - ACTIONS;
+    let mut p = vec![0f32; PaperMlp::params_for(inputs, HIDDEN)];
+    let (w1, rest) = p.split_at_mut(inputs * HIDDEN);
+    let (_b1, rest) = rest.split_at_mut(HIDDEN);
+    let (w2, _b2) = rest.split_at_mut(HIDDEN * ACTIONS);
+    for a in 0..ACTIONS {
+        w1[(hint + a) * HIDDEN + a] = 1.0;
+        w2[a * ACTIONS + a] = 1.0;
+    }
+    let net = PaperMlp::from_flat(layout, &p).unwrap();
+    std::fs::create_dir_all(dir).unwrap();
+    std::fs::write(dir.join("weights.sweepnet"), encode(&net, *layout, 5)).unwrap();
+}
+
+/// Drives a simulated robot in `room` through a Drive session: the robot
+/// does what it is told and reports what happened.
+async fn drive_room(
+    c: &mut PolicyClient<Channel>,
+    room: &shared::Room,
+) -> Result<v1::DriveEnd, tonic::Status> {
+    let mut env = shared::env::Env::new(room, 1800);
+    let start = v1::DriveStart {
+        start_heading: room.heading().index() as i32,
+        free_cells: room.free_cells() as u32,
+        ..v1::DriveStart::default()
+    };
+    let (tx, mut stream) = try_drive(c, start, None).await?;
+    loop {
+        let command = match stream.message().await?.and_then(|m| m.kind) {
+            Some(v1::drive_response::Kind::Command(command)) => command,
+            Some(v1::drive_response::Kind::End(end)) => return Ok(end),
+            None => panic!("the stream ended without an end"),
+        };
+        let action = shared::Action::from_index(command.action as usize).unwrap();
+        let r = env.step(action).unwrap();
+        let outcome = match action {
+            shared::Action::Forward if r.collided => v1::Outcome::Bumped,
+            shared::Action::Forward => v1::Outcome::Moved,
+            _ => v1::Outcome::Turned,
+        };
+        tx.send(report(command.step, outcome)).await.unwrap();
+    }
+}
+
 #[test]
-fn a_network_of_a_wider_layout_is_refused_where_its_input_cannot_be_sent() {
+fn a_hybrid_network_drives_a_robot_as_eval_runs_it_and_act_refuses_it() {
     let dir = tempfile::tempdir().unwrap();
     let ckpt = dir.path().join("hybrid");
-    std::fs::create_dir_all(&ckpt).unwrap();
     let layout: ObsLayout = "egocentric+split+frontier+bump+hint=planner+mask"
         .parse()
         .unwrap();
-    std::fs::write(
-        ckpt.join("weights.sweepnet"),
-        encode(&PaperMlp::init_for(&layout, 1), layout, 5),
-    )
-    .unwrap();
+    write_hint_follower(&ckpt, &layout);
+    let agent = format!("dqn:{}", ckpt.display());
     let server = serve(&ckpt, &[]);
     runtime().block_on(async {
         let mut c = PolicyClient::new(connect(&server.addr).await);
         let info = c.info(v1::InfoRequest {}).await.unwrap().into_inner();
         assert_eq!(info.view, layout.name());
+        // Act and ActBatch carry only the paper's observation.
         let e = act(&mut c, observation(0)).await.unwrap_err();
         assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
-        assert!(e.message().contains(&layout.name()), "{e:?}");
+        assert!(
+            e.message().contains(&layout.name()) && e.message().contains("Drive"),
+            "{e:?}"
+        );
         let e = c
             .act_batch(v1::ActBatchRequest {
                 observations: vec![observation(1)],
@@ -623,16 +672,48 @@ fn a_network_of_a_wider_layout_is_refused_where_its_input_cannot_be_sent() {
             .await
             .unwrap_err();
         assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
-        let start = v1::DriveStart {
-            start_heading: 0,
-            ..v1::DriveStart::default()
-        };
-        let e = match try_drive(&mut c, start, None).await {
-            Err(e) => e,
-            Ok((_tx, mut stream)) => stream.message().await.unwrap_err(),
-        };
-        assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
-        // Refused calls are not the client's bad input: the server still answers.
+        // A Drive session builds the whole observation, search hint
+        // included, from the robot's reports: the episode is the one `sweep
+        // eval` runs in the simulator, and, since this network takes the
+        // hint, the planner's own.
+        for seed in [21, 22, 23] {
+            let room = shared::generator::generate(seed, 0).room;
+            let file = dir.path().join(format!("r{seed}.room"));
+            std::fs::write(&file, shared::room_file::to_text(&room, &[])).unwrap();
+            let got = drive_room(&mut c, &room).await.unwrap();
+            assert_eq!(got.reason, v1::EndReason::Complete as i32, "{got:?}");
+            for agent in [agent.as_str(), "frontier"] {
+                let eval: serde_json::Value = serde_json::from_str(&sweep_ok(&[
+                    "eval",
+                    "--agent",
+                    agent,
+                    "--rooms",
+                    path_str(&file),
+                    "--format",
+                    "json",
+                ]))
+                .unwrap();
+                let number = |k: &str| eval[k].as_f64().unwrap();
+                assert_eq!(
+                    (f64::from(got.steps), f64::from(got.collisions)),
+                    (number("steps_mean"), number("collisions_mean")),
+                    "{agent} on room {seed}: {got:?} vs {eval}"
+                );
+                assert_eq!(number("coverage_mean"), 100.0, "{eval}");
+            }
+        }
+        // The planner's map is bounded: a corridor longer than it ends the
+        // session, saying why.
+        let corridor = format!(
+            "{wall}\n#>{free}#\n{wall}\n",
+            wall = "#".repeat(142),
+            free = ".".repeat(139)
+        );
+        let room = shared::room_file::parse(&corridor, "corridor.room").unwrap();
+        let e = drive_room(&mut c, &room).await.unwrap_err();
+        assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+        assert!(e.message().contains("at most 126 x 126"), "{e:?}");
+        // None of it was the client's bad input: the server still answers.
         assert_eq!(
             c.info(v1::InfoRequest {})
                 .await

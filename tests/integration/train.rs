@@ -186,11 +186,15 @@ fn the_hybrid_preset_learns_to_cover_like_the_planner() {
 fn hybrid_actor_processes_take_the_layout_and_reward_from_the_learner() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("hybrid-grpc");
+    let per = dir.path().join("per.toml");
+    std::fs::write(&per, "[prioritized]\nalpha = 0.6\nbeta = 0.4\n").unwrap();
     // Asking for actors turns the lock-step preset into a multi-process run;
-    // the actor learns the observation layout and the hint bonus when it
-    // registers.
+    // the actor learns the observation layout, the hint bonus and that it
+    // computes initial priorities when it registers.
     sweep_ok(&[
         "train",
+        "--config",
+        path_str(&per),
         "--preset",
         "hybrid",
         "--episodes",
@@ -207,6 +211,12 @@ fn hybrid_actor_processes_take_the_layout_and_reward_from_the_learner() {
     let lines = crate::metrics(&run);
     let episodes = crate::of_kind(&lines, "episode");
     assert_eq!(episodes.len(), 120);
+    let windows = crate::of_kind(&lines, "train");
+    assert!(!windows.is_empty());
+    for w in &windows {
+        assert_eq!(w["actor_prioritized"].as_f64(), Some(1.0), "{w}");
+        assert!(w["initial_priority_mean"].as_f64().unwrap() > 0.0, "{w}");
+    }
     // Only the bonus makes an episode's return exceed its new cells.
     assert!(
         episodes

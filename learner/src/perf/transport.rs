@@ -29,6 +29,7 @@ fn info(run: &str, shm: Option<ShmNames>) -> RunInfo {
         hint_bonus: 0.0,
         n_steps: 1,
         gamma: 0.99,
+        actor_priorities: false,
         envs: 8,
         max_steps: 1800,
         grpc_batch: 256,

@@ -1,15 +1,17 @@
 //! One `Drive` session: a robot with no simulator reports what each command
 //! did, and the server keeps its belief map and pose, builds the observation
-//! and answers with the next command, until the episode is over.
+//! (of any layout: the search hint's planner runs on the session's map) and
+//! answers with the next command, until the episode is over.
 
 use super::live::ServedRx;
 use super::policy::Counters;
 use proto::v1;
 use proto::v1::drive_request::Kind as In;
 use proto::v1::drive_response::Kind as Out;
-use shared::env::{DEFAULT_MAX_STEPS, OBS_LEN};
+use shared::agents::Percept;
+use shared::env::DEFAULT_MAX_STEPS;
 use shared::geometry::{Action, Heading};
-use shared::model::argmax;
+use shared::observation::{Hint, Observer, choose, forward_blocked};
 use shared::tracker::{Outcome, Tracker};
 use shared::{Status as Episode, View};
 use std::sync::Arc;
@@ -22,6 +24,12 @@ use tonic::{Status, Streaming};
 /// The longest episode a session may ask for. The belief map grows with the
 /// cells the robot learns, at most one a step, so this bounds its memory.
 pub const MAX_STEPS: u32 = 1_000_000;
+
+/// The widest map, in cells each way, that a search hint plans over: the
+/// planner's breadth-first search over poses (four per cell) counts steps in
+/// 16 bits and holds a few bytes per pose, so a session costs at most a few
+/// MB. A room 126 cells a side is 40 m at a robot's 32 cm.
+pub const HINT_MAP_SIDE: usize = 126;
 
 type Tx = mpsc::Sender<Result<v1::DriveResponse, Status>>;
 
@@ -137,9 +145,7 @@ impl Session {
         // The network of the session's start answers the whole session, so
         // that an episode is one policy's.
         let served = self.served.borrow().clone();
-        // The session's tracker rebuilds the paper's window; the search hint
-        // of wider layouts needs the planner, which runs on the simulator.
-        super::policy::paper_only(&served, "Drive")?;
+        let layout = served.layout;
         let view = match start.view.as_str() {
             "" => served.layout.view,
             v => v
@@ -169,7 +175,11 @@ impl Session {
         })?;
         let free = (start.free_cells > 0).then_some(start.free_cells);
         let mut tracker = Tracker::new(heading(h), max_steps, free);
-        let mut x = [0f32; OBS_LEN];
+        // The observer is the simulator's: the same window, bump flag and
+        // search hint, from the tracker's map instead of the room's.
+        let mut observer = Observer::new(layout);
+        observer.begin(&Percept::tracked(&tracker));
+        let mut x = vec![0f32; layout.inputs()];
         loop {
             let reason = match tracker.status() {
                 Episode::Running => None,
@@ -179,10 +189,23 @@ impl Session {
             if let Some(reason) = reason {
                 return Ok(Some(end(&tracker, reason, served.version)));
             }
-            tracker.observe(view, &mut x);
+            if layout.features.hint != Hint::None {
+                let (_, (rows, cols)) = tracker.frame();
+                if rows.max(cols) > HINT_MAP_SIDE {
+                    return Err(Status::resource_exhausted(format!(
+                        "step {}: the robot's map spans {rows} x {cols} cells, and the served \
+                         network's search hint plans over at most {HINT_MAP_SIDE} x \
+                         {HINT_MAP_SIDE}",
+                        tracker.t() + 1
+                    )));
+                }
+            }
+            let obs = observer.observe(&Percept::tracked(&tracker));
+            layout.write_flat(&obs, &mut x);
             let q = served.net.q_values(&x);
-            let a = argmax(&q);
+            let a = choose(&q, forward_blocked(&layout, &obs));
             let action = Action::from_index(a).expect("three actions");
+            observer.taken(action);
             let step = tracker.t() + 1;
             let command = v1::DriveResponse {
                 kind: Some(Out::Command(v1::DriveCommand {

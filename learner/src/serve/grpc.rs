@@ -211,6 +211,7 @@ impl Learner for LearnerService {
             hint_bonus: info.hint_bonus,
             n_steps: info.n_steps,
             gamma: info.gamma,
+            actor_priorities: info.actor_priorities,
             seed: shared::rng::derive_seed(info.seed, &[0x6163_746f, u64::from(id)]),
             batch_size: if transport == "shm" {
                 actor::shm::RECORD_TRANSITIONS as u32

@@ -123,6 +123,8 @@ pub struct RunInfo {
     /// n-step returns: steps per transition, and the discount.
     pub n_steps: u32,
     pub gamma: f32,
+    /// Whether actors send their |TD errors| as initial priorities.
+    pub actor_priorities: bool,
     pub envs: u32,
     pub max_steps: u32,
     /// Transitions per gRPC message.
@@ -343,6 +345,7 @@ mod tests {
             hint_bonus: 0.0,
             n_steps: 1,
             gamma: 0.99,
+            actor_priorities: false,
             envs: 8,
             max_steps: 1800,
             grpc_batch: 256,

@@ -108,14 +108,15 @@ impl PolicyService {
 }
 
 /// Act and ActBatch carry the paper's observation (81 cells and the time);
-/// a network trained on a wider layout cannot be asked with it.
+/// a network trained on a wider layout cannot be asked with it (a search
+/// hint needs the whole belief map). Drive sessions build any layout's.
 pub fn paper_only(served: &super::live::Served, rpc: &str) -> Result<(), Status> {
     if served.layout.is_paper() {
         return Ok(());
     }
     Err(Status::failed_precondition(format!(
         "{rpc}: the served network ({}) takes the {} observation, and {rpc} carries only \
-         the paper's (81 cells and the time)",
+         the paper's (81 cells and the time); a Drive session builds it on the server",
         served.source, served.layout
     )))
 }

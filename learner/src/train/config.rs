@@ -129,7 +129,8 @@ pub struct TrainConfig {
     pub hidden_units: usize,
     pub max_steps: u32,
     pub replay_capacity: usize,
-    /// Prioritized replay (`[prioritized] alpha, beta`); absent: uniform.
+    /// Prioritized replay (`[prioritized] alpha, beta, initial`); absent:
+    /// uniform.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub prioritized: Option<crate::replay::Prioritized>,
     pub batch_size: usize,
@@ -223,6 +224,12 @@ impl TrainConfig {
                 "unknown preset {other:?}: expected paper or hybrid"
             ))),
         }
+    }
+
+    /// Whether actors compute their transitions' initial priorities.
+    pub fn actor_priorities(&self) -> bool {
+        self.prioritized
+            .is_some_and(|p| p.initial == crate::replay::Initial::Actor)
     }
 
     /// The observation layout the run's network takes.

@@ -98,6 +98,7 @@ impl Run {
             hint_bonus: c.hint_bonus,
             n_steps: c.n_steps,
             gamma: c.dqn.gamma,
+            priorities: c.actor_priorities(),
             seed: derive_seed(c.seed, &[0x726f_6c6c]),
         }
     }
@@ -427,6 +428,9 @@ struct Loop {
     batch: Batch,
     window: (f64, f64, u64),
     window_start: (Instant, u64),
+    /// Over the window's inserted transitions: the sum of the actors'
+    /// initial priorities, how many carried one, and how many there were.
+    initial: (f64, u64, u64),
 }
 
 impl Loop {
@@ -440,6 +444,7 @@ impl Loop {
             batch: Batch::default(),
             window: (0.0, 0.0, 0),
             window_start: (Instant::now(), run.counters.env_steps),
+            initial: (0.0, 0, 0),
         }
     }
 
@@ -460,8 +465,13 @@ impl Loop {
         };
         run.counters.env_steps += transitions.len() as u64;
         for t in transitions {
+            if let Some(p) = t.actor_priority() {
+                self.initial.0 += f64::from(p);
+                self.initial.1 += 1;
+            }
             run.replay.push(*t);
         }
+        self.initial.2 += transitions.len() as u64;
         if run.replay.len() < c.learning_starts {
             return Ok(());
         }
@@ -484,7 +494,7 @@ impl Loop {
             if updates.is_multiple_of(c.log_every.max(1)) {
                 let secs = self.window_start.0.elapsed().as_secs_f64().max(1e-9);
                 let n = self.window.2 as f64;
-                let line = json!({
+                let mut line = json!({
                     "kind": "train",
                     "updates": updates,
                     "episode": run.counters.episodes,
@@ -493,7 +503,15 @@ impl Loop {
                     "updates_per_s": n / secs,
                     "env_steps_per_s": (run.counters.env_steps - self.window_start.1) as f64 / secs,
                 });
+                if run.config.prioritized.is_some() {
+                    let (sum, with, all) = self.initial;
+                    // What share of new transitions came with the actor's
+                    // priority, and how large those were.
+                    line["actor_prioritized"] = json!(with as f64 / all.max(1) as f64);
+                    line["initial_priority_mean"] = json!(sum / with.max(1) as f64);
+                }
                 run.log(&line)?;
+                self.initial = (0.0, 0, 0);
                 self.window = (0.0, 0.0, 0);
                 self.window_start = (Instant::now(), run.counters.env_steps);
             }

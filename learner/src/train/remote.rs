@@ -71,6 +71,7 @@ pub(super) fn with_actor_processes(
         hint_bonus: run.config.hint_bonus,
         n_steps: run.config.n_steps as u32,
         gamma: run.config.dqn.gamma,
+        actor_priorities: run.config.actor_priorities(),
         envs: run.config.envs as u32,
         max_steps: run.config.max_steps,
         grpc_batch: GRPC_BATCH,

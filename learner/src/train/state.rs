@@ -11,7 +11,7 @@ use shared::transition::{PACKED_SIZE, Transition};
 use thiserror::Error;
 
 const MAGIC: &[u8; 8] = b"SWEEPRUN";
-const VERSION: u32 = 2;
+const VERSION: u32 = 3;
 
 #[derive(Debug, Error)]
 pub enum StateError {
@@ -104,7 +104,10 @@ impl StateRef<'_> {
         match self.replay.priorities() {
             None => out.push(0),
             Some((config, values, max)) => {
-                out.push(1);
+                out.push(match config.initial {
+                    crate::replay::Initial::Max => 1,
+                    crate::replay::Initial::Actor => 2,
+                });
                 for v in [config.alpha, config.beta, max].into_iter().chain(values) {
                     out.extend_from_slice(&v.to_le_bytes());
                 }
@@ -177,14 +180,20 @@ impl RunState {
         let mut items = Vec::with_capacity(stored);
         Transition::unpack_all(bytes, &mut items).map_err(|e| damaged(&e.to_string()))?;
         let mut replay = Replay::from_parts(capacity, items, inserted);
-        let prioritized = take(1)?[0] == 1;
+        let initial = match take(1)?[0] {
+            0 => None,
+            1 => Some(crate::replay::Initial::Max),
+            2 => Some(crate::replay::Initial::Actor),
+            _ => return Err(damaged("replay sampling")),
+        };
         let mut f64_ = || -> Result<f64, StateError> {
             Ok(f64::from_le_bytes(take(8)?.try_into().expect("8")))
         };
-        if prioritized {
+        if let Some(initial) = initial {
             let config = crate::replay::Prioritized {
                 alpha: f64_()?,
                 beta: f64_()?,
+                initial,
             };
             let max = f64_()?;
             let values = (0..replay.len())

@@ -56,8 +56,11 @@ pub struct Frontier {
     /// The cell behind the base at the start. Generated rooms put the base
     /// against a wall, facing away from it, so the model may count it as a
     /// wall; it stays a probe like any other unknown cell, so a room whose
-    /// base breaks that rule is still covered.
-    behind_base: Option<Pos>,
+    /// base breaks that rule is still covered. In the episode's fixed frame
+    /// ([`Percept::origin`]): a real robot's map moves under it.
+    behind_base: Option<(i64, i64)>,
+    /// [`Percept::origin`] at the last replan.
+    origin: (i64, i64),
     /// Bounding box of the known-free cells at the last replan.
     free_bounds: (usize, usize, usize, usize),
     /// When set, every scored probe is reported here (for fitting).
@@ -80,7 +83,8 @@ impl BeliefMap for Frontier {
     /// The belief map as the probe model sees it: with the wall behind the
     /// base taken as bumped (see `behind_base`).
     fn at(&self, p: Pos) -> Belief {
-        if Some(p) == self.behind_base && self.known(p) == Belief::Unknown {
+        let fixed = (p.row as i64 + self.origin.0, p.col as i64 + self.origin.1);
+        if Some(fixed) == self.behind_base && self.known(p) == Belief::Unknown {
             return Belief::Obstacle;
         }
         self.known(p)
@@ -180,6 +184,7 @@ impl Frontier {
         let (rows, cols) = p.map_size();
         self.rows = rows;
         self.cols = cols;
+        self.origin = p.origin();
         self.map.clear();
         self.map
             .extend((0..rows * cols).map(|i| p.belief(Pos::new(i / cols, i % cols))));
@@ -254,7 +259,11 @@ impl Frontier {
 impl Agent for Frontier {
     fn begin(&mut self, p: &Percept<'_>, _seed: u64) {
         self.plan.clear();
-        self.behind_base = p.pos().step(p.heading().reverse());
+        let (r0, c0) = p.origin();
+        self.behind_base = p
+            .pos()
+            .step(p.heading().reverse())
+            .map(|b| (b.row as i64 + r0, b.col as i64 + c0));
     }
 
     fn act(&mut self, p: &Percept<'_>) -> Action {

@@ -20,59 +20,116 @@ pub use roomba_wall::RoombaWall;
 
 use crate::env::{Belief, Env, View, WINDOW_CELLS};
 use crate::geometry::{Action, Heading, Pos};
+use crate::tracker::Tracker;
 use std::fmt;
 use std::str::FromStr;
 
 /// What the robot knows: everything an agent may use to decide.
+///
+/// It comes from the simulator or from a real robot's [`Tracker`] (a
+/// `Drive` session); an agent cannot tell which.
 #[derive(Debug, Clone, Copy)]
 pub struct Percept<'a> {
-    env: &'a Env,
+    source: Source<'a>,
+}
+
+#[derive(Debug, Clone, Copy)]
+enum Source<'a> {
+    Sim(&'a Env),
+    Robot(&'a Tracker),
 }
 
 impl<'a> Percept<'a> {
     pub fn new(env: &'a Env) -> Percept<'a> {
-        Percept { env }
+        Percept {
+            source: Source::Sim(env),
+        }
+    }
+
+    /// What a real robot knows, rebuilt from its reports.
+    pub fn tracked(tracker: &'a Tracker) -> Percept<'a> {
+        Percept {
+            source: Source::Robot(tracker),
+        }
     }
 
     pub fn pos(&self) -> Pos {
-        self.env.pos()
+        match self.source {
+            Source::Sim(e) => e.pos(),
+            Source::Robot(t) => t.frame_pos(),
+        }
     }
 
     pub fn heading(&self) -> Heading {
-        self.env.heading()
+        match self.source {
+            Source::Sim(e) => e.heading(),
+            Source::Robot(t) => t.heading(),
+        }
     }
 
     pub fn t(&self) -> u32 {
-        self.env.t()
+        match self.source {
+            Source::Sim(e) => e.t(),
+            Source::Robot(t) => t.t(),
+        }
     }
 
     pub fn max_steps(&self) -> u32 {
-        self.env.max_steps()
+        match self.source {
+            Source::Sim(e) => e.max_steps(),
+            Source::Robot(t) => t.max_steps(),
+        }
     }
 
     /// Whether the last action bumped into something.
     pub fn bumped(&self) -> bool {
-        self.env.last_collided()
+        match self.source {
+            Source::Sim(e) => e.last_collided(),
+            Source::Robot(t) => t.bumped(),
+        }
     }
 
     /// The belief map at `p` (unknown outside it).
     pub fn belief(&self, p: Pos) -> Belief {
-        self.env.belief(p)
+        match self.source {
+            Source::Sim(e) => e.belief(p),
+            Source::Robot(t) => t.frame_belief(p),
+        }
     }
 
     /// Size of the belief map. The planner must not read the room's border
     /// from it: every cell is unknown until visited or bumped.
     pub fn map_size(&self) -> (usize, usize) {
-        (self.env.rows(), self.env.cols())
+        match self.source {
+            Source::Sim(e) => (e.rows(), e.cols()),
+            Source::Robot(t) => t.frame().1,
+        }
+    }
+
+    /// Where the belief map's corner is in a frame fixed for the episode: a
+    /// real robot's map grows, and its corner with it, so that positions
+    /// kept across steps must be kept in this frame (the simulator's never
+    /// moves).
+    pub fn origin(&self) -> (i64, i64) {
+        match self.source {
+            Source::Sim(_) => (0, 0),
+            Source::Robot(t) => t.frame().0,
+        }
     }
 
     pub fn window(&self, view: View, out: &mut [i8; WINDOW_CELLS]) {
-        self.env.window(view, out)
+        match self.source {
+            Source::Sim(e) => e.window(view, out),
+            Source::Robot(t) => t.window(view, out),
+        }
     }
 
     /// `t / max_steps`, the observations' time input.
     pub fn time_input(&self) -> f32 {
-        self.env.time_input()
+        match self.source {
+            Source::Sim(e) => e.time_input(),
+            Source::Robot(t) => t.time_input(),
+        }
     }
 }
 
