@@ -484,10 +484,12 @@ impl ShmSink {
 
 /// A placeholder transition for unused record slots.
 const EMPTY: Transition = Transition {
+    window: [0; shared::observation::WINDOW_BYTES],
+    next_window: [0; shared::observation::WINDOW_BYTES],
+    maps: [0; shared::coarse::BYTES],
+    next_maps: [0; shared::coarse::BYTES],
     extra: [0; shared::observation::EXTRA],
     next_extra: [0; shared::observation::EXTRA],
-    window: [0; shared::env::WINDOW_CELLS],
-    next_window: [0; shared::env::WINDOW_CELLS],
     action: 0,
     flags: 0,
     time: 0.0,

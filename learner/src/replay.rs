@@ -349,9 +349,12 @@ impl Replay {
             for w in &mut window {
                 *w = rng.index(4) as i8 - 1;
             }
+            let window = shared::observation::pack_window(&window);
             r.push(Transition {
                 window,
                 next_window: window,
+                maps: [0; shared::coarse::BYTES],
+                next_maps: [0; shared::coarse::BYTES],
                 extra: [0; shared::observation::EXTRA],
                 next_extra: [0; shared::observation::EXTRA],
                 action: (i % 3) as u8,
@@ -385,8 +388,10 @@ mod tests {
 
     fn t(reward: f32, flags: u8) -> Transition {
         Transition {
-            window: [0; 81],
-            next_window: [1; 81],
+            window: shared::observation::pack_window(&[0; 81]),
+            next_window: shared::observation::pack_window(&[1; 81]),
+            maps: [0; shared::coarse::BYTES],
+            next_maps: [0; shared::coarse::BYTES],
             extra: [0; shared::observation::EXTRA],
             next_extra: [0; shared::observation::EXTRA],
             action: 2,

@@ -313,6 +313,25 @@ impl Env {
         Belief::from_i8(self.belief[Heading::N.index()][idx])
     }
 
+    /// Beliefs (as `i8`) along row `row` from column `col`, one per cell of
+    /// `out`: unknown outside the grid.
+    pub fn belief_span(&self, row: i64, col: i64, out: &mut [i8]) {
+        out.fill(Belief::Unknown as i8);
+        if row < 0 || row >= self.rows as i64 {
+            return;
+        }
+        // The part of the span inside the grid, copied from the north-up map.
+        let from = col.max(0);
+        let to = (col + out.len() as i64).min(self.cols as i64);
+        if from >= to {
+            return;
+        }
+        let start = (row as usize + PAD) * self.belief_stride[0] + from as usize + PAD;
+        let len = (to - from) as usize;
+        let at = (from - col) as usize;
+        out[at..at + len].copy_from_slice(&self.belief[Heading::N.index()][start..start + len]);
+    }
+
     pub fn pos(&self) -> Pos {
         Pos::new(self.row, self.col)
     }

@@ -4,11 +4,12 @@
 //! The paper's layout is the 9x9 window as numbers plus the time. The options
 //! add to it without widening the packed form much (a transition stays a
 //! small fixed-size record): one-hot channels and the frontier channel are
-//! derived from the window when it is laid out flat; only the bump flag and
-//! the search hint travel as extra bytes.
+//! derived from the window when it is laid out flat; the bump flag and the
+//! search hint travel as extra bytes, the coarse maps as a nibble a block.
 
 use crate::agents::probe_model::{self, Model};
 use crate::agents::{Agent, Frontier, Percept};
+use crate::coarse;
 use crate::env::{Belief, View, WINDOW, WINDOW_CELLS};
 use crate::geometry::Action;
 use serde::{Deserialize, Serialize};
@@ -64,6 +65,9 @@ pub struct Features {
     /// both leave it out (egocentric view only, where the cell ahead is in
     /// the window).
     pub mask_blocked: bool,
+    /// Coarse maps beside the window (0 to 2, [`crate::coarse`]): 9x9
+    /// blocks of 3x3 cells, then 5x5 blocks of 9x9.
+    pub coarse_maps: u8,
 }
 
 /// How observations are laid out for a network; a network only makes sense
@@ -78,8 +82,29 @@ pub struct ObsLayout {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PackedObs {
     pub window: [i8; WINDOW_CELLS],
+    /// The coarse maps, a nibble a block (zero without them).
+    pub maps: [u8; coarse::BYTES],
     pub extra: [i8; EXTRA],
     pub time: f32,
+}
+
+/// Bytes of a packed window: four cells a byte, two bits each (the belief
+/// plus one: 0 unknown, 1 free, 2 obstacle, 3 base), the last byte's six
+/// high bits zero.
+pub const WINDOW_BYTES: usize = WINDOW_CELLS.div_ceil(4);
+
+/// The window's cells, two bits each.
+pub fn pack_window(w: &[i8; WINDOW_CELLS]) -> [u8; WINDOW_BYTES] {
+    let mut out = [0u8; WINDOW_BYTES];
+    for (k, &c) in w.iter().enumerate() {
+        out[k / 4] |= (((c + 1) as u8) & 3) << (2 * (k % 4));
+    }
+    out
+}
+
+/// The window [`pack_window`] packed.
+pub fn unpack_window(b: &[u8; WINDOW_BYTES]) -> [i8; WINDOW_CELLS] {
+    std::array::from_fn(|k| ((b[k / 4] >> (2 * (k % 4))) & 3) as i8 - 1)
 }
 
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -101,6 +126,7 @@ impl ObsLayout {
                 bump: false,
                 hint: Hint::None,
                 mask_blocked: false,
+                coarse_maps: 0,
             },
         }
     }
@@ -117,6 +143,12 @@ impl ObsLayout {
                 why:
                     "mask_blocked needs the egocentric view (the cell ahead must be in the window)"
                         .into(),
+            });
+        }
+        if usize::from(self.features.coarse_maps) > coarse::SCALES.len() {
+            return Err(LayoutError::Name {
+                name: self.name(),
+                why: format!("at most {} coarse maps", coarse::SCALES.len()),
             });
         }
         Ok(())
@@ -140,6 +172,7 @@ impl ObsLayout {
             | u32::from(f.bump) << 10
             | hint << 11
             | u32::from(f.mask_blocked) << 13
+            | u32::from(f.coarse_maps) << 14
     }
 
     pub fn from_code(code: u32) -> Result<ObsLayout, LayoutError> {
@@ -154,7 +187,7 @@ impl ObsLayout {
             2 => Hint::Planner,
             _ => return Err(LayoutError::Code(code)),
         };
-        if code >> 14 != 0 {
+        if code >> 16 != 0 {
             return Err(LayoutError::Code(code));
         }
         let layout = ObsLayout {
@@ -169,6 +202,7 @@ impl ObsLayout {
                 bump: code & 1 << 10 != 0,
                 hint,
                 mask_blocked: code & 1 << 13 != 0,
+                coarse_maps: ((code >> 14) & 3) as u8,
             },
         };
         layout.check().map_err(|_| LayoutError::Code(code))?;
@@ -185,6 +219,7 @@ impl ObsLayout {
         };
         cells
             + if f.frontier { WINDOW_CELLS } else { 0 }
+            + coarse::inputs(usize::from(f.coarse_maps))
             + usize::from(f.bump)
             + if f.hint == Hint::None { 0 } else { 3 }
     }
@@ -225,6 +260,7 @@ impl ObsLayout {
             }
             at += WINDOW_CELLS;
         }
+        at += coarse::write_flat(&obs.maps, usize::from(f.coarse_maps), &mut out[at..]);
         if f.bump {
             out[at] = f32::from(obs.extra[0]);
             at += 1;
@@ -262,6 +298,9 @@ impl ObsLayout {
         }
         if f.mask_blocked {
             s.push_str("+mask");
+        }
+        if f.coarse_maps > 0 {
+            s.push_str(&format!("+coarse={}", f.coarse_maps));
         }
         s
     }
@@ -313,10 +352,12 @@ impl FromStr for ObsLayout {
                 "hint=nearest" => f.hint = Hint::Nearest,
                 "hint=planner" => f.hint = Hint::Planner,
                 "mask" => f.mask_blocked = true,
+                "coarse=1" => f.coarse_maps = 1,
+                "coarse=2" => f.coarse_maps = 2,
                 other => {
                     return Err(bad(format!(
                         "unknown option {other:?}: expected split, frontier, bump, \
-                         hint=nearest, hint=planner or mask"
+                         hint=nearest, hint=planner, mask, coarse=1 or coarse=2"
                     )));
                 }
             }
@@ -333,6 +374,7 @@ impl FromStr for ObsLayout {
 pub struct Observer {
     layout: ObsLayout,
     planner: Option<Box<Frontier>>,
+    scratch: coarse::Scratch,
 }
 
 impl Observer {
@@ -345,7 +387,11 @@ impl Observer {
                 &[0.0; probe_model::PARAMS],
             )))),
         };
-        Observer { layout, planner }
+        Observer {
+            layout,
+            planner,
+            scratch: coarse::Scratch::default(),
+        }
     }
 
     pub fn layout(&self) -> &ObsLayout {
@@ -376,8 +422,17 @@ impl Observer {
                 None => extra[1] = -1,
             }
         }
+        let mut maps = [0u8; coarse::BYTES];
+        coarse::build(
+            p,
+            self.layout.view,
+            usize::from(self.layout.features.coarse_maps),
+            &mut self.scratch,
+            &mut maps,
+        );
         PackedObs {
             window,
+            maps,
             extra,
             time: p.time_input(),
         }
@@ -418,7 +473,7 @@ mod tests {
         let mut out = Vec::new();
         for view in [View::Egocentric, View::Allocentric] {
             for cells in [Cells::Codes, Cells::Split] {
-                for bits in 0..8u32 {
+                for bits in 0..24u32 {
                     for hint in [Hint::None, Hint::Nearest, Hint::Planner] {
                         let l = ObsLayout {
                             view,
@@ -428,6 +483,7 @@ mod tests {
                                 bump: bits & 2 != 0,
                                 hint,
                                 mask_blocked: bits & 4 != 0,
+                                coarse_maps: (bits / 8) as u8,
                             },
                         };
                         if l.check().is_ok() {
@@ -443,7 +499,7 @@ mod tests {
     #[test]
     fn codes_and_names_round_trip() {
         let layouts = all_layouts();
-        assert_eq!(layouts.len(), 2 * 2 * 8 * 3 - 2 * 4 * 3);
+        assert_eq!(layouts.len(), 3 * (2 * 2 * 8 * 3 - 2 * 4 * 3));
         for l in &layouts {
             assert_eq!(ObsLayout::from_code(l.code()), Ok(*l));
             assert_eq!(l.name().parse::<ObsLayout>(), Ok(*l));
@@ -451,7 +507,8 @@ mod tests {
         assert_eq!(ObsLayout::paper(View::Egocentric).code(), 1);
         assert_eq!(ObsLayout::paper(View::Allocentric).code(), 2);
         assert!(ObsLayout::from_code(3).is_err());
-        assert!(ObsLayout::from_code(1 << 14 | 1).is_err());
+        assert!(ObsLayout::from_code(3 << 14 | 1).is_err());
+        assert!(ObsLayout::from_code(1 << 16 | 1).is_err());
         assert!("allocentric+mask".parse::<ObsLayout>().is_err());
         let e = "egocentric+wide".parse::<ObsLayout>().unwrap_err();
         assert!(e.to_string().contains("\"wide\""), "{e}");
@@ -509,16 +566,16 @@ mod tests {
     }
 
     /// A real robot's observations (a `Drive` session) are rebuilt from its
-    /// reports alone: for every layout with a hint, at every step, exactly
-    /// the simulator's, search hint included, while the tracker's frame
-    /// grows and moves under the planner.
+    /// reports alone: for layouts with a hint and coarse maps, at every
+    /// step, exactly the simulator's, while the tracker's frame grows and
+    /// moves under the planner.
     #[test]
     fn a_tracked_robot_observes_what_the_simulator_shows() {
         use crate::tracker::{Outcome, Tracker};
         let mut rng = crate::SweepRng::new(3);
         for (k, layout) in [
-            "egocentric+split+frontier+bump+hint=planner+mask",
-            "allocentric+bump+hint=nearest",
+            "egocentric+split+frontier+bump+hint=planner+mask+coarse=2",
+            "allocentric+bump+hint=nearest+coarse=2",
         ]
         .iter()
         .enumerate()
@@ -570,6 +627,7 @@ mod tests {
         window[AHEAD] = Belief::Obstacle as i8;
         let obs = PackedObs {
             window,
+            maps: [0; coarse::BYTES],
             extra: [0; EXTRA],
             time: 0.5,
         };

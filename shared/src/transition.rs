@@ -1,18 +1,22 @@
 //! One step of experience, packed: what actors send and the learner replays.
 
-use crate::env::WINDOW_CELLS;
-use crate::observation::{EXTRA, ObsLayout, PackedObs};
+use crate::coarse;
+use crate::observation::{EXTRA, ObsLayout, PackedObs, WINDOW_BYTES, pack_window, unpack_window};
 
 /// A transition (s, a, r, s', terminal, truncated) with each observation
-/// packed as the 81 window values (i8), the layout's extra bytes (bump flag,
-/// search hint; zero in the paper's layout) and the time input, and the
-/// actor's estimate of its priority where it made one.
-/// Fixed-size and `#[repr(C)]` so that it can travel as plain bytes.
+/// packed as the 81 window cells (two bits each), the coarse maps (a nibble
+/// a block; zero without them), the layout's extra bytes (bump flag, search
+/// hint; zero in the paper's layout) and the time input, and the actor's
+/// estimate of its priority where it made one.
+/// Fixed-size and `#[repr(C)]` (no padding) so that it can travel as plain
+/// bytes.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Transition {
-    pub window: [i8; WINDOW_CELLS],
-    pub next_window: [i8; WINDOW_CELLS],
+    pub window: [u8; WINDOW_BYTES],
+    pub next_window: [u8; WINDOW_BYTES],
+    pub maps: [u8; coarse::BYTES],
+    pub next_maps: [u8; coarse::BYTES],
     pub extra: [i8; EXTRA],
     pub next_extra: [i8; EXTRA],
     pub action: u8,
@@ -70,8 +74,10 @@ impl Transition {
         next: &PackedObs,
     ) -> Transition {
         Transition {
-            window: s.window,
-            next_window: next.window,
+            window: pack_window(&s.window),
+            next_window: pack_window(&next.window),
+            maps: s.maps,
+            next_maps: next.maps,
             extra: s.extra,
             next_extra: next.extra,
             action,
@@ -94,7 +100,8 @@ impl Transition {
     /// The packed `s`.
     pub fn obs(&self) -> PackedObs {
         PackedObs {
-            window: self.window,
+            window: unpack_window(&self.window),
+            maps: self.maps,
             extra: self.extra,
             time: self.time,
         }
@@ -103,7 +110,8 @@ impl Transition {
     /// The packed `s'`.
     pub fn next_obs(&self) -> PackedObs {
         PackedObs {
-            window: self.next_window,
+            window: unpack_window(&self.next_window),
+            maps: self.next_maps,
             extra: self.next_extra,
             time: self.next_time,
         }
@@ -123,9 +131,10 @@ impl Transition {
 /// Version of the packed byte layout below (and of the `#[repr(C)]` record).
 pub const LAYOUT_VERSION: u32 = 3;
 /// Bytes per packed transition.
-pub const PACKED_SIZE: usize = 188;
+pub const PACKED_SIZE: usize = 176;
 
-const EXTRA_AT: usize = 2 * WINDOW_CELLS;
+const MAPS_AT: usize = 2 * WINDOW_BYTES;
+const EXTRA_AT: usize = MAPS_AT + 2 * coarse::BYTES;
 const ACTION_AT: usize = EXTRA_AT + 2 * EXTRA;
 const TIME_AT: usize = ACTION_AT + 2;
 
@@ -147,8 +156,10 @@ impl Transition {
     /// Appends the little-endian packed form (the wire layout documented in
     /// `proto/sweep/v1/learner.proto`).
     pub fn pack_into(&self, out: &mut Vec<u8>) {
-        out.extend(self.window.iter().map(|&c| c as u8));
-        out.extend(self.next_window.iter().map(|&c| c as u8));
+        out.extend_from_slice(&self.window);
+        out.extend_from_slice(&self.next_window);
+        out.extend_from_slice(&self.maps);
+        out.extend_from_slice(&self.next_maps);
         out.extend(self.extra.iter().map(|&c| c as u8));
         out.extend(self.next_extra.iter().map(|&c| c as u8));
         out.push(self.action);
@@ -159,7 +170,8 @@ impl Transition {
         out.extend_from_slice(&self.priority.to_le_bytes());
     }
 
-    /// The transitions packed in `bytes`, each checked: cells in -1..=2, an
+    /// The transitions packed in `bytes`, each checked: no stray bits past
+    /// the window's last cell, coarse map blocks of a known level, an
     /// action below 3, known flags, times in [0, 1], a finite reward and a
     /// priority that is finite and >= 0 (0 unless flagged).
     pub fn unpack_all(bytes: &[u8], out: &mut Vec<Transition>) -> Result<(), DecodeError> {
@@ -174,18 +186,15 @@ impl Transition {
     }
 
     fn unpack(b: &[u8], index: usize) -> Result<Transition, DecodeError> {
-        let cells = |at: usize| -> [i8; WINDOW_CELLS] {
-            let mut w = [0i8; WINDOW_CELLS];
-            for (dst, &src) in w.iter_mut().zip(&b[at..at + WINDOW_CELLS]) {
-                *dst = src as i8;
-            }
-            w
-        };
+        let bytes = |at: usize| -> [u8; WINDOW_BYTES] { std::array::from_fn(|i| b[at + i]) };
+        let maps = |at: usize| -> [u8; coarse::BYTES] { std::array::from_fn(|i| b[at + i]) };
         let f32_at = |at: usize| f32::from_le_bytes([b[at], b[at + 1], b[at + 2], b[at + 3]]);
         let extra = |at: usize| -> [i8; EXTRA] { std::array::from_fn(|i| b[at + i] as i8) };
         let t = Transition {
-            window: cells(0),
-            next_window: cells(WINDOW_CELLS),
+            window: bytes(0),
+            next_window: bytes(WINDOW_BYTES),
+            maps: maps(MAPS_AT),
+            next_maps: maps(MAPS_AT + coarse::BYTES),
             extra: extra(EXTRA_AT),
             next_extra: extra(EXTRA_AT + EXTRA),
             action: b[ACTION_AT],
@@ -209,15 +218,18 @@ impl Transition {
             expected,
         };
         for (field, w) in [("window", &t.window), ("next_window", &t.next_window)] {
-            // A branch-free scan first (it vectorises); find the culprit only
-            // when there is one.
-            let out_of_range = w
-                .iter()
-                .fold(0u8, |acc, &c| acc | u8::from((c as u8).wrapping_add(1) > 3));
-            if out_of_range != 0
-                && let Some(c) = w.iter().find(|c| !(-1..=2).contains(*c))
-            {
-                return Err(bad(field, c.to_string(), "expected a cell in -1..=2"));
+            // Every two bits are a cell; only the last byte has spare bits.
+            if w[WINDOW_BYTES - 1] >> 2 != 0 {
+                return Err(bad(
+                    field,
+                    format!("{:#04x} in its last byte", w[WINDOW_BYTES - 1]),
+                    "expected bits 0-1 only (cell 81)",
+                ));
+            }
+        }
+        for (field, m) in [("maps", &t.maps), ("next_maps", &t.next_maps)] {
+            if let Err((value, expected)) = coarse::check(m) {
+                return Err(bad(field, value, expected));
             }
         }
         for (field, e) in [("extra", &t.extra), ("next_extra", &t.next_extra)] {
@@ -297,6 +309,7 @@ impl Transition {
 mod tests {
     use super::*;
     use crate::env::Env;
+    use crate::env::WINDOW_CELLS;
     use crate::generator::generate;
 
     #[test]
@@ -305,7 +318,9 @@ mod tests {
         use crate::observation::Observer;
         let room = generate(1, 0).room;
         let mut env = Env::new(&room, 1800);
-        let layout: ObsLayout = "egocentric+split+bump+hint=planner".parse().unwrap();
+        let layout: ObsLayout = "egocentric+split+bump+hint=planner+coarse=2"
+            .parse()
+            .unwrap();
         let mut o = Observer::new(layout);
         o.begin(&Percept::new(&env));
         let s = o.observe(&Percept::new(&env));
@@ -319,6 +334,7 @@ mod tests {
         layout.write_flat(&next, &mut b);
         assert_eq!(a, b);
         assert_eq!(t.obs(), s);
+        assert!(s.maps.iter().any(|&m| m != 0));
         assert!(t.truncated() && !t.terminal());
         assert_eq!(size_of::<Transition>(), PACKED_SIZE);
         let mut bytes = Vec::new();
@@ -331,8 +347,10 @@ mod tests {
     #[test]
     fn bad_bytes_are_refused_with_the_field() {
         let t = Transition {
-            window: [1; WINDOW_CELLS],
-            next_window: [0; WINDOW_CELLS],
+            window: pack_window(&[1; WINDOW_CELLS]),
+            next_window: pack_window(&[0; WINDOW_CELLS]),
+            maps: std::array::from_fn(|i| if i + 1 < coarse::BYTES { 0x21 } else { 0 }),
+            next_maps: [0; coarse::BYTES],
             extra: [1, 2, 30, 0],
             next_extra: [0, -1, 0, 0],
             action: 2,
@@ -352,10 +370,17 @@ mod tests {
         };
         assert!(err(&good[..200]).contains("200 bytes"));
         let mut b = good.clone();
-        b[PACKED_SIZE + 5] = 7;
+        b[PACKED_SIZE + WINDOW_BYTES - 1] |= 0x10;
         assert_eq!(
             err(&b),
-            "transition 1: window is 7, expected a cell in -1..=2"
+            "transition 1: window is 0x12 in its last byte, expected bits 0-1 only (cell 81)"
+        );
+        let mut b = good.clone();
+        b[MAPS_AT + coarse::BYTES + 3] = 0x30;
+        assert_eq!(
+            err(&b),
+            "transition 0: next_maps is 0x3 in block 7, expected an unknown level \
+             (bits 0-1) of 0, 1 or 2"
         );
         let mut b = good.clone();
         b[ACTION_AT] = 3;
@@ -385,11 +410,19 @@ mod tests {
     }
 
     fn any_transition() -> impl Strategy<Value = Transition> {
-        let window = proptest::collection::vec(-1i8..=2, WINDOW_CELLS);
+        let window = proptest::collection::vec(-1i8..=2, WINDOW_CELLS)
+            .prop_map(|w| pack_window(&w.try_into().unwrap()));
+        let maps = proptest::collection::vec((0u8..3, 0u8..4), coarse::BLOCKS).prop_map(|b| {
+            let mut m = [0u8; coarse::BYTES];
+            for (k, (level, bits)) in b.into_iter().enumerate() {
+                m[k / 2] |= (level | bits << 2) << (4 * (k % 2));
+            }
+            m
+        });
         let extra = (0i8..=1, -1i8..=2, 0i8..=127).prop_map(|(b, h, d)| [b, h, d, 0]);
         (
-            (window.clone(), extra.clone()),
-            (window, extra),
+            (window.clone(), maps.clone(), extra.clone()),
+            (window, maps, extra),
             0u8..3,
             0u8..128,
             (0.0f32..=1.0, 0.0f32..=1.0),
@@ -397,10 +430,12 @@ mod tests {
             0.0f32..1e6,
         )
             .prop_map(
-                |((w, e), (nw, ne), action, flags, (time, next_time), reward, priority)| {
+                |((w, m, e), (nw, nm, ne), action, flags, (time, next_time), reward, priority)| {
                     Transition {
-                        window: w.try_into().unwrap(),
-                        next_window: nw.try_into().unwrap(),
+                        window: w,
+                        next_window: nw,
+                        maps: m,
+                        next_maps: nm,
                         extra: e,
                         next_extra: ne,
                         action,
@@ -439,9 +474,8 @@ mod tests {
         fn packing_round_trips_and_every_bad_field_is_refused_by_name(
             ts in proptest::collection::vec(any_transition(), 1..4),
             which in any::<prop::sample::Index>(),
-            field in 0usize..8,
-            cell in 0usize..WINDOW_CELLS,
-            bad_cell in prop_oneof![-128i8..=-2, 3i8..=127],
+            field in 0usize..9,
+            block in 0usize..coarse::BLOCKS,
             bad_action in 3u8..=255,
             bad_flags in 128u8..=255,
             bad_float in prop_oneof![
@@ -459,8 +493,11 @@ mod tests {
             let k = which.index(ts.len());
             let at = k * PACKED_SIZE;
             let name = match field {
-                0 => { bytes[at + cell] = bad_cell as u8; "window" }
-                1 => { bytes[at + WINDOW_CELLS + cell] = bad_cell as u8; "next_window" }
+                // Stray bits past the last cell.
+                0 => { bytes[at + WINDOW_BYTES - 1] |= bad_flags; "window" }
+                1 => { bytes[at + 2 * WINDOW_BYTES - 1] |= bad_flags; "next_window" }
+                // An unknown level of 3.
+                7 => { bytes[at + MAPS_AT + block / 2] |= 3 << (4 * (block % 2)); "maps" }
                 2 => { bytes[at + ACTION_AT] = bad_action; "action" }
                 3 => { bytes[at + ACTION_AT + 1] = bad_flags; "flags" }
                 4 => { bytes[at + TIME_AT..at + TIME_AT + 4].copy_from_slice(&bad_float.to_le_bytes()); "time" }

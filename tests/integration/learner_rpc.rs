@@ -12,8 +12,10 @@ const N: u32 = 32;
 
 fn good() -> Transition {
     Transition {
-        window: [0; 81],
-        next_window: [0; 81],
+        window: shared::observation::pack_window(&[0; 81]),
+        next_window: shared::observation::pack_window(&[0; 81]),
+        maps: [0; shared::coarse::BYTES],
+        next_maps: [0; shared::coarse::BYTES],
         extra: [0; 4],
         next_extra: [0; 4],
         action: 1,
@@ -81,11 +83,14 @@ fn malformed_duplicate_and_stranger_batches_are_counted_and_train_nothing() {
         let id = r.actor_id;
         let batches = vec![
             batch(id, 0, |_, _| {}),
-            batch(id, 1, |bytes, _| bytes[PACKED_SIZE + 3] = 7),
+            // Stray bits past the window's last cell, in the second record.
+            batch(id, 1, |bytes, _| bytes[PACKED_SIZE + 20] = 0xfc),
+            // A NaN reward.
             batch(id, 2, |bytes, _| {
-                bytes[172..176].copy_from_slice(&f32::NAN.to_le_bytes())
+                bytes[168..172].copy_from_slice(&f32::NAN.to_le_bytes())
             }),
-            batch(id, 3, |bytes, _| bytes[162] = 3),
+            // Action 3.
+            batch(id, 3, |bytes, _| bytes[158] = 3),
             batch(id, 4, |_, b| b.layout_version = LAYOUT_VERSION + 1),
             batch(id, 5, |_, b| b.count = N + 1),
             batch(id, 6, |_, _| {}),

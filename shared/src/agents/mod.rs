@@ -97,6 +97,25 @@ impl<'a> Percept<'a> {
         }
     }
 
+    /// Beliefs (as `i8`) along row `row` of the belief map from column
+    /// `col`, one per cell of `out` (unknown outside the map): a fast read
+    /// of a patch.
+    pub fn belief_span(&self, row: i64, col: i64, out: &mut [i8]) {
+        match self.source {
+            Source::Sim(e) => e.belief_span(row, col, out),
+            Source::Robot(t) => {
+                for (j, o) in out.iter_mut().enumerate() {
+                    let c = col + j as i64;
+                    *o = if row < 0 || c < 0 {
+                        Belief::Unknown as i8
+                    } else {
+                        t.frame_belief(Pos::new(row as usize, c as usize)) as i8
+                    };
+                }
+            }
+        }
+    }
+
     /// Size of the belief map. The planner must not read the room's border
     /// from it: every cell is unknown until visited or bumped.
     pub fn map_size(&self) -> (usize, usize) {
