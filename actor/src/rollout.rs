@@ -145,16 +145,13 @@ fn n_step(
 /// |R + γⁿ max Q(s', ·) − Q(s, a)| with `q_next` the network's values of
 /// s' (`forward` left out where the layout masks it, no bootstrap where s'
 /// is terminal): the TD error the learner would see with this network as
-/// its target too.
+/// its target too. With n > 1, `q_sa` may be by weights a few steps older
+/// than `q_next`'s: an initial priority is an estimate either way.
 fn td_error(t: &Transition, layout: &ObsLayout, gamma: f32, q_sa: f32, q_next: &[f32]) -> f32 {
     let bootstrap = if t.terminal() {
         0.0
     } else {
-        let from = usize::from(forward_blocked(layout, &t.next_obs()));
-        let best = q_next[from..]
-            .iter()
-            .copied()
-            .fold(f32::NEG_INFINITY, f32::max);
+        let best = q_next[choose(q_next, forward_blocked(layout, &t.next_obs()))];
         gamma.powi(i32::from(t.steps())) * best
     };
     (t.reward + bootstrap - q_sa).abs()
@@ -387,7 +384,7 @@ mod tests {
         assert_eq!(plain.len(), prioritized.len());
         let n = layout.inputs();
         let (mut obs, mut next) = (vec![0.0; n], vec![0.0; n]);
-        let mut bootstrapped = 0;
+        let (mut bootstrapped, mut masked) = (0, 0);
         for (a, b) in plain.iter().zip(&prioritized) {
             // The same experience, only the priority added.
             let mut stripped = *b;
@@ -402,14 +399,19 @@ mod tests {
                 0.0
             } else {
                 bootstrapped += 1;
-                let from = usize::from(forward_blocked(&layout, &b.next_obs()));
+                let blocked = forward_blocked(&layout, &b.next_obs());
+                masked += usize::from(blocked);
+                let from = usize::from(blocked);
                 q_next[from..].iter().copied().fold(f32::MIN, f32::max)
             };
             let want = (b.reward + 0.99f32.powi(i32::from(b.steps())) * best - q).abs();
             let got = b.actor_priority().expect("a priority");
             assert!((got - want).abs() < 1e-5, "{got} vs {want}");
         }
-        assert!(bootstrapped > 300);
+        assert!(
+            bootstrapped > 300 && masked > 10,
+            "{bootstrapped}, {masked}"
+        );
     }
 
     #[test]

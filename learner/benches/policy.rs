@@ -1,7 +1,9 @@
 //! Policy queries over loopback gRPC, as `sweep serve` answers them: one
 //! `Act` (decode, validation, inference, encode, both ways through HTTP/2),
 //! a packed `ActBatch` of 4096 observations, and one step of a `Drive`
-//! session. Percentiles under concurrent load: `sweep load-test`.
+//! session (for the paper's network, and for a hybrid one whose session runs
+//! the planner's search hint). Percentiles under concurrent load: `sweep
+//! load-test`.
 
 use divan::counter::ItemsCount;
 use learner::load::{observations, pack};
@@ -23,7 +25,11 @@ struct Loopback {
 }
 
 fn loopback() -> Loopback {
-    let (server, addr) = learner::perf::policy_server().unwrap();
+    loopback_for(shared::model::ObsLayout::paper(shared::View::Egocentric))
+}
+
+fn loopback_for(layout: shared::model::ObsLayout) -> Loopback {
+    let (server, addr) = learner::perf::policy_server_for(layout).unwrap();
     let client = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -133,5 +139,77 @@ fn drive_step(bencher: divan::Bencher) {
         };
         tx.try_send(report).unwrap();
         cmd = next(&mut stream);
+    });
+}
+
+/// One step of a Drive session of the hybrid layout, its robot a simulated
+/// generated room (a new session when an episode ends): the tracker, the
+/// planner's hint on the robot's map, inference and both ways through HTTP/2.
+#[divan::bench(sample_count = 3000, sample_size = 1)]
+fn drive_step_hybrid(bencher: divan::Bencher) {
+    use proto::v1::drive_request::Kind as In;
+    use proto::v1::drive_response::Kind as Out;
+    let layout: shared::model::ObsLayout = "egocentric+split+frontier+bump+hint=planner+mask"
+        .parse()
+        .unwrap();
+    let mut lb = loopback_for(layout);
+    let mut episode = 0;
+    let mut open = |lb: &mut Loopback| {
+        let room = shared::generator::generate(5, episode).room;
+        episode += 1;
+        let (tx, rx) = tokio::sync::mpsc::channel(4);
+        let start = v1::DriveStart {
+            start_heading: room.heading().index() as i32,
+            free_cells: room.free_cells() as u32,
+            ..Default::default()
+        };
+        let stream = lb.client.block_on(async {
+            tx.send(v1::DriveRequest {
+                kind: Some(In::Start(start)),
+            })
+            .await
+            .unwrap();
+            let rx = tokio_stream::wrappers::ReceiverStream::new(rx);
+            lb.policy.drive(rx).await.unwrap().into_inner()
+        });
+        (shared::Env::new(&room, 1800), tx, stream)
+    };
+    let (mut env, mut tx, mut stream) = open(&mut lb);
+    let next = |lb: &mut Loopback, s: &mut tonic::Streaming<v1::DriveResponse>| {
+        lb.client
+            .block_on(s.message())
+            .unwrap()
+            .and_then(|m| m.kind)
+    };
+    let mut cmd = match next(&mut lb, &mut stream) {
+        Some(Out::Command(c)) => c,
+        other => panic!("{other:?}"),
+    };
+    bencher.bench_local(|| {
+        let action = shared::Action::from_index(cmd.action as usize).unwrap();
+        let r = env.step(action).unwrap();
+        let outcome = match shared::tracker::Outcome::of(action, &r) {
+            shared::tracker::Outcome::Moved => v1::Outcome::Moved,
+            shared::tracker::Outcome::Bumped => v1::Outcome::Bumped,
+            shared::tracker::Outcome::Turned => v1::Outcome::Turned,
+        };
+        tx.try_send(v1::DriveRequest {
+            kind: Some(In::Report(v1::DriveReport {
+                step: cmd.step,
+                outcome: outcome as i32,
+            })),
+        })
+        .unwrap();
+        match next(&mut lb, &mut stream) {
+            Some(Out::Command(c)) => cmd = c,
+            Some(Out::End(_)) => {
+                (env, tx, stream) = open(&mut lb);
+                match next(&mut lb, &mut stream) {
+                    Some(Out::Command(c)) => cmd = c,
+                    other => panic!("{other:?}"),
+                }
+            }
+            None => panic!("the session ended without an end"),
+        }
     });
 }

@@ -18,6 +18,9 @@ use crate::geometry::Heading;
 pub const SCALES: [(usize, usize); 2] = [(3, 9), (9, 5)];
 /// Blocks over all scales.
 pub const BLOCKS: usize = 9 * 9 + 5 * 5;
+// A block is centred on a cell, and a grid on the robot's block.
+const _: () = assert!(SCALES[0].0 % 2 == 1 && SCALES[1].0 % 2 == 1);
+const _: () = assert!(SCALES[0].1 % 2 == 1 && SCALES[1].1 % 2 == 1);
 /// Packed bytes per observation: a nibble per block, then a zero byte.
 pub const BYTES: usize = BLOCKS / 2 + 1;
 /// Inputs per block laid out flat: unknown level, obstacle, frontier.
@@ -152,7 +155,7 @@ pub fn build(
 pub fn check(maps: &[u8; BYTES]) -> Result<(), (String, &'static str)> {
     if maps[BYTES - 1] != 0 {
         return Err((
-            format!("{} in its last byte", maps[BYTES - 1]),
+            format!("{:#04x} in its last byte", maps[BYTES - 1]),
             "expected 0 there",
         ));
     }
@@ -239,6 +242,58 @@ mod tests {
             &mut out,
         );
         assert!(out[81 / 2 + 1..].iter().all(|&x| x == 0));
+    }
+
+    /// The finest map's middle 3x3 blocks are the 9x9 window: their
+    /// unknown and obstacle bits follow from `Env::window`'s cells, in
+    /// either view, as the robot moves and turns.
+    #[test]
+    fn the_finest_middle_blocks_are_the_window() {
+        let mut rng = crate::SweepRng::new(2);
+        let room = crate::generator::generate(6, 1).room;
+        let mut env = Env::new(&room, 500);
+        let mut s = Scratch::default();
+        let mut seen_obstacle = false;
+        while !env.is_done() {
+            for view in [View::Egocentric, View::Allocentric] {
+                let mut w = [0i8; crate::env::WINDOW_CELLS];
+                env.window(view, &mut w);
+                let mut out = [0u8; BYTES];
+                build(&Percept::new(&env), view, 1, &mut s, &mut out);
+                for bi in 0..3 {
+                    for bj in 0..3 {
+                        let cells: Vec<i8> = (0..9)
+                            .map(|k| w[(bi * 3 + k / 3) * 9 + bj * 3 + k % 3])
+                            .collect();
+                        let unknown = cells
+                            .iter()
+                            .filter(|&&c| c == Belief::Unknown as i8)
+                            .count();
+                        let obstacle = cells.contains(&(Belief::Obstacle as i8));
+                        seen_obstacle |= obstacle;
+                        let b = nibble(&out, (bi + 3) * 9 + bj + 3);
+                        let level = match unknown {
+                            0 => 0,
+                            9 => ALL,
+                            _ => PART,
+                        };
+                        assert_eq!(
+                            (b & 3, b & OBSTACLE != 0),
+                            (level, obstacle),
+                            "{view:?}, t {}, block ({bi}, {bj})",
+                            env.t()
+                        );
+                    }
+                }
+            }
+            let a = match rng.index(4) {
+                0 => Action::Left,
+                1 => Action::Right,
+                _ => Action::Forward,
+            };
+            env.step(a).unwrap();
+        }
+        assert!(seen_obstacle);
     }
 
     #[test]

@@ -97,7 +97,8 @@ pub const WINDOW_BYTES: usize = WINDOW_CELLS.div_ceil(4);
 pub fn pack_window(w: &[i8; WINDOW_CELLS]) -> [u8; WINDOW_BYTES] {
     let mut out = [0u8; WINDOW_BYTES];
     for (k, &c) in w.iter().enumerate() {
-        out[k / 4] |= (((c + 1) as u8) & 3) << (2 * (k % 4));
+        debug_assert!((-1..=2).contains(&c), "cell {k} is {c}");
+        out[k / 4] |= (c.wrapping_add(1) as u8 & 3) << (2 * (k % 4));
     }
     out
 }
@@ -606,12 +607,7 @@ mod tests {
                     sim.taken(a);
                     robot.taken(a);
                     let r = env.step(a).unwrap();
-                    let outcome = match a {
-                        Action::Forward if r.collided => Outcome::Bumped,
-                        Action::Forward => Outcome::Moved,
-                        _ => Outcome::Turned,
-                    };
-                    tracker.apply(a, outcome).unwrap();
+                    tracker.apply(a, Outcome::of(a, &r)).unwrap();
                 }
                 assert_eq!(tracker.status(), env.status(), "room {i}");
             }

@@ -28,6 +28,15 @@ pub enum Outcome {
 }
 
 impl Outcome {
+    /// What a robot reports after `action` had `result` in the simulator.
+    pub fn of(action: Action, result: &StepResult) -> Outcome {
+        match action {
+            Action::Forward if result.collided => Outcome::Bumped,
+            Action::Forward => Outcome::Moved,
+            _ => Outcome::Turned,
+        }
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             Outcome::Moved => "moved",
@@ -216,11 +225,7 @@ impl Tracker {
         for (d, s) in out.iter_mut().zip(w) {
             *d = f32::from(s);
         }
-        out[WINDOW_CELLS] = if self.max_steps == 0 {
-            1.0
-        } else {
-            self.t as f32 / self.max_steps as f32
-        };
+        out[WINDOW_CELLS] = self.time_input();
     }
 
     pub fn t(&self) -> u32 {
@@ -302,6 +307,15 @@ impl Tracker {
         let ((r0, c0), _) = self.frame();
         self.belief_at(r0 + p.row as i64, c0 + p.col as i64)
     }
+
+    /// Beliefs (as `i8`) along row `row` of [`Tracker::frame`] from column
+    /// `col`, one per cell of `out`.
+    pub fn frame_belief_span(&self, row: i64, col: i64, out: &mut [i8]) {
+        let ((r0, c0), _) = self.frame();
+        for (j, o) in out.iter_mut().enumerate() {
+            *o = self.belief_at(r0 + row, c0 + col + j as i64) as i8;
+        }
+    }
 }
 
 #[cfg(test)]
@@ -310,14 +324,6 @@ mod tests {
     use crate::env::Env;
     use crate::generator;
     use crate::rng::SweepRng;
-
-    fn outcome(action: Action, r: &StepResult) -> Outcome {
-        match action {
-            Action::Forward if r.collided => Outcome::Bumped,
-            Action::Forward => Outcome::Moved,
-            _ => Outcome::Turned,
-        }
-    }
 
     /// Driven by nothing but the simulator's reports, the tracker must see
     /// exactly what the simulator shows, in both views, at every step.
@@ -348,7 +354,7 @@ mod tests {
                     _ => Action::Forward,
                 };
                 let r = env.step(action).unwrap();
-                let s = tr.apply(action, outcome(action, &r)).unwrap();
+                let s = tr.apply(action, Outcome::of(action, &r)).unwrap();
                 assert_eq!(r, s);
             }
             assert_eq!(

@@ -223,7 +223,7 @@ impl Transition {
                 return Err(bad(
                     field,
                     format!("{:#04x} in its last byte", w[WINDOW_BYTES - 1]),
-                    "expected bits 0-1 only (cell 81)",
+                    "expected bits 0-1 only (the 81st cell)",
                 ));
             }
         }
@@ -373,7 +373,7 @@ mod tests {
         b[PACKED_SIZE + WINDOW_BYTES - 1] |= 0x10;
         assert_eq!(
             err(&b),
-            "transition 1: window is 0x12 in its last byte, expected bits 0-1 only (cell 81)"
+            "transition 1: window is 0x12 in its last byte, expected bits 0-1 only (the 81st cell)"
         );
         let mut b = good.clone();
         b[MAPS_AT + coarse::BYTES + 3] = 0x30;

@@ -634,10 +634,10 @@ async fn drive_room(
         };
         let action = shared::Action::from_index(command.action as usize).unwrap();
         let r = env.step(action).unwrap();
-        let outcome = match action {
-            shared::Action::Forward if r.collided => v1::Outcome::Bumped,
-            shared::Action::Forward => v1::Outcome::Moved,
-            _ => v1::Outcome::Turned,
+        let outcome = match shared::tracker::Outcome::of(action, &r) {
+            shared::tracker::Outcome::Moved => v1::Outcome::Moved,
+            shared::tracker::Outcome::Bumped => v1::Outcome::Bumped,
+            shared::tracker::Outcome::Turned => v1::Outcome::Turned,
         };
         tx.send(report(command.step, outcome)).await.unwrap();
     }

@@ -118,13 +118,20 @@ fn transport_per_s(seconds: f64, h: anyhow::Result<transport::Harness>) -> anyho
 /// A Policy server as `sweep serve` runs it (2 workers, the spinning
 /// core), on a free loopback port.
 pub fn policy_server() -> anyhow::Result<(tokio::runtime::Runtime, String)> {
+    policy_server_for(shared::model::ObsLayout::paper(View::Egocentric))
+}
+
+/// The same, serving an untrained network of `layout`.
+pub fn policy_server_for(
+    layout: shared::model::ObsLayout,
+) -> anyhow::Result<(tokio::runtime::Runtime, String)> {
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
         .build()?;
     let served = Served {
-        net: PaperMlp::init(1),
-        layout: shared::model::ObsLayout::paper(View::Egocentric),
+        net: PaperMlp::init_for(&layout, 1),
+        layout,
         version: 1,
         source: "bench-suite".into(),
     };

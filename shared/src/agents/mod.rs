@@ -103,16 +103,7 @@ impl<'a> Percept<'a> {
     pub fn belief_span(&self, row: i64, col: i64, out: &mut [i8]) {
         match self.source {
             Source::Sim(e) => e.belief_span(row, col, out),
-            Source::Robot(t) => {
-                for (j, o) in out.iter_mut().enumerate() {
-                    let c = col + j as i64;
-                    *o = if row < 0 || c < 0 {
-                        Belief::Unknown as i8
-                    } else {
-                        t.frame_belief(Pos::new(row as usize, c as usize)) as i8
-                    };
-                }
-            }
+            Source::Robot(t) => t.frame_belief_span(row, col, out),
         }
     }
 
