@@ -159,6 +159,15 @@ pub fn check(maps: &[u8; BYTES]) -> Result<(), (String, &'static str)> {
             "expected 0 there",
         ));
     }
+    // A level of 3 sets bits 0 and 1 of a nibble: a branch-free scan first
+    // (it vectorises; records arrive by the million), the culprit only
+    // when there is one.
+    let bad = maps[..BYTES - 1]
+        .iter()
+        .fold(0u8, |acc, &b| acc | (b & (b >> 1) & 0x11));
+    if bad == 0 {
+        return Ok(());
+    }
     if let Some(k) = (0..BLOCKS).find(|&k| nibble(maps, k) & 3 == 3) {
         return Err((
             format!("{:#x} in block {k}", nibble(maps, k)),
