@@ -95,26 +95,37 @@ fn act_batch_messages(bencher: divan::Bencher) {
     });
 }
 
-/// One report and the next command in an open Drive session.
-#[divan::bench(sample_count = 3000, sample_size = 1)]
-fn drive_step(bencher: divan::Bencher) {
-    use proto::v1::drive_request::Kind as In;
-    use proto::v1::drive_response::Kind as Out;
-    let mut lb = loopback();
+type Outbox = tokio::sync::mpsc::Sender<v1::DriveRequest>;
+
+/// Opens a Drive session with `start`.
+fn open_session(
+    lb: &mut Loopback,
+    start: v1::DriveStart,
+) -> (Outbox, tonic::Streaming<v1::DriveResponse>) {
     let (tx, rx) = tokio::sync::mpsc::channel(4);
-    let start = v1::DriveStart {
-        max_steps: 1_000_000,
-        ..Default::default()
-    };
-    let mut stream = lb.client.block_on(async {
+    let stream = lb.client.block_on(async {
         tx.send(v1::DriveRequest {
-            kind: Some(In::Start(start)),
+            kind: Some(v1::drive_request::Kind::Start(start)),
         })
         .await
         .unwrap();
         let rx = tokio_stream::wrappers::ReceiverStream::new(rx);
         lb.policy.drive(rx).await.unwrap().into_inner()
     });
+    (tx, stream)
+}
+
+/// One report and the next command in an open Drive session.
+#[divan::bench(sample_count = 3000, sample_size = 1)]
+fn drive_step(bencher: divan::Bencher) {
+    use proto::v1::drive_request::Kind as In;
+    use proto::v1::drive_response::Kind as Out;
+    let mut lb = loopback();
+    let start = v1::DriveStart {
+        max_steps: 1_000_000,
+        ..Default::default()
+    };
+    let (tx, mut stream) = open_session(&mut lb, start);
     let next = |s: &mut tonic::Streaming<v1::DriveResponse>| match lb
         .client
         .block_on(s.message())
@@ -157,21 +168,12 @@ fn drive_step_hybrid(bencher: divan::Bencher) {
     let mut open = |lb: &mut Loopback| {
         let room = shared::generator::generate(5, episode).room;
         episode += 1;
-        let (tx, rx) = tokio::sync::mpsc::channel(4);
         let start = v1::DriveStart {
             start_heading: room.heading().index() as i32,
             free_cells: room.free_cells() as u32,
             ..Default::default()
         };
-        let stream = lb.client.block_on(async {
-            tx.send(v1::DriveRequest {
-                kind: Some(In::Start(start)),
-            })
-            .await
-            .unwrap();
-            let rx = tokio_stream::wrappers::ReceiverStream::new(rx);
-            lb.policy.drive(rx).await.unwrap().into_inner()
-        });
+        let (tx, stream) = open_session(lb, start);
         (shared::Env::new(&room, 1800), tx, stream)
     };
     let (mut env, mut tx, mut stream) = open(&mut lb);
