@@ -445,6 +445,32 @@ mod tests {
         );
     }
 
+    /// The shipped learn-alone configuration loads onto the hybrid preset
+    /// and keeps what it says: no hint, coarse maps, the preset's γ.
+    #[test]
+    fn the_shipped_learned_configuration_resolves() {
+        let c = TrainArgs {
+            preset: "hybrid".into(),
+            config: Some(
+                std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                    .join("../deploy/train/learned.toml"),
+            ),
+            ..TrainArgs::default()
+        }
+        .resolve()
+        .unwrap();
+        let f = c.observation;
+        assert_eq!(
+            (f.hint, f.coarse_maps, c.hint_bonus),
+            (shared::observation::Hint::None, 2, 0.0)
+        );
+        assert!(c.deterministic && c.dqn.gamma == 0.9);
+        assert_eq!(
+            c.layout().name(),
+            "egocentric+split+frontier+bump+mask+coarse=2"
+        );
+    }
+
     #[test]
     fn the_hybrid_preset_is_lock_step_unless_actors_are_asked_for() {
         let hybrid = |actors, transport| {
