@@ -112,9 +112,10 @@ pub struct VecRollout {
     q: Vec<f32>,
     /// Q(s, a) of the transitions emitted in this step, for priorities.
     emitted_q: Vec<f32>,
-    /// Their s' laid out flat, and its Q-values.
+    /// Their s' laid out flat, its Q-values, and where `forward` is masked.
     next_obs: Vec<f32>,
     next_q: Vec<f32>,
+    next_blocked: Vec<bool>,
 }
 
 impl std::fmt::Debug for VecRollout {
@@ -143,15 +144,15 @@ fn n_step(
 }
 
 /// |R + γⁿ max Q(s', ·) − Q(s, a)| with `q_next` the network's values of
-/// s' (`forward` left out where the layout masks it, no bootstrap where s'
+/// s' (`forward` left out where `blocked`, no bootstrap where s'
 /// is terminal): the TD error the learner would see with this network as
 /// its target too. With n > 1, `q_sa` may be by weights a few steps older
 /// than `q_next`'s: an initial priority is an estimate either way.
-fn td_error(t: &Transition, layout: &ObsLayout, gamma: f32, q_sa: f32, q_next: &[f32]) -> f32 {
+fn td_error(t: &Transition, blocked: bool, gamma: f32, q_sa: f32, q_next: &[f32]) -> f32 {
     let bootstrap = if t.terminal() {
         0.0
     } else {
-        let best = q_next[choose(q_next, forward_blocked(layout, &t.next_obs()))];
+        let best = q_next[choose(q_next, blocked)];
         gamma.powi(i32::from(t.steps())) * best
     };
     (t.reward + bootstrap - q_sa).abs()
@@ -193,6 +194,7 @@ impl VecRollout {
             emitted_q: Vec::new(),
             next_obs: Vec::new(),
             next_q: Vec::new(),
+            next_blocked: Vec::new(),
         }
     }
 
@@ -325,16 +327,21 @@ impl VecRollout {
         let n = layout.inputs();
         self.next_obs.resize(emitted.len() * n, 0.0);
         self.next_q.resize(emitted.len() * ACTIONS, 0.0);
+        self.next_blocked.clear();
         for (t, obs) in emitted.iter().zip(self.next_obs.chunks_exact_mut(n)) {
-            t.write_next_obs(&layout, obs);
+            // Unpacked once, for both the network and the mask.
+            let next = t.next_obs();
+            layout.write_flat(&next, obs);
+            self.next_blocked.push(forward_blocked(&layout, &next));
         }
         net.q_batch(&self.next_obs, &mut self.next_q);
-        for ((t, &q_sa), q_next) in emitted
+        for (((t, &q_sa), q_next), &blocked) in emitted
             .iter_mut()
             .zip(&self.emitted_q)
             .zip(self.next_q.chunks_exact(ACTIONS))
+            .zip(&self.next_blocked)
         {
-            let p = td_error(t, &layout, self.config.gamma, q_sa, q_next);
+            let p = td_error(t, blocked, self.config.gamma, q_sa, q_next);
             // A network gone non-finite leaves the learner's default.
             if p.is_finite() {
                 t.set_priority(p);

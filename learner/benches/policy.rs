@@ -190,11 +190,8 @@ fn drive_step_hybrid(bencher: divan::Bencher) {
     bencher.bench_local(|| {
         let action = shared::Action::from_index(cmd.action as usize).unwrap();
         let r = env.step(action).unwrap();
-        let outcome = match shared::tracker::Outcome::of(action, &r) {
-            shared::tracker::Outcome::Moved => v1::Outcome::Moved,
-            shared::tracker::Outcome::Bumped => v1::Outcome::Bumped,
-            shared::tracker::Outcome::Turned => v1::Outcome::Turned,
-        };
+        let outcome =
+            learner::serve::drive::outcome_to_wire(shared::tracker::Outcome::of(action, &r));
         tx.try_send(v1::DriveRequest {
             kind: Some(In::Report(v1::DriveReport {
                 step: cmd.step,

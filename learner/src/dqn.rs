@@ -363,7 +363,7 @@ impl Dqn {
             let qa = q[i * ACTIONS + a];
             let d = qa - self.targets[i];
             self.td.push(d);
-            let w = batch.weights.get(i).copied().unwrap_or(1.0);
+            let w = batch.weights[i];
             loss += f64::from(w)
                 * f64::from(if d.abs() <= delta {
                     0.5 * d * d

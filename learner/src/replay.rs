@@ -164,6 +164,11 @@ impl Replay {
         }
     }
 
+    /// The priority settings; `None` when sampled uniformly.
+    pub fn sampling(&self) -> Option<Prioritized> {
+        self.priority.as_ref().map(|p| p.config)
+    }
+
     /// The priority settings, the slots' priorities (`p^alpha`) oldest
     /// first, and the largest priority seen; `None` when sampled uniformly.
     pub fn priorities(&self) -> Option<(Prioritized, Vec<f64>, f64)> {
@@ -370,11 +375,7 @@ impl Replay {
 
     /// The stored transitions, oldest first (for checkpoints).
     pub fn oldest_first(&self) -> impl Iterator<Item = &Transition> {
-        let (newer, older) = self.items.split_at(if self.items.len() < self.capacity {
-            0
-        } else {
-            self.next
-        });
+        let (newer, older) = self.items.split_at(self.split().0);
         older.iter().chain(newer)
     }
 }

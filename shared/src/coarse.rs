@@ -211,6 +211,16 @@ mod tests {
     use crate::env::Env;
     use crate::geometry::Action;
 
+    /// A random action, `forward` in all but two of `n` draws, so that
+    /// the robot gets around and bumps.
+    fn wander(rng: &mut crate::SweepRng, n: usize) -> Action {
+        match rng.index(n) {
+            0 => Action::Left,
+            1 => Action::Right,
+            _ => Action::Forward,
+        }
+    }
+
     fn unpack(packed: &[u8; BYTES]) -> Vec<u8> {
         (0..BLOCKS).map(|k| nibble(packed, k)).collect()
     }
@@ -295,12 +305,7 @@ mod tests {
                     }
                 }
             }
-            let a = match rng.index(4) {
-                0 => Action::Left,
-                1 => Action::Right,
-                _ => Action::Forward,
-            };
-            env.step(a).unwrap();
+            env.step(wander(&mut rng, 4)).unwrap();
         }
         assert!(seen_obstacle);
     }
@@ -412,21 +417,10 @@ mod tests {
                 for (view, maps) in [(View::Egocentric, 2), (View::Allocentric, 1)] {
                     let mut out = [0u8; BYTES];
                     build(&Percept::new(&env), view, maps, &mut scratch, &mut out);
-                    let got: Vec<u8> =
-                        unpack(&out)[..naive(&Percept::new(&env), view, maps).len()].to_vec();
-                    assert_eq!(
-                        got,
-                        naive(&Percept::new(&env), view, maps),
-                        "room {i}, t {}",
-                        env.t()
-                    );
+                    let want = naive(&Percept::new(&env), view, maps);
+                    assert_eq!(unpack(&out)[..want.len()], want, "room {i}, t {}", env.t());
                 }
-                let a = match rng.index(5) {
-                    0 => Action::Left,
-                    1 => Action::Right,
-                    _ => Action::Forward,
-                };
-                env.step(a).unwrap();
+                env.step(wander(&mut rng, 5)).unwrap();
             }
         }
     }

@@ -11,7 +11,7 @@
 //! robot anywhere, and memory must grow with the cells it learns, not with
 //! the area it could reach.
 
-use crate::env::{Belief, OBS_LEN, Status, StepResult, View, WINDOW, WINDOW_CELLS};
+use crate::env::{Belief, Status, StepResult, View, WINDOW, WINDOW_CELLS};
 use crate::geometry::{Action, Heading};
 use std::collections::HashMap;
 use thiserror::Error;
@@ -217,17 +217,6 @@ impl Tracker {
         }
     }
 
-    /// The flat observation, as [`Env::observe`](crate::Env::observe) builds it.
-    pub fn observe(&self, view: View, out: &mut [f32]) {
-        let mut w = [0i8; WINDOW_CELLS];
-        self.window(view, &mut w);
-        let out = &mut out[..OBS_LEN];
-        for (d, s) in out.iter_mut().zip(w) {
-            *d = f32::from(s);
-        }
-        out[WINDOW_CELLS] = self.time_input();
-    }
-
     pub fn t(&self) -> u32 {
         self.t
     }
@@ -336,13 +325,17 @@ mod tests {
             let mut env = Env::new(&room, max_steps);
             let free = room.free_cells() as u32;
             let mut tr = Tracker::new(room.heading(), max_steps, Some(free));
-            let (mut a, mut b) = ([0f32; OBS_LEN], [0f32; OBS_LEN]);
+            let (mut a, mut b) = ([0i8; WINDOW_CELLS], [0i8; WINDOW_CELLS]);
             loop {
                 for view in [View::Egocentric, View::Allocentric] {
-                    env.observe(view, &mut a);
-                    tr.observe(view, &mut b);
+                    env.window(view, &mut a);
+                    tr.window(view, &mut b);
                     assert_eq!(a, b, "room {seed}, t={}, {view:?}", env.t());
                 }
+                assert_eq!(
+                    (env.time_input(), env.last_collided()),
+                    (tr.time_input(), tr.bumped())
+                );
                 assert_eq!(env.status(), tr.status());
                 if env.is_done() {
                     break;

@@ -634,11 +634,8 @@ async fn drive_room(
         };
         let action = shared::Action::from_index(command.action as usize).unwrap();
         let r = env.step(action).unwrap();
-        let outcome = match shared::tracker::Outcome::of(action, &r) {
-            shared::tracker::Outcome::Moved => v1::Outcome::Moved,
-            shared::tracker::Outcome::Bumped => v1::Outcome::Bumped,
-            shared::tracker::Outcome::Turned => v1::Outcome::Turned,
-        };
+        let outcome =
+            learner::serve::drive::outcome_to_wire(shared::tracker::Outcome::of(action, &r));
         tx.send(report(command.step, outcome)).await.unwrap();
     }
 }

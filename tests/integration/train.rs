@@ -1,6 +1,6 @@
 //! `sweep train` end to end: it learns, and a stopped run resumes exactly.
 
-use crate::{coverage, eval_json, path_str, sweep, sweep_ok};
+use crate::{coverage, eval_json, path_str, sweep_ok};
 use std::path::Path;
 
 #[test]
@@ -115,19 +115,17 @@ fn resumes_exactly(preset: &str, extra: &str) {
     );
     assert!(!parts.join("checkpoints/final").exists(), "stopped early");
     // A second start without --resume refuses to overwrite the run.
-    let again = sweep(&[&common[..], &["--run-dir", path_str(&parts)]].concat());
-    assert_eq!(again.status.code(), Some(64));
+    crate::sweep_fails(
+        &[&common[..], &["--run-dir", path_str(&parts)]].concat(),
+        64,
+    );
     sweep_ok(&["train", "--resume", "--run-dir", path_str(&parts)]);
     let weights = |d: &Path| std::fs::read(d.join("checkpoints/final/weights.sweepnet")).unwrap();
     assert_eq!(weights(&whole), weights(&parts), "final weights differ");
-    let metrics = |d: &Path| std::fs::read_to_string(d.join("metrics.jsonl")).unwrap();
-    let episodes = |m: String| {
-        m.lines()
-            .filter(|l| l.contains("\"kind\":\"episode\""))
-            .map(str::to_string)
-            .collect::<Vec<_>>()
-    };
-    assert_eq!(episodes(metrics(&whole)), episodes(metrics(&parts)));
+    let (a, b) = (crate::metrics(&whole), crate::metrics(&parts));
+    let (a, b) = (crate::of_kind(&a, "episode"), crate::of_kind(&b, "episode"));
+    assert_eq!(a.len(), 24);
+    assert_eq!(a, b);
 }
 
 #[test]

@@ -66,6 +66,16 @@ pub fn deadline(metadata: &MetadataMap) -> Option<Instant> {
     Some(Instant::now() + d)
 }
 
+/// An outcome as a `DriveReport` carries it (what a client simulating its
+/// robot sends).
+pub fn outcome_to_wire(o: Outcome) -> v1::Outcome {
+    match o {
+        Outcome::Moved => v1::Outcome::Moved,
+        Outcome::Bumped => v1::Outcome::Bumped,
+        Outcome::Turned => v1::Outcome::Turned,
+    }
+}
+
 fn heading(h: v1::Heading) -> Heading {
     match h {
         v1::Heading::N => Heading::N,

@@ -159,16 +159,17 @@ impl Run {
                 path.display()
             )
         })?;
-        let saved_priority = s.replay.priorities().map(|p| p.0);
+        let saved_priority = s.replay.sampling();
         if saved_priority != config.prioritized {
+            let sampled = |p: Option<crate::replay::Prioritized>| {
+                p.map_or("uniformly".into(), |p| format!("by priority ({p:?})"))
+            };
             return Err(StateError::Mismatch {
                 path: path.display().to_string(),
                 what: format!(
                     "its replay is sampled {}, config.toml says {}",
-                    saved_priority.map_or("uniformly".into(), |p| format!("by priority ({p:?})")),
-                    config
-                        .prioritized
-                        .map_or("uniformly".into(), |p| format!("by priority ({p:?})"))
+                    sampled(saved_priority),
+                    sampled(config.prioritized)
                 ),
             }
             .into());

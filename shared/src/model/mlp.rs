@@ -146,23 +146,21 @@ impl PaperMlp {
         loop {
             let xs: [&[f32]; TILE] = match [obs.next(), obs.next(), obs.next()] {
                 [Some(a), Some(b), Some(c)] => [a, b, c],
-                rest => {
-                    // The last one or two: a tile of copies is as fast as one.
-                    for x in rest.into_iter().flatten() {
-                        fma::hidden(
-                            &self.w1,
-                            &self.b1,
-                            self.hidden,
-                            self.exact,
-                            [x; TILE],
-                            &mut h,
-                        );
+                [Some(a), b, _] => {
+                    // The last one or two, in one tile padded with copies:
+                    // each lane is computed on its own, so the bits are the
+                    // same as in a full tile.
+                    let n = 1 + usize::from(b.is_some());
+                    let xs = [a, b.unwrap_or(a), a];
+                    fma::hidden(&self.w1, &self.b1, self.hidden, self.exact, xs, &mut h);
+                    for hk in &h[..n] {
                         if let Some(q) = out.next() {
-                            q.copy_from_slice(&self.head(&h[0]));
+                            q.copy_from_slice(&self.head(hk));
                         }
                     }
                     return;
                 }
+                [None, ..] => return,
             };
             fma::hidden(&self.w1, &self.b1, self.hidden, self.exact, xs, &mut h);
             for hk in &h {
@@ -174,11 +172,11 @@ impl PaperMlp {
     }
 
     fn q_batch_portable(&self, obs: &[f32], out: &mut [f32]) {
+        let mut h = [[0f32; MAX_HIDDEN]; 1];
         for (x, q) in obs
             .chunks_exact(self.inputs)
             .zip(out.chunks_exact_mut(ACTIONS))
         {
-            let mut h = [[0f32; MAX_HIDDEN]; 1];
             self.hidden_layer::<1>([x], &mut h);
             q.copy_from_slice(&self.head(&h[0]));
         }
@@ -251,8 +249,8 @@ mod fma {
         xs: [&[f32]; TILE],
         h: &mut [[f32; MAX_HIDDEN]; TILE],
     ) {
+        assert!(super::PaperMlp::hidden_ok(hidden));
         let inputs = w1.len() / hidden;
-        assert!(hidden.is_multiple_of(BLOCK) && hidden <= MAX_HIDDEN);
         assert!(w1.len() == inputs * hidden && b1.len() == hidden && exact <= inputs);
         assert!(xs.iter().all(|x| x.len() >= inputs));
         for lo in (0..hidden).step_by(BLOCK) {
