@@ -5,7 +5,7 @@ use crate::wire;
 use proto::v1;
 use proto::v1::learner_client::LearnerClient;
 use shared::View;
-use shared::model::PaperMlp;
+use shared::model::Network;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -187,7 +187,7 @@ fn source_chain(e: &dyn std::error::Error) -> String {
 /// The newest policy the learner published, as the rollout loop reads it.
 #[derive(Debug, Clone)]
 pub struct Policy {
-    pub net: Arc<PaperMlp>,
+    pub net: Arc<Network>,
     /// The observation layout the weights' header names.
     pub layout: shared::model::ObsLayout,
     pub version: u64,
@@ -310,10 +310,11 @@ pub async fn follow_weights(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use shared::model::PaperMlp;
     use shared::model::{ObsLayout, encode};
 
     fn weights(version: u64, epsilon: f64, run_over: bool) -> v1::Weights {
-        let net = PaperMlp::init(version);
+        let net = Network::from(PaperMlp::init(version));
         v1::Weights {
             version,
             epsilon,
@@ -348,7 +349,7 @@ mod tests {
         cell.apply(&weights(3, 0.9, false)).unwrap();
         let p = cell.get().unwrap();
         assert_eq!((p.version, p.epsilon), (5, 0.5));
-        assert_eq!(*p.net, PaperMlp::init(5));
+        assert_eq!(*p.net, Network::from(PaperMlp::init(5)));
         // A control-only message touches neither weights nor ε.
         let control = v1::Weights {
             weights: Default::default(),

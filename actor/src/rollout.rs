@@ -8,7 +8,7 @@
 use shared::agents::{Percept, random_action};
 use shared::env::Env;
 use shared::generator::generate;
-use shared::model::{ACTIONS, PaperMlp};
+use shared::model::{ACTIONS, Network};
 use shared::observation::{Hint, ObsLayout, Observer, PackedObs, choose, forward_blocked};
 use shared::rng::derive_seed;
 use shared::room::Room;
@@ -238,7 +238,7 @@ impl VecRollout {
     /// episode to `finished`. `version` is the weights version of `net`.
     pub fn step(
         &mut self,
-        net: &PaperMlp,
+        net: &Network,
         version: u64,
         epsilon: f64,
         transitions: &mut Vec<Transition>,
@@ -322,7 +322,7 @@ impl VecRollout {
 
     /// Sets each of `emitted`'s initial priority: one batched inference over
     /// their s' (Ape-X's actors do the same with their copy of the network).
-    fn prioritize(&mut self, net: &PaperMlp, emitted: &mut [Transition]) {
+    fn prioritize(&mut self, net: &Network, emitted: &mut [Transition]) {
         let layout = self.config.layout;
         let n = layout.inputs();
         self.next_obs.resize(emitted.len() * n, 0.0);
@@ -353,6 +353,7 @@ impl VecRollout {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use shared::model::PaperMlp;
 
     fn config(seed: u64) -> RolloutConfig {
         RolloutConfig {
@@ -370,7 +371,7 @@ mod tests {
 
     #[test]
     fn actor_priorities_are_the_td_errors_of_its_network() {
-        let net = PaperMlp::init(3);
+        let net = Network::from(PaperMlp::init(3));
         let layout: ObsLayout = "egocentric+mask".parse().unwrap();
         let run = |priorities| {
             let mut r = VecRollout::new(RolloutConfig {
@@ -423,7 +424,7 @@ mod tests {
 
     #[test]
     fn steps_all_envs_and_reports_finished_episodes() {
-        let net = PaperMlp::init(1);
+        let net = Network::from(PaperMlp::init(1));
         let mut r = VecRollout::new(config(3));
         let (mut ts, mut done) = (Vec::new(), Vec::new());
         for _ in 0..120 {
@@ -450,7 +451,7 @@ mod tests {
 
     #[test]
     fn restored_rollout_continues_at_episode_boundaries() {
-        let net = PaperMlp::init(2);
+        let net = Network::from(PaperMlp::init(2));
         let cfg = RolloutConfig {
             envs: 1,
             ..config(8)
@@ -473,7 +474,7 @@ mod tests {
 
     #[test]
     fn n_step_transitions_sum_the_one_step_rewards() {
-        let net = PaperMlp::init(1);
+        let net = Network::from(PaperMlp::init(1));
         let run = |n_steps| {
             let mut r = VecRollout::new(RolloutConfig {
                 envs: 1,
@@ -508,7 +509,7 @@ mod tests {
 
     #[test]
     fn same_seed_same_rollout() {
-        let net = PaperMlp::init(2);
+        let net = Network::from(PaperMlp::init(2));
         let run = |seed| {
             let mut r = VecRollout::new(config(seed));
             let (mut ts, mut done) = (Vec::new(), Vec::new());

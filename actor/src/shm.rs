@@ -571,7 +571,7 @@ mod tests {
 
     #[test]
     fn weights_payload_round_trips() {
-        let net = shared::model::PaperMlp::init(1);
+        let net = shared::model::Network::from(shared::model::PaperMlp::init(1));
         let bytes = shared::model::encode(
             &net,
             shared::model::ObsLayout::paper(shared::View::Egocentric),

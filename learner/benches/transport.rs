@@ -53,7 +53,7 @@ fn shm_weights_to_8_actors(b: divan::Bencher) {
         0.5,
         false,
         &encode(
-            &PaperMlp::init(2),
+            &PaperMlp::init(2).into(),
             ObsLayout::paper(shared::View::Egocentric),
             7,
         ),
@@ -82,7 +82,7 @@ fn shm_weights_to_8_actors(b: divan::Bencher) {
                     while let Ok(Some(s)) = sub.receive() {
                         let w = shm::weights_from_payload(s.payload()).expect("valid weights");
                         let net = shared::model::decode(&w.weights).unwrap().1;
-                        assert_eq!(net.w1.len(), shared::model::INPUTS * shared::model::HIDDEN);
+                        assert_eq!(net.inputs(), shared::model::INPUTS);
                         done.fetch_add(1, Ordering::SeqCst);
                     }
                 }

@@ -1,9 +1,10 @@
-//! One DQN update (Huber on the taken action, backward, Adam) at batch 64 and 256.
+//! One DQN update (Huber on the taken action, backward, Adam) at batch 32,
+//! 64 and 256, and of the small CNN at batch 64.
 
 use learner::dqn::{Dqn, DqnConfig};
 use learner::replay::{Batch, Replay};
 use shared::SweepRng;
-use shared::model::{ObsLayout, PaperMlp};
+use shared::model::{ObsLayout, PaperMlp, SmallCnn};
 
 const PAPER: ObsLayout = ObsLayout::paper(shared::View::Egocentric);
 
@@ -18,10 +19,26 @@ fn filled() -> Replay {
 #[divan::bench(args = [32, 64, 256])]
 fn update(b: divan::Bencher, batch_size: usize) {
     let replay = filled();
-    let mut dqn = Dqn::new(DqnConfig::default(), PAPER, &PaperMlp::init(1));
+    let mut dqn = Dqn::new(DqnConfig::default(), PAPER, &PaperMlp::init(1).into());
     let mut rng = SweepRng::new(2);
     let mut batch = Batch::default();
     replay.sample(batch_size, &PAPER, &mut rng, &mut batch);
+    b.bench_local(|| dqn.update(&batch));
+}
+
+/// The CNN at its default sizes on the learned agent's layout (seven 9x9
+/// planes).
+#[divan::bench]
+fn update_cnn_64(b: divan::Bencher) {
+    let layout: ObsLayout = "egocentric+split+frontier+bump+mask+coarse=2"
+        .parse()
+        .expect("a valid layout");
+    let replay = filled();
+    let init = SmallCnn::init_default(&layout, 1).into();
+    let mut dqn = Dqn::new(DqnConfig::default(), layout, &init);
+    let mut rng = SweepRng::new(2);
+    let mut batch = Batch::default();
+    replay.sample(64, &layout, &mut rng, &mut batch);
     b.bench_local(|| dqn.update(&batch));
 }
 

@@ -1,7 +1,7 @@
 //! Agents named on the command line: a classical one, or `dqn:PATH` for a checkpoint.
 
 use shared::agents::{Agent, ClassicalAgent, DqnAgent};
-use shared::model::{PaperMlp, WeightsError, decode};
+use shared::model::{Network, WeightsError, decode};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use thiserror::Error;
@@ -15,7 +15,7 @@ pub enum AgentSpec {
     Classical(ClassicalAgent),
     Dqn {
         path: PathBuf,
-        net: Arc<PaperMlp>,
+        net: Arc<Network>,
         layout: shared::model::ObsLayout,
         version: u64,
     },
@@ -87,12 +87,12 @@ impl AgentSpec {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use shared::model::{ObsLayout, encode};
+    use shared::model::{ObsLayout, PaperMlp, encode};
 
     #[test]
     fn loads_checkpoints_and_refuses_bad_ones() {
         let dir = tempfile::tempdir().unwrap();
-        let net = PaperMlp::init(4);
+        let net = Network::from(PaperMlp::init(4));
         std::fs::write(
             dir.path().join(WEIGHTS_FILE),
             encode(&net, ObsLayout::paper(shared::View::Allocentric), 9),

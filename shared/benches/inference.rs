@@ -1,7 +1,8 @@
-//! Inference of the paper's network with the actors' kernel: batch 1 and 1024.
+//! Inference with the actors' kernels: the paper's network at batch 1 and
+//! 1024, the CNN over the map channels at batch 1 and 64.
 
 use divan::counter::ItemsCount;
-use shared::model::{ACTIONS, INPUTS, PaperMlp};
+use shared::model::{ACTIONS, INPUTS, ObsLayout, PaperMlp, SmallCnn};
 use std::hint::black_box;
 
 fn main() {
@@ -25,6 +26,29 @@ fn observations(n: usize) -> Vec<f32> {
 fn q_batch(b: divan::Bencher, batch: usize) {
     let net = PaperMlp::init(1);
     let obs = observations(batch);
+    let mut out = vec![0f32; batch * ACTIONS];
+    b.counter(ItemsCount::new(batch))
+        .bench_local(|| net.q_batch(black_box(&obs), black_box(&mut out)));
+}
+
+/// The CNN at its default sizes on the learned agent's layout (seven 9x9
+/// planes: one-hot window, frontier, the first coarse map), fed observations
+/// of real episodes' density: most one-hot inputs zero.
+#[divan::bench(args = [1, 64])]
+fn cnn_q_batch(b: divan::Bencher, batch: usize) {
+    let layout: ObsLayout = "egocentric+split+frontier+bump+mask+coarse=2"
+        .parse()
+        .expect("a valid layout");
+    let net = SmallCnn::init_default(&layout, 1);
+    let n = layout.inputs();
+    let obs: Vec<f32> = (0..batch * n)
+        .map(|i| match (i % n, (i * 7 + i / 5) % 7) {
+            (k, _) if k == n - 1 => 0.3,
+            (_, 0 | 3) => 1.0,
+            (_, 5) => 2.0,
+            _ => 0.0,
+        })
+        .collect();
     let mut out = vec![0f32; batch * ACTIONS];
     b.counter(ItemsCount::new(batch))
         .bench_local(|| net.q_batch(black_box(&obs), black_box(&mut out)));

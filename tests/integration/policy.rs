@@ -4,7 +4,7 @@
 use crate::{free_port, path_str, sweep_ok, wait};
 use proto::v1;
 use proto::v1::policy_client::PolicyClient;
-use shared::model::{ObsLayout, PaperMlp, argmax, encode};
+use shared::model::{Network, ObsLayout, PaperMlp, argmax, encode};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -30,7 +30,7 @@ fn write_checkpoint(dir: &Path, seed: u64, version: u64) {
     std::fs::write(
         &tmp,
         encode(
-            &PaperMlp::init(seed),
+            &PaperMlp::init(seed).into(),
             ObsLayout::paper(shared::View::Egocentric),
             version,
         ),
@@ -61,7 +61,11 @@ fn write_bouncer(dir: &Path, version: u64) {
     std::fs::create_dir_all(dir).unwrap();
     std::fs::write(
         dir.join("weights.sweepnet"),
-        encode(&net, ObsLayout::paper(shared::View::Egocentric), version),
+        encode(
+            &net.into(),
+            ObsLayout::paper(shared::View::Egocentric),
+            version,
+        ),
     )
     .unwrap();
 }
@@ -161,7 +165,7 @@ fn serve_answers_refuses_bad_input_and_reloads() {
     runtime().block_on(async {
         let ch = connect(&server.addr).await;
         let mut c = PolicyClient::new(ch.clone());
-        let net = PaperMlp::init(3);
+        let net = Network::from(PaperMlp::init(3));
 
         // The network's own answer, with its version.
         let o = observation(1);
@@ -610,7 +614,11 @@ fn write_hint_follower(dir: &Path, layout: &ObsLayout) {
     }
     let net = PaperMlp::from_flat(layout, &p).unwrap();
     std::fs::create_dir_all(dir).unwrap();
-    std::fs::write(dir.join("weights.sweepnet"), encode(&net, *layout, 5)).unwrap();
+    std::fs::write(
+        dir.join("weights.sweepnet"),
+        encode(&net.into(), *layout, 5),
+    )
+    .unwrap();
 }
 
 /// Drives a simulated robot in `room` through a Drive session: the robot

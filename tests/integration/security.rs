@@ -174,7 +174,7 @@ fn tls_and_the_token_guard_serve_and_training() {
     std::fs::write(
         ckpt.join("weights.sweepnet"),
         shared::model::encode(
-            &shared::model::PaperMlp::init(1),
+            &shared::model::PaperMlp::init(1).into(),
             shared::model::ObsLayout::paper(shared::View::Egocentric),
             9,
         ),

@@ -229,6 +229,43 @@ fn hybrid_actor_processes_take_the_layout_and_reward_from_the_learner() {
 }
 
 #[test]
+fn a_cnn_trained_by_actor_processes_learns_exports_and_evaluates() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("cnn");
+    // The hybrid preset's observation (four 9x9 planes and the hint) through
+    // the CNN, its weights carried to an actor process over shared memory.
+    sweep_ok(&[
+        "train",
+        "--preset",
+        "hybrid",
+        "--model",
+        "cnn",
+        "--episodes",
+        "40",
+        "--actors",
+        "1",
+        "--transport",
+        "shm",
+        "--run-dir",
+        path_str(&run),
+    ]);
+    let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    assert!(config.contains("model = \"cnn\""), "{config}");
+    let best = run.join("checkpoints/best");
+    let st = std::fs::read(best.join("weights.safetensors")).unwrap();
+    let header_len = u64::from_le_bytes(st[..8].try_into().unwrap()) as usize;
+    let header = std::str::from_utf8(&st[8..8 + header_len]).unwrap();
+    assert!(
+        header.contains("\"conv1.weight\":{\"dtype\":\"F32\",\"shape\":[16,4,3,3]"),
+        "{header}"
+    );
+    let rooms = "generated:20@4242";
+    let before = coverage(&run.join("checkpoints/initial"), rooms);
+    let after = coverage(&best, rooms);
+    assert!(after > before + 50.0, "{before:.1} % -> {after:.1} %");
+}
+
+#[test]
 fn a_resume_whose_configuration_no_longer_fits_the_saved_network_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
@@ -255,6 +292,14 @@ fn a_resume_whose_configuration_no_longer_fits_the_saved_network_is_refused() {
         err.contains("resume.state")
             && err.contains("hint=planner")
             && err.contains("hint=nearest"),
+        "{err}"
+    );
+    // So is another kind of network.
+    std::fs::write(&config, text.replace("model = \"mlp\"", "model = \"cnn\"")).unwrap();
+    let err = crate::sweep_fails(&["train", "--resume", "--run-dir", path_str(&run)], 65);
+    assert!(
+        err.contains("an MLP of 64 hidden units")
+            && err.contains("a CNN of 16 filters and 64 hidden units"),
         "{err}"
     );
     // Nothing of the run was touched: the real configuration resumes.

@@ -13,7 +13,7 @@ use clap::Args;
 use serde::Serialize;
 use shared::env::{Env, OBS_LEN, View};
 use shared::generator::generate;
-use shared::model::PaperMlp;
+use shared::model::{Network, PaperMlp};
 use shared::{Action, SweepRng};
 use std::hint::black_box;
 use std::path::PathBuf;
@@ -85,7 +85,7 @@ fn env_steps_per_s(seconds: f64) -> f64 {
 fn update_us(seconds: f64) -> f64 {
     let replay = Replay::synthetic(10_000, 1);
     let paper = shared::model::ObsLayout::paper(View::Egocentric);
-    let mut dqn = Dqn::new(DqnConfig::default(), paper, &PaperMlp::init(1));
+    let mut dqn = Dqn::new(DqnConfig::default(), paper, &PaperMlp::init(1).into());
     let mut rng = SweepRng::new(2);
     let mut batch = Batch::default();
     replay.sample(64, &paper, &mut rng, &mut batch);
@@ -95,7 +95,7 @@ fn update_us(seconds: f64) -> f64 {
 }
 
 fn inference_us(seconds: f64, batch: usize) -> f64 {
-    let net = PaperMlp::init(3);
+    let net = Network::from(PaperMlp::init(3));
     let obs = crate::load::observations(4, batch);
     let x: Vec<f32> = obs
         .iter()
@@ -130,7 +130,7 @@ pub fn policy_server_for(
         .enable_all()
         .build()?;
     let served = Served {
-        net: PaperMlp::init_for(&layout, 1),
+        net: PaperMlp::init_for(&layout, 1).into(),
         layout,
         version: 1,
         source: "bench-suite".into(),

@@ -41,7 +41,12 @@ fn first_weights() -> Published {
     Published {
         version: 1,
         epsilon: 0.5,
-        weights: encode(&PaperMlp::init(1), ObsLayout::paper(View::Egocentric), 1).into(),
+        weights: encode(
+            &PaperMlp::init(1).into(),
+            ObsLayout::paper(View::Egocentric),
+            1,
+        )
+        .into(),
         run_over: false,
     }
 }

@@ -4,7 +4,7 @@
 
 use super::hub::Published;
 use crate::agent_spec::WEIGHTS_FILE;
-use shared::model::{ObsLayout, PaperMlp, decode};
+use shared::model::{Network, ObsLayout, PaperMlp, decode};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, SystemTime};
@@ -13,7 +13,7 @@ use tokio::sync::watch;
 /// A network ready to answer, with what it is.
 #[derive(Debug)]
 pub struct Served {
-    pub net: PaperMlp,
+    pub net: Network,
     pub layout: ObsLayout,
     pub version: u64,
     /// A checkpoint path, or "training".
@@ -115,7 +115,7 @@ pub fn watch_checkpoint(path: &Path, every: Duration) -> anyhow::Result<ServedRx
 /// decoded once, when it arrives.
 pub fn follow_training(mut published: watch::Receiver<Published>, layout: ObsLayout) -> ServedRx {
     let first = to_served(&published.borrow_and_update()).unwrap_or_else(|| Served {
-        net: PaperMlp::init_for(&layout, 0),
+        net: PaperMlp::init_for(&layout, 0).into(),
         layout,
         version: 0,
         source: "training".into(),
@@ -159,14 +159,14 @@ fn to_served(p: &Published) -> Option<Served> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use shared::model::{ObsLayout, encode};
+    use shared::model::{ObsLayout, PaperMlp, encode};
 
     fn write(path: &Path, seed: u64, version: u64) {
         let tmp = path.with_extension("tmp");
         std::fs::write(
             &tmp,
             encode(
-                &PaperMlp::init(seed),
+                &PaperMlp::init(seed).into(),
                 ObsLayout::paper(shared::View::Egocentric),
                 version,
             ),
@@ -191,7 +191,7 @@ mod tests {
         assert_eq!(rx.borrow().version, 10);
         write(&file, 2, 11);
         version_becomes(&mut rx, 11).await;
-        assert_eq!(rx.borrow().net, PaperMlp::init(2));
+        assert_eq!(rx.borrow().net, PaperMlp::init(2).into());
         // Half a file: the current weights stay.
         let good = std::fs::read(&file).unwrap();
         std::fs::write(&file, &good[..good.len() / 2]).unwrap();
@@ -208,7 +208,7 @@ mod tests {
         let allo = ObsLayout::paper(shared::View::Allocentric);
         let mut served = follow_training(rx, allo);
         assert_eq!(served.borrow().layout, allo);
-        let net = PaperMlp::init(5);
+        let net = Network::from(PaperMlp::init(5));
         tx.send_replace(Published {
             version: 7,
             epsilon: 0.5,

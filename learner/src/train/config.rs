@@ -6,6 +6,7 @@ use clap::Args;
 use serde::{Deserialize, Serialize};
 use shared::View;
 use shared::epsilon::Sinusoidal;
+use shared::model::ModelKind;
 use shared::observation::{Features, ObsLayout};
 use std::path::PathBuf;
 
@@ -69,11 +70,15 @@ pub struct TrainArgs {
     #[arg(long)]
     pub view: Option<View>,
     /// The whole observation layout: a view, then options joined by `+`
-    /// (split, frontier, bump, hint=nearest, hint=planner, mask), e.g.
-    /// `egocentric+split+hint=planner+mask` [paper: egocentric; hybrid:
-    /// egocentric+split+frontier+bump+hint=planner+mask].
+    /// (split, frontier, bump, hint=nearest, hint=planner, mask, coarse=1,
+    /// coarse=2), e.g. `egocentric+split+hint=planner+mask` [paper:
+    /// egocentric; hybrid: egocentric+split+frontier+bump+hint=planner+mask].
     #[arg(long, conflicts_with = "view")]
     pub observation: Option<ObsLayout>,
+    /// The network: mlp (the paper's) or cnn (two 3x3 convolutions over the
+    /// observation's 9x9 planes) [default: mlp].
+    #[arg(long)]
+    pub model: Option<ModelKind>,
     /// One environment, lock-step: the same seed gives bit-identical results.
     #[arg(long)]
     pub deterministic: bool,
@@ -127,6 +132,13 @@ pub struct TrainConfig {
     /// of 32 up to 256).
     #[serde(default = "paper_hidden")]
     pub hidden_units: usize,
+    /// The network: `mlp` (the paper's, any hidden size) or `cnn` (two 3x3
+    /// convolutions over the observation's 9x9 planes, then the hidden layer).
+    #[serde(default)]
+    pub model: ModelKind,
+    /// Filters of each of the CNN's convolutions (a multiple of 16, at most 64).
+    #[serde(default = "default_filters")]
+    pub filters: usize,
     pub max_steps: u32,
     pub replay_capacity: usize,
     /// Prioritized replay (`[prioritized] alpha, beta, initial`); absent:
@@ -174,6 +186,8 @@ impl TrainConfig {
             hint_bonus: 0.0,
             n_steps: 1,
             hidden_units: shared::model::HIDDEN,
+            model: ModelKind::PaperMlp,
+            filters: shared::model::FILTERS,
             max_steps: shared::env::DEFAULT_MAX_STEPS,
             replay_capacity: 500_000,
             prioritized: None,
@@ -271,11 +285,23 @@ impl TrainConfig {
         if let Some(p) = &self.prioritized {
             p.validate().map_err(ConfigError::Value)?;
         }
-        if !shared::model::PaperMlp::hidden_ok(self.hidden_units) {
-            return bad(format!(
-                "hidden_units must be a multiple of 32 from 32 to 256, not {}",
-                self.hidden_units
-            ));
+        match self.model {
+            ModelKind::PaperMlp if !shared::model::PaperMlp::hidden_ok(self.hidden_units) => {
+                return bad(format!(
+                    "hidden_units must be a multiple of 32 from 32 to 256, not {}",
+                    self.hidden_units
+                ));
+            }
+            ModelKind::Cnn
+                if !shared::model::SmallCnn::sizes_ok(self.filters, self.hidden_units) =>
+            {
+                return bad(format!(
+                    "model = \"cnn\" needs filters and hidden_units in multiples of 16, at \
+                     most 64 filters and 256 hidden units, not {} and {}",
+                    self.filters, self.hidden_units
+                ));
+            }
+            _ => {}
         }
         if self.hint_bonus > 0.0 && self.observation.hint == shared::observation::Hint::None {
             return bad("hint_bonus needs an observation with a search hint".into());
@@ -293,6 +319,10 @@ fn one_step() -> usize {
 
 fn paper_hidden() -> usize {
     shared::model::HIDDEN
+}
+
+fn default_filters() -> usize {
+    shared::model::FILTERS
 }
 
 /// Validation rooms of a run unless configured: enough to rank checkpoints
@@ -317,6 +347,8 @@ struct TrainFile {
     hint_bonus: Option<f32>,
     n_steps: Option<usize>,
     hidden_units: Option<usize>,
+    model: Option<ModelKind>,
+    filters: Option<usize>,
     max_steps: Option<u32>,
     replay_capacity: Option<usize>,
     prioritized: Option<crate::replay::Prioritized>,
@@ -353,6 +385,8 @@ impl TrainArgs {
                 hint_bonus,
                 n_steps,
                 hidden_units,
+                model,
+                filters,
                 max_steps,
                 replay_capacity,
                 batch_size,
@@ -390,6 +424,9 @@ impl TrainArgs {
         if let Some(l) = self.observation {
             c.view = l.view;
             c.observation = l.features;
+        }
+        if let Some(m) = self.model {
+            c.model = m;
         }
         if self.deterministic {
             c.deterministic = true;

@@ -36,7 +36,7 @@ use actor::{EpisodeReport, RolloutConfig, VecRollout};
 use anyhow::{Context, bail};
 use serde_json::json;
 use shared::SweepRng;
-use shared::model::{ObsLayout, PaperMlp, encode, to_safetensors};
+use shared::model::{ModelKind, Network, ObsLayout, encode, to_safetensors};
 use shared::rng::derive_seed;
 use std::collections::VecDeque;
 use std::io::Write;
@@ -52,7 +52,7 @@ pub const RESUME_FILE: &str = "resume.state";
 /// Writes a checkpoint directory: the network, its safetensors export, and a note.
 fn write_checkpoint(
     dir: &Path,
-    net: &PaperMlp,
+    net: &Network,
     layout: ObsLayout,
     version: u64,
     note: &serde_json::Value,
@@ -81,7 +81,7 @@ struct Run {
     replay: Replay,
     rollout: VecRollout,
     sampler: SweepRng,
-    published: PaperMlp,
+    published: Network,
     published_version: u64,
     counters: Counters,
     metrics: std::fs::File,
@@ -107,9 +107,11 @@ impl Run {
         std::fs::create_dir_all(dir.join("checkpoints"))
             .with_context(|| format!("{}: cannot create the run directory", dir.display()))?;
         write_atomic(&dir.join(CONFIG_FILE), toml::to_string(&config)?.as_bytes())?;
-        let init = PaperMlp::init_sized(
+        let init = Network::init(
+            config.model,
             &config.layout(),
             config.hidden_units,
+            config.filters,
             derive_seed(config.seed, &[0x006e_6574]),
         );
         let metrics = std::fs::File::create(dir.join(METRICS_FILE))
@@ -182,6 +184,26 @@ impl Run {
                     s.dqn.layout(),
                     config.layout()
                 ),
+            }
+            .into());
+        }
+        let saved = s.dqn.params();
+        let sizes = |kind: ModelKind, hidden: usize, filters: usize| match kind {
+            ModelKind::PaperMlp => format!("an MLP of {hidden} hidden units"),
+            ModelKind::Cnn => format!("a CNN of {filters} filters and {hidden} hidden units"),
+        };
+        let saved_filters = match &saved {
+            Network::Cnn(c) => c.filters,
+            Network::Mlp(_) => config.filters,
+        };
+        let (have, want) = (
+            sizes(saved.kind(), saved.hidden(), saved_filters),
+            sizes(config.model, config.hidden_units, config.filters),
+        );
+        if have != want {
+            return Err(StateError::Mismatch {
+                path: path.display().to_string(),
+                what: format!("its network is {have}, config.toml says {want}"),
             }
             .into());
         }
@@ -307,7 +329,7 @@ impl Run {
         Ok(())
     }
 
-    fn checkpoint(&self, name: &str, net: &PaperMlp) -> anyhow::Result<()> {
+    fn checkpoint(&self, name: &str, net: &Network) -> anyhow::Result<()> {
         let note = json!({
             "name": name,
             "episode": self.counters.episodes,
@@ -605,7 +627,7 @@ fn lock_step(
 
 /// What the learner publishes to the actor thread.
 struct Published {
-    net: Arc<PaperMlp>,
+    net: Arc<Network>,
     version: u64,
     epsilon: f64,
 }

@@ -6,7 +6,7 @@
 
 use crate::dqn::{Dqn, DqnConfig};
 use crate::replay::Replay;
-use shared::model::{PaperMlp, decode, encode};
+use shared::model::{Network, decode, encode};
 use shared::transition::{PACKED_SIZE, Transition};
 use thiserror::Error;
 
@@ -43,7 +43,7 @@ pub struct RunState {
     pub rollout_rng: Vec<u8>,
     pub rollout_episodes: Vec<u64>,
     pub dqn: Dqn,
-    pub published: PaperMlp,
+    pub published: Network,
     pub published_version: u64,
     pub replay: Replay,
 }
@@ -69,7 +69,7 @@ pub struct StateRef<'a> {
     pub rollout_rng: &'a [u8],
     pub rollout_episodes: &'a [u64],
     pub dqn: &'a Dqn,
-    pub published: &'a PaperMlp,
+    pub published: &'a Network,
     pub published_version: u64,
     pub replay: &'a Replay,
 }

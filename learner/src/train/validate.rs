@@ -4,7 +4,7 @@
 
 use actor::{EpisodeJob, run_pool};
 use shared::agents::DqnAgent;
-use shared::model::{ObsLayout, PaperMlp};
+use shared::model::{Network, ObsLayout};
 use shared::rng::derive_seed;
 use shared::room::Room;
 use std::sync::Arc;
@@ -58,7 +58,7 @@ impl Validation {
     }
 
     /// Greedy coverage and collisions of `net` on the validation rooms.
-    pub fn score(&self, net: &Arc<PaperMlp>, layout: ObsLayout, threads: usize) -> Score {
+    pub fn score(&self, net: &Arc<Network>, layout: ObsLayout, threads: usize) -> Score {
         let cancel = AtomicBool::new(false);
         let results = run_pool(
             &self.rooms,
@@ -101,7 +101,7 @@ mod tests {
         assert_ne!(a.rooms, c.rooms);
         // Not the training rooms' nor a plain generated:N@3 set.
         assert_ne!(a.rooms[0], shared::generator::generate(3, 0).room);
-        let net = Arc::new(PaperMlp::init(1));
+        let net = Arc::new(shared::model::PaperMlp::init(1).into());
         let s1 = a.score(&net, ObsLayout::paper(shared::View::Egocentric), 1);
         let s2 = a.score(&net, ObsLayout::paper(shared::View::Egocentric), 2);
         assert_eq!(s1, s2, "independent of threads");

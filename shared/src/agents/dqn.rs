@@ -2,14 +2,14 @@
 
 use super::{Agent, Percept};
 use crate::geometry::Action;
-use crate::model::{ACTIONS, PaperMlp};
+use crate::model::{ACTIONS, Network};
 use crate::observation::{ObsLayout, Observer, choose, forward_blocked};
 use crate::rng::SweepRng;
 use std::sync::Arc;
 
 #[derive(Debug, Clone)]
 pub struct DqnAgent {
-    net: Arc<PaperMlp>,
+    net: Arc<Network>,
     observer: Observer,
     epsilon: f64,
     rng: SweepRng,
@@ -18,7 +18,7 @@ pub struct DqnAgent {
 
 impl DqnAgent {
     /// Acts on `layout` observations; random with probability `epsilon`.
-    pub fn new(net: Arc<PaperMlp>, layout: ObsLayout, epsilon: f64) -> DqnAgent {
+    pub fn new(net: Arc<Network>, layout: ObsLayout, epsilon: f64) -> DqnAgent {
         DqnAgent {
             obs: vec![0.0; layout.inputs()],
             net,

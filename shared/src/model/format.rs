@@ -6,15 +6,17 @@
 //! |---|---|
 //! | 8 | magic `SWEEPNET` |
 //! | 4 | format version (1) |
-//! | 4 | model kind (1: the paper's MLP, N-H-3: N the layout's inputs, H the hidden units) |
+//! | 4 | model kind (1: the paper's MLP, N-H-3: N the layout's inputs, H the hidden units; 2: the small CNN, [`super::SmallCnn`]) |
 //! | 4 | observation layout (1: the paper's 9x9 egocentric + time; 2: allocentric; options in bits 8 and up, see [`ObsLayout::code`]) |
-//! | 4 | hidden units (0: the paper's 64) |
+//! | 4 | sizes: the MLP's hidden units (0: the paper's 64); the CNN's hidden units in the low 16 bits, its filters in the high 16 |
 //! | 8 | weights version (the learner's update count when they were published) |
 //! | 8 | parameter count N |
 //! | 4 N | parameters, f32, in the model's flat order |
 //! | 4 | CRC-32 (IEEE) of everything before it |
 
+use super::cnn::SmallCnn;
 use super::mlp::PaperMlp;
+use super::network::Network;
 pub use crate::observation::ObsLayout;
 use thiserror::Error;
 
@@ -22,9 +24,44 @@ pub const FORMAT_VERSION: u32 = 1;
 const MAGIC: &[u8; 8] = b"SWEEPNET";
 const HEADER_LEN: usize = 8 + 4 + 4 + 4 + 4 + 8 + 8;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// Which network a run trains: the paper's MLP (any hidden size) or the
+/// small CNN over the map channels.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize,
+)]
 pub enum ModelKind {
+    #[default]
+    #[serde(rename = "mlp")]
     PaperMlp = 1,
+    #[serde(rename = "cnn")]
+    Cnn = 2,
+}
+
+impl ModelKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            ModelKind::PaperMlp => "mlp",
+            ModelKind::Cnn => "cnn",
+        }
+    }
+}
+
+impl std::fmt::Display for ModelKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for ModelKind {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "mlp" => Ok(ModelKind::PaperMlp),
+            "cnn" => Ok(ModelKind::Cnn),
+            other => Err(format!("unknown model {other:?}: expected mlp or cnn")),
+        }
+    }
 }
 
 /// What the header says.
@@ -51,6 +88,10 @@ pub enum WeightsError {
     Layout(#[from] crate::observation::LayoutError),
     #[error("{0} hidden units: expected a multiple of 32, at most 256")]
     Hidden(u32),
+    #[error(
+        "CNN sizes {filters} filters, {hidden} hidden units: expected multiples of 16, up to 64 filters and 256 hidden units"
+    )]
+    CnnSizes { filters: u32, hidden: u32 },
     #[error("the model has {expected} parameters, the weights {got}")]
     ParamCount { expected: u64, got: u64 },
     #[error("corrupted weights: checksum {got:#010x}, expected {expected:#010x}")]
@@ -60,20 +101,20 @@ pub enum WeightsError {
 }
 
 /// Encodes `net` with its header.
-pub fn encode(net: &PaperMlp, layout: ObsLayout, version: u64) -> Vec<u8> {
+pub fn encode(net: &Network, layout: ObsLayout, version: u64) -> Vec<u8> {
     let params = net.to_flat();
     let mut out = Vec::with_capacity(HEADER_LEN + 4 * params.len() + 4);
     out.extend_from_slice(MAGIC);
     out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
-    out.extend_from_slice(&(ModelKind::PaperMlp as u32).to_le_bytes());
+    out.extend_from_slice(&(net.kind() as u32).to_le_bytes());
     out.extend_from_slice(&layout.code().to_le_bytes());
-    // 0 for the paper's 64, so that its files are what they always were.
-    let hidden = if net.hidden == super::mlp::HIDDEN {
-        0
-    } else {
-        net.hidden as u32
+    let sizes = match net {
+        // 0 for the paper's 64, so that its files are what they always were.
+        Network::Mlp(n) if n.hidden == super::mlp::HIDDEN => 0,
+        Network::Mlp(n) => n.hidden as u32,
+        Network::Cnn(n) => n.hidden as u32 | (n.filters as u32) << 16,
     };
-    out.extend_from_slice(&hidden.to_le_bytes());
+    out.extend_from_slice(&sizes.to_le_bytes());
     out.extend_from_slice(&version.to_le_bytes());
     out.extend_from_slice(&(params.len() as u64).to_le_bytes());
     for p in params {
@@ -93,7 +134,7 @@ fn u64_at(b: &[u8], at: usize) -> u64 {
 }
 
 /// Decodes weights, checking every field; never panics on bad input.
-pub fn decode(bytes: &[u8]) -> Result<(Header, PaperMlp), WeightsError> {
+pub fn decode(bytes: &[u8]) -> Result<(Header, Network), WeightsError> {
     if bytes.len() < 8 || &bytes[..8] != MAGIC {
         return Err(WeightsError::Magic);
     }
@@ -109,17 +150,31 @@ pub fn decode(bytes: &[u8]) -> Result<(Header, PaperMlp), WeightsError> {
     }
     let kind = match u32_at(bytes, 12) {
         1 => ModelKind::PaperMlp,
+        2 => ModelKind::Cnn,
         k => return Err(WeightsError::Kind(k)),
     };
     let layout = ObsLayout::from_code(u32_at(bytes, 16))?;
     let weights_version = u64_at(bytes, 24);
     let count = u64_at(bytes, 32);
-    let hidden = match u32_at(bytes, 20) {
-        0 => super::mlp::HIDDEN,
-        h if PaperMlp::hidden_ok(h as usize) => h as usize,
-        h => return Err(WeightsError::Hidden(h)),
+    let sizes = u32_at(bytes, 20);
+    let (hidden, filters) = match kind {
+        ModelKind::PaperMlp => match sizes {
+            0 => (super::mlp::HIDDEN, 0),
+            h if PaperMlp::hidden_ok(h as usize) => (h as usize, 0),
+            h => return Err(WeightsError::Hidden(h)),
+        },
+        ModelKind::Cnn => {
+            let (hidden, filters) = (sizes & 0xffff, sizes >> 16);
+            if !SmallCnn::sizes_ok(filters as usize, hidden as usize) {
+                return Err(WeightsError::CnnSizes { filters, hidden });
+            }
+            (hidden as usize, filters as usize)
+        }
     };
-    let params_len = PaperMlp::params_for(layout.inputs(), hidden);
+    let params_len = match kind {
+        ModelKind::PaperMlp => PaperMlp::params_for(layout.inputs(), hidden),
+        ModelKind::Cnn => SmallCnn::params_for(&layout, filters, hidden),
+    };
     let expected = params_len as u64;
     if count != expected {
         return Err(WeightsError::ParamCount {
@@ -150,7 +205,14 @@ pub fn decode(bytes: &[u8]) -> Result<(Header, PaperMlp), WeightsError> {
     if let Some(i) = params.iter().position(|p| !p.is_finite()) {
         return Err(WeightsError::NotFinite(i));
     }
-    let net = PaperMlp::from_flat(&layout, &params).expect("the count was checked");
+    let net = match kind {
+        ModelKind::PaperMlp => {
+            Network::Mlp(PaperMlp::from_flat(&layout, &params).expect("the count was checked"))
+        }
+        ModelKind::Cnn => Network::Cnn(
+            SmallCnn::from_flat(&layout, filters, hidden, &params).expect("the count was checked"),
+        ),
+    };
     Ok((
         Header {
             kind,
@@ -168,7 +230,7 @@ mod tests {
 
     #[test]
     fn round_trips_and_refuses_damage() {
-        let net = PaperMlp::init(1);
+        let net: Network = PaperMlp::init(1).into();
         let allo = ObsLayout::paper(crate::View::Allocentric);
         let bytes = encode(&net, allo, 42);
         let (h, back) = decode(&bytes).unwrap();
@@ -177,12 +239,12 @@ mod tests {
         assert_eq!(h.layout, allo);
         // A wider layout carries its own parameter count.
         let wide: ObsLayout = "egocentric+split+hint=nearest".parse().unwrap();
-        let net = PaperMlp::init_for(&wide, 2);
+        let net: Network = PaperMlp::init_for(&wide, 2).into();
         let (h, back) = decode(&encode(&net, wide, 3)).unwrap();
-        assert_eq!((h.layout, back.inputs), (wide, wide.inputs()));
+        assert_eq!((h.layout, back.inputs()), (wide, wide.inputs()));
         assert_eq!(back, net);
         // So does a larger network its hidden size.
-        let big = PaperMlp::init_sized(&wide, 128, 3);
+        let big: Network = PaperMlp::init_sized(&wide, 128, 3).into();
         let bytes = encode(&big, wide, 4);
         assert_eq!(decode(&bytes).unwrap().1, big);
         let mut odd = bytes.clone();
@@ -199,6 +261,34 @@ mod tests {
         let mut v2 = bytes.clone();
         v2[8] = 2;
         assert_eq!(decode(&v2), Err(WeightsError::Version(2)));
+    }
+
+    #[test]
+    fn a_cnn_round_trips_with_its_sizes() {
+        let layout: ObsLayout = "egocentric+split+coarse=2".parse().unwrap();
+        let net: Network = SmallCnn::init(&layout, 16, 48, 1).into();
+        let bytes = encode(&net, layout, 7);
+        let (h, back) = decode(&bytes).unwrap();
+        assert_eq!((h.kind, h.layout, h.version), (ModelKind::Cnn, layout, 7));
+        assert_eq!(back, net);
+        let mut odd = bytes.clone();
+        odd[22] = 80; // 80 filters
+        assert_eq!(
+            decode(&odd),
+            Err(WeightsError::CnnSizes {
+                filters: 80,
+                hidden: 48
+            })
+        );
+        let mut other = bytes.clone();
+        other[22] = 32; // another size: the count no longer fits
+        assert!(matches!(
+            decode(&other),
+            Err(WeightsError::ParamCount { .. })
+        ));
+        let mut kind = bytes;
+        kind[12] = 3;
+        assert_eq!(decode(&kind), Err(WeightsError::Kind(3)));
     }
 
     proptest! {

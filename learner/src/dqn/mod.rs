@@ -1,5 +1,6 @@
-//! The DQN update: the paper's network in burn, Huber loss on the taken
-//! action, Adam, a target network; Double and Dueling DQN as options.
+//! The DQN update: the network in burn (the paper's MLP or the small CNN),
+//! Huber loss on the taken action, Adam, a target network; Double and
+//! Dueling DQN as options.
 
 use crate::replay::Batch;
 use burn::module::{Module, Param};
@@ -9,9 +10,13 @@ use burn::store::ModuleRecord;
 use burn::tensor::activation::relu;
 use burn::tensor::{Bytes, Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
-use shared::model::{ACTIONS, ObsLayout, PaperMlp};
+use shared::model::{ACTIONS, Network, ObsLayout, PaperMlp};
 use shared::observation::choose;
 use thiserror::Error;
+
+mod cnn;
+
+use cnn::CnnNet;
 
 /// The paper's network as a burn module: 82 → 64 ReLU → 3.
 ///
@@ -22,18 +27,18 @@ use thiserror::Error;
 ///
 /// Dueling (Wang et al. 2016): the head has a fourth output, the state's
 /// value V, and Q = V + A - mean(A). That is still linear in the hidden
-/// layer, so [`QNet::params`] folds it into an ordinary 3-output head: actors,
-/// checkpoints and the target network never know the difference.
+/// layer, so [`Online::params`] folds it into an ordinary 3-output head:
+/// actors, checkpoints and the target network never know the difference.
 #[derive(Module, Debug)]
-pub struct QNet {
+pub struct MlpNet {
     l1: Linear,
     l2: Linear,
 }
 
-impl QNet {
+impl MlpNet {
     /// An untrained network for `layout`, to load a record into.
-    fn template(layout: &ObsLayout, hidden: usize, dueling: bool, device: &Device) -> QNet {
-        QNet {
+    fn template(layout: &ObsLayout, hidden: usize, dueling: bool, device: &Device) -> MlpNet {
+        MlpNet {
             l1: LinearConfig::new(layout.inputs() + 1, hidden)
                 .with_bias(false)
                 .init(device),
@@ -41,26 +46,14 @@ impl QNet {
         }
     }
 
-    /// The network computing exactly `p`'s Q-values; with `dueling`, V is
-    /// the mean of `p`'s head, A the head itself (so A - mean(A) + V = Q).
-    fn from_params(p: &PaperMlp, dueling: bool, device: &Device) -> QNet {
-        let (w2, b2) = if dueling {
-            let mut w = Vec::with_capacity(p.hidden * (ACTIONS + 1));
-            for row in p.w2.chunks_exact(ACTIONS) {
-                w.push(row.iter().sum::<f32>() / ACTIONS as f32);
-                w.extend_from_slice(row);
-            }
-            let mut b = vec![p.b2.iter().sum::<f32>() / ACTIONS as f32];
-            b.extend_from_slice(&p.b2);
-            (w, b)
-        } else {
-            (p.w2.clone(), p.b2.clone())
-        };
+    /// The network computing exactly `p`'s Q-values (see [`unfold_head`]).
+    fn from_params(p: &PaperMlp, dueling: bool, device: &Device) -> MlpNet {
+        let (w2, b2) = unfold_head(&p.w2, &p.b2, dueling);
         let outputs = head_outputs(dueling);
         let tensor = |v: Vec<f32>, shape: Vec<usize>| {
             Param::from_tensor(Tensor::from_data(TensorData::new(v, shape), device))
         };
-        QNet {
+        MlpNet {
             l1: Linear {
                 weight: tensor([&p.w1[..], &p.b1].concat(), vec![p.inputs + 1, p.hidden]),
                 bias: None,
@@ -89,16 +82,7 @@ impl QNet {
         match (l1, w2, b2) {
             (Ok(mut w1), Ok(w2), Some(Ok(b2))) => {
                 let b1 = w1.split_off(layout.inputs() * hidden);
-                let (w2, b2) = if b2.len() == ACTIONS {
-                    (w2, b2)
-                } else {
-                    (
-                        w2.chunks_exact(ACTIONS + 1)
-                            .flat_map(fold_dueling)
-                            .collect(),
-                        fold_dueling(&b2).to_vec(),
-                    )
-                };
+                let (w2, b2) = fold_head(w2, b2);
                 PaperMlp {
                     inputs: layout.inputs(),
                     exact: layout.exact_inputs(),
@@ -113,20 +97,93 @@ impl QNet {
         }
     }
 
+    /// The head's outputs of `x`, whose rows are observations followed by a 1.
+    fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        self.l2.forward(relu(self.l1.forward(x)))
+    }
+}
+
+/// The online network, of either kind (one per learner: its size is no matter).
+#[derive(Debug, Clone)]
+#[allow(clippy::large_enum_variant)]
+enum Online {
+    Mlp(MlpNet),
+    Cnn(CnnNet),
+}
+
+impl Online {
+    /// The network computing exactly `net`'s Q-values.
+    fn from_params(net: &Network, dueling: bool, device: &Device) -> Online {
+        match net {
+            Network::Mlp(p) => Online::Mlp(MlpNet::from_params(p, dueling, device)),
+            Network::Cnn(c) => Online::Cnn(CnnNet::from_params(c, dueling, device)),
+        }
+    }
+
+    fn params(&self, layout: &ObsLayout) -> Network {
+        match self {
+            Online::Mlp(m) => m.params(layout).into(),
+            Online::Cnn(c) => c.params(layout).into(),
+        }
+    }
+
     /// Q-values of `x`, whose rows are observations followed by a 1.
     fn forward(&self, x: Tensor<2>) -> Tensor<2> {
-        let y = self.l2.forward(relu(self.l1.forward(x)));
-        if y.dims()[1] == ACTIONS {
-            return y;
-        }
-        let v = y.clone().narrow(1, 0, 1);
-        let a = y.narrow(1, 1, ACTIONS);
-        a.clone() - a.mean_dim(1) + v
+        dueling_q(match self {
+            Online::Mlp(m) => m.forward(x),
+            Online::Cnn(c) => c.forward(x),
+        })
     }
+
+    fn record_bytes(&self) -> Result<Bytes, burn::store::RecordError> {
+        match self {
+            Online::Mlp(m) => m.clone().into_record().into_bytes(),
+            Online::Cnn(c) => c.clone().into_record().into_bytes(),
+        }
+    }
+}
+
+/// Q of a head's outputs: the outputs themselves, or with a dueling head
+/// (V, A...) V + A - mean(A).
+fn dueling_q(y: Tensor<2>) -> Tensor<2> {
+    if y.dims()[1] == ACTIONS {
+        return y;
+    }
+    let v = y.clone().narrow(1, 0, 1);
+    let a = y.narrow(1, 1, ACTIONS);
+    a.clone() - a.mean_dim(1) + v
 }
 
 fn head_outputs(dueling: bool) -> usize {
     if dueling { ACTIONS + 1 } else { ACTIONS }
+}
+
+/// A 3-output head (`hidden` rows of 3, then 3 biases) as the head to train:
+/// itself, or a dueling head whose V is the mean of the row and whose A is
+/// the row itself (so A - mean(A) + V = Q).
+fn unfold_head(w: &[f32], b: &[f32], dueling: bool) -> (Vec<f32>, Vec<f32>) {
+    if !dueling {
+        return (w.to_vec(), b.to_vec());
+    }
+    let mut wd = Vec::with_capacity(w.len() / ACTIONS * (ACTIONS + 1));
+    for row in w.chunks_exact(ACTIONS) {
+        wd.push(row.iter().sum::<f32>() / ACTIONS as f32);
+        wd.extend_from_slice(row);
+    }
+    let mut bd = vec![b.iter().sum::<f32>() / ACTIONS as f32];
+    bd.extend_from_slice(b);
+    (wd, bd)
+}
+
+/// A trained head as the 3-output head it computes.
+fn fold_head(w: Vec<f32>, b: Vec<f32>) -> (Vec<f32>, Vec<f32>) {
+    if b.len() == ACTIONS {
+        return (w, b);
+    }
+    (
+        w.chunks_exact(ACTIONS + 1).flat_map(fold_dueling).collect(),
+        fold_dueling(&b).to_vec(),
+    )
 }
 
 /// One row of a dueling head (V, A...) as the Q head it computes.
@@ -199,9 +256,9 @@ pub struct Dqn {
     config: DqnConfig,
     layout: ObsLayout,
     device: Device,
-    online: Option<QNet>,
+    online: Option<Online>,
     /// The target network, evaluated with the actors' kernel (no autodiff).
-    target: PaperMlp,
+    target: Network,
     optim: ModuleOptimizer,
     updates: u64,
     targets: Vec<f32>,
@@ -239,13 +296,17 @@ fn optimizer(config: &DqnConfig) -> ModuleOptimizer {
 
 impl Dqn {
     /// A learner for `layout` starting from `init` (online and target alike).
-    pub fn new(config: DqnConfig, layout: ObsLayout, init: &PaperMlp) -> Dqn {
-        assert_eq!(init.inputs, layout.inputs(), "the network fits the layout");
+    pub fn new(config: DqnConfig, layout: ObsLayout, init: &Network) -> Dqn {
+        assert_eq!(
+            init.inputs(),
+            layout.inputs(),
+            "the network fits the layout"
+        );
         let device = training_device();
         Dqn {
             config,
             layout,
-            online: Some(QNet::from_params(init, config.dueling, &device)),
+            online: Some(Online::from_params(init, config.dueling, &device)),
             target: init.clone(),
             optim: optimizer(&config),
             device,
@@ -272,14 +333,14 @@ impl Dqn {
         self.updates
     }
 
-    fn online(&self) -> &QNet {
+    fn online(&self) -> &Online {
         self.online
             .as_ref()
             .expect("the online network is always present between updates")
     }
 
     /// The online network's parameters, for actors and checkpoints.
-    pub fn params(&self) -> PaperMlp {
+    pub fn params(&self) -> Network {
         self.online().params(&self.layout)
     }
 
@@ -328,9 +389,18 @@ impl Dqn {
             .expect("Q-values are f32");
         let (loss_value, mean_q) = self.huber_gradient(batch, &q_values);
         let g = Tensor::<2>::from_data(TensorData::new(self.grad_q.clone(), [n, ACTIONS]), &dev);
-        let loss = (q * g).sum();
-        let grads = GradientsParams::from_grads(loss.backward(), &online);
-        self.online = Some(self.optim.step(c.learning_rate, online, grads));
+        let loss = (q * g).sum().backward();
+        let lr = c.learning_rate;
+        self.online = Some(match online {
+            Online::Mlp(m) => {
+                let grads = GradientsParams::from_grads(loss, &m);
+                Online::Mlp(self.optim.step(lr, m, grads))
+            }
+            Online::Cnn(m) => {
+                let grads = GradientsParams::from_grads(loss, &m);
+                Online::Cnn(self.optim.step(lr, m, grads))
+            }
+        });
         self.updates += 1;
         if self.updates.is_multiple_of(c.target_sync.max(1)) {
             self.target = self.params();
@@ -380,12 +450,7 @@ impl Dqn {
     /// parameter ids, which key the optimizer state), optimizer, target, count.
     pub fn save_state(&self) -> Result<Vec<u8>, DqnStateError> {
         let damaged = |e: burn::store::RecordError| DqnStateError::Damaged(e.to_string());
-        let online = self
-            .online()
-            .clone()
-            .into_record()
-            .into_bytes()
-            .map_err(damaged)?;
+        let online = self.online().record_bytes().map_err(damaged)?;
         let optim = self.optim.into_bytes().map_err(damaged)?;
         let target = shared::model::encode(&self.target, self.layout, 0);
         let mut out = Vec::new();
@@ -418,22 +483,50 @@ impl Dqn {
         let (header, target) =
             shared::model::decode(&parts[2]).map_err(|e| DqnStateError::Damaged(e.to_string()))?;
         let layout = header.layout;
-        let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(parts.remove(0)))
-            .map_err(|e| DqnStateError::Damaged(e.to_string()))?;
-        let online = QNet::template(&layout, target.hidden, config.dueling, &device)
-            .try_load_record(record)
-            .map_err(|e| DqnStateError::Damaged(e.to_string()))?;
-        let shapes = (online.l1.weight.val().dims(), online.l2.weight.val().dims());
-        let want = (
-            [layout.inputs() + 1, target.hidden],
-            [target.hidden, head_outputs(config.dueling)],
-        );
-        if shapes != want {
-            return Err(DqnStateError::Damaged(format!(
-                "its online network is {shapes:?}, the configuration's {want:?} (dqn.dueling \
+        let record = || {
+            ModuleRecord::from_bytes(Bytes::from_bytes_vec(parts[0].clone()))
+                .map_err(|e| DqnStateError::Damaged(e.to_string()))
+        };
+        let loaded = |e: burn::store::RecordError| {
+            DqnStateError::Damaged(format!("{e} (dqn.dueling or the layout changed?)"))
+        };
+        let mismatch = |got: String, want: String| {
+            DqnStateError::Damaged(format!(
+                "its online network is {got}, the configuration's {want} (dqn.dueling \
                  or the layout changed?)"
-            )));
-        }
+            ))
+        };
+        let hidden = target.hidden();
+        let head = [hidden, head_outputs(config.dueling)];
+        let online = match &target {
+            Network::Mlp(_) => {
+                let m = MlpNet::template(&layout, hidden, config.dueling, &device)
+                    .try_load_record(record()?)
+                    .map_err(loaded)?;
+                let shapes = (m.l1.weight.val().dims(), m.l2.weight.val().dims());
+                let want = ([layout.inputs() + 1, hidden], head);
+                if shapes != want {
+                    return Err(mismatch(format!("{shapes:?}"), format!("{want:?}")));
+                }
+                Online::Mlp(m)
+            }
+            Network::Cnn(t) => {
+                let m = CnnNet::template(&layout, t.filters, hidden, config.dueling, &device)
+                    .try_load_record(record()?)
+                    .map_err(loaded)?;
+                let shapes = m.shapes();
+                let want = (
+                    [t.filters, t.planes, 3, 3],
+                    [t.dense_inputs() + 1, hidden],
+                    head,
+                );
+                if shapes != want {
+                    return Err(mismatch(format!("{shapes:?}"), format!("{want:?}")));
+                }
+                Online::Cnn(m)
+            }
+        };
+        parts.remove(0);
         let optim = optimizer(&config)
             .from_bytes(Bytes::from_bytes_vec(parts.remove(0)))
             .map_err(|e| DqnStateError::Damaged(e.to_string()))?;
@@ -470,8 +563,12 @@ mod tests {
 
     /// Trains `dqn` on one batch `updates` times; the loss must halve.
     fn fits_one_batch(dqn: &mut Dqn, updates: usize) -> Batch {
+        fits_one_batch_of(dqn, &PAPER, updates)
+    }
+
+    fn fits_one_batch_of(dqn: &mut Dqn, layout: &ObsLayout, updates: usize) -> Batch {
         let mut batch = Batch::default();
-        replay().sample(64, &PAPER, &mut SweepRng::new(1), &mut batch);
+        replay().sample(64, layout, &mut SweepRng::new(1), &mut batch);
         let first = dqn.update(&batch);
         for _ in 0..updates {
             dqn.update(&batch);
@@ -488,7 +585,7 @@ mod tests {
 
     #[test]
     fn updates_reduce_the_loss_and_match_the_kernel() {
-        let init = PaperMlp::init(3);
+        let init: Network = PaperMlp::init(3).into();
         let mut dqn = Dqn::new(
             DqnConfig {
                 gamma: 0.0,
@@ -531,19 +628,25 @@ mod tests {
         let x = Tensor::<2>::from_data(TensorData::new(x, [n, INPUTS + 1]), &dev);
         let a = Tensor::<2, Int>::from_data(TensorData::new(batch.actions.clone(), [n, 1]), &dev);
         let y = Tensor::<2>::from_data(TensorData::new(y, [n, 1]), &dev);
-        let online = dqn.online.take().unwrap();
+        let Some(Online::Mlp(online)) = dqn.online.take() else {
+            panic!("an MLP")
+        };
         let q = online.forward(x).gather(1, a);
         let loss =
             HuberLossConfig::new(dqn.config.huber_delta)
                 .init()
                 .forward(q, y, Reduction::Mean);
         let grads = GradientsParams::from_grads(loss.backward(), &online);
-        dqn.online = Some(dqn.optim.step(dqn.config.learning_rate, online, grads));
+        dqn.online = Some(Online::Mlp(dqn.optim.step(
+            dqn.config.learning_rate,
+            online,
+            grads,
+        )));
     }
 
     #[test]
     fn the_hand_made_loss_gradient_is_burns_huber_gradient() {
-        let init = PaperMlp::init(6);
+        let init: Network = PaperMlp::init(6).into();
         // A large learning rate and small δ, so both Huber branches matter
         // and any gradient difference shows in the parameters.
         let config = DqnConfig {
@@ -580,7 +683,7 @@ mod tests {
 
     #[test]
     fn a_dueling_network_starts_as_its_init_learns_and_folds_for_actors() {
-        let init = PaperMlp::init(3);
+        let init: Network = PaperMlp::init(3).into();
         let config = DqnConfig {
             gamma: 0.0,
             learning_rate: 1e-3,
@@ -620,7 +723,7 @@ mod tests {
 
     #[test]
     fn a_larger_network_trains_matches_the_kernel_and_resumes() {
-        let init = PaperMlp::init_sized(&PAPER, 128, 5);
+        let init: Network = PaperMlp::init_sized(&PAPER, 128, 5).into();
         let config = DqnConfig {
             gamma: 0.0,
             learning_rate: 1e-3,
@@ -630,14 +733,14 @@ mod tests {
         assert_eq!(dqn.params(), init);
         fits_one_batch(&mut dqn, 200);
         let net = dqn.params();
-        assert_eq!(net.hidden, 128);
+        assert_eq!(net.hidden(), 128);
         let state = dqn.save_state().unwrap();
         assert_eq!(Dqn::load_state(config, &state).unwrap().params(), net);
     }
 
     #[test]
     fn saved_state_continues_exactly() {
-        let init = PaperMlp::init(4);
+        let init: Network = PaperMlp::init(4).into();
         let config = DqnConfig {
             target_sync: 3,
             double: true,
@@ -661,5 +764,73 @@ mod tests {
         assert_eq!(a.params(), b.params());
         assert_eq!(a.updates(), b.updates());
         assert!(Dqn::load_state(config, &state[..state.len() / 2]).is_err());
+    }
+
+    /// burn's Q-values of the first observation of `batch`, beside the kernel's.
+    fn both_q(dqn: &Dqn, batch: &Batch) -> ([f32; ACTIONS], Vec<f32>) {
+        let inputs = dqn.layout.inputs();
+        let mut x = Vec::new();
+        augmented(&batch.obs[..inputs], inputs, &mut x);
+        let x = Tensor::<2>::from_data(TensorData::new(x, [1, inputs + 1]), &dqn.device);
+        let burn_q = dqn
+            .online()
+            .forward(x)
+            .into_data()
+            .try_into_vec::<f32>()
+            .unwrap();
+        (dqn.params().q_values(&batch.obs[..inputs]), burn_q)
+    }
+
+    #[test]
+    fn a_cnn_starts_as_its_init_learns_matches_the_kernel_and_resumes() {
+        let layout: ObsLayout = "egocentric+split+frontier+bump+coarse=1".parse().unwrap();
+        for dueling in [false, true] {
+            let init: Network = shared::model::SmallCnn::init(&layout, 16, 32, 3).into();
+            let config = DqnConfig {
+                gamma: 0.0,
+                learning_rate: 1e-3,
+                dueling,
+                target_sync: 7,
+                ..DqnConfig::default()
+            };
+            let mut dqn = Dqn::new(config, layout, &init);
+            let start = dqn.params();
+            let worst = start
+                .to_flat()
+                .iter()
+                .zip(init.to_flat())
+                .map(|(a, b)| (a - b).abs())
+                .fold(0f32, f32::max);
+            assert!(worst < 1e-5, "burn holds the initial CNN: {worst}");
+            let batch = fits_one_batch_of(&mut dqn, &layout, 150);
+            let (q, burn_q) = both_q(&dqn, &batch);
+            for (a, b) in q.iter().zip(&burn_q) {
+                assert!(
+                    (a - b).abs() < 1e-4,
+                    "dueling {dueling}: {q:?} vs {burn_q:?}"
+                );
+            }
+            let net = dqn.params();
+            assert_eq!(net.kind(), shared::model::ModelKind::Cnn);
+            // Resumed, it continues exactly as the uninterrupted one.
+            let state = dqn.save_state().unwrap();
+            let mut back = Dqn::load_state(config, &state).unwrap();
+            assert_eq!(back.params(), net);
+            let mut rng = SweepRng::new(5);
+            let mut other = Batch::default();
+            for _ in 0..3 {
+                replay().sample(32, &layout, &mut rng, &mut other);
+                dqn.update(&other);
+                back.update(&other);
+            }
+            assert_eq!(back.params(), dqn.params());
+            // Under the other head it is refused by name, not misread.
+            let flipped = DqnConfig {
+                dueling: !dueling,
+                ..config
+            };
+            let err = Dqn::load_state(flipped, &state).unwrap_err().to_string();
+            assert!(err.contains("dueling"), "{err}");
+        }
     }
 }

@@ -1,0 +1,98 @@
+//! Either network kind behind one type: what actors, evaluation and the
+//! policy service run, whichever kind a run trained.
+
+use super::cnn::SmallCnn;
+use super::format::ModelKind;
+use super::mlp::{ACTIONS, PaperMlp};
+use crate::observation::ObsLayout;
+
+/// A Q-network's parameters and its inference kernel.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Network {
+    Mlp(PaperMlp),
+    Cnn(SmallCnn),
+}
+
+impl From<PaperMlp> for Network {
+    fn from(n: PaperMlp) -> Network {
+        Network::Mlp(n)
+    }
+}
+
+impl From<SmallCnn> for Network {
+    fn from(n: SmallCnn) -> Network {
+        Network::Cnn(n)
+    }
+}
+
+impl Network {
+    /// An initialised network of `kind` for `layout`, from `seed`; `filters`
+    /// matters only to the CNN.
+    pub fn init(
+        kind: ModelKind,
+        layout: &ObsLayout,
+        hidden: usize,
+        filters: usize,
+        seed: u64,
+    ) -> Network {
+        match kind {
+            ModelKind::PaperMlp => PaperMlp::init_sized(layout, hidden, seed).into(),
+            ModelKind::Cnn => SmallCnn::init(layout, filters, hidden, seed).into(),
+        }
+    }
+
+    pub fn kind(&self) -> ModelKind {
+        match self {
+            Network::Mlp(_) => ModelKind::PaperMlp,
+            Network::Cnn(_) => ModelKind::Cnn,
+        }
+    }
+
+    /// Inputs: the layout's flat length.
+    pub fn inputs(&self) -> usize {
+        match self {
+            Network::Mlp(n) => n.inputs,
+            Network::Cnn(n) => n.inputs,
+        }
+    }
+
+    pub fn hidden(&self) -> usize {
+        match self {
+            Network::Mlp(n) => n.hidden,
+            Network::Cnn(n) => n.hidden,
+        }
+    }
+
+    /// All parameters in the kind's flat order.
+    pub fn to_flat(&self) -> Vec<f32> {
+        match self {
+            Network::Mlp(n) => n.to_flat(),
+            Network::Cnn(n) => n.to_flat(),
+        }
+    }
+
+    /// Q-values of `obs.len() / inputs` observations into `out` (3 per row);
+    /// a batch gives the bits of one observation at a time on every machine.
+    pub fn q_batch(&self, obs: &[f32], out: &mut [f32]) {
+        match self {
+            Network::Mlp(n) => n.q_batch(obs, out),
+            Network::Cnn(n) => n.q_batch(obs, out),
+        }
+    }
+
+    /// Q-values of one observation.
+    pub fn q_values(&self, obs: &[f32]) -> [f32; ACTIONS] {
+        match self {
+            Network::Mlp(n) => n.q_values(obs),
+            Network::Cnn(n) => n.q_values(obs),
+        }
+    }
+
+    /// The MLP, if this is one.
+    pub fn as_mlp(&self) -> Option<&PaperMlp> {
+        match self {
+            Network::Mlp(n) => Some(n),
+            Network::Cnn(_) => None,
+        }
+    }
+}
