@@ -488,7 +488,9 @@ impl Dqn {
                 .map_err(|e| DqnStateError::Damaged(e.to_string()))
         };
         let loaded = |e: burn::store::RecordError| {
-            DqnStateError::Damaged(format!("{e} (dqn.dueling or the layout changed?)"))
+            DqnStateError::Damaged(format!(
+                "{e} (dqn.dueling, the model or the layout changed?)"
+            ))
         };
         let mismatch = |got: String, want: String| {
             DqnStateError::Damaged(format!(

@@ -230,7 +230,11 @@ impl Policy for PolicyService {
         let served = self.served.borrow().clone();
         let open = self.limits.max_sessions - self.sessions.available_permits();
         Ok(Response::new(v1::InfoResponse {
-            model: "paper-mlp".into(),
+            model: match served.net.kind() {
+                shared::model::ModelKind::PaperMlp => "paper-mlp",
+                shared::model::ModelKind::Cnn => "cnn",
+            }
+            .into(),
             view: served.layout.name(),
             weights_version: served.version,
             source: served.source.clone(),

@@ -68,7 +68,6 @@ pub fn planes(layout: &ObsLayout) -> usize {
 }
 
 impl SmallCnn {
-    /// Whether the kernel runs these sizes.
     /// Whether the kernel runs these sizes: multiples of [`LANES`], so that
     /// every row it adds is whole vectors.
     pub const fn sizes_ok(filters: usize, hidden: usize) -> bool {
@@ -216,9 +215,10 @@ impl SmallCnn {
 
     /// Q-values of `obs.len() / self.inputs` observations into `out` (3 per row).
     ///
-    /// Plain Rust in a fixed order of fused multiply-adds (`mul_add`
-    /// rounds once on every machine, and Rust never reorders float
-    /// arithmetic), so every machine gets the same bits; each observation is
+    /// Plain Rust in a fixed order of operations: the layers' fused
+    /// multiply-adds (`mul_add` rounds once on every machine) and the head's
+    /// multiplications and additions (which Rust never fuses or reorders),
+    /// so every machine gets the same bits; each observation is
     /// computed on its own, so a batch gives the bits of one observation at
     /// a time.
     ///
