@@ -247,6 +247,8 @@ impl SmallCnn {
     fn q_batch_portable(&self, obs: &[f32], out: &mut [f32]) {
         let (p, f) = (self.planes, self.filters);
         let mut patches = vec![0f32; WINDOW_CELLS * TAPS * p.max(f)];
+        // Images with their zero border, written inside the border only.
+        let mut padded = vec![0f32; PADDED * p.max(f)];
         let mut a1 = vec![0f32; WINDOW_CELLS * f];
         let mut a2 = vec![0f32; CELLS2 * f];
         let mut dense = vec![0f32; self.dense_inputs()];
@@ -258,12 +260,24 @@ impl SmallCnn {
             // conv1 as a product: a row of 9 P values around each pixel.
             let k1 = p * TAPS;
             let patches1 = &mut patches[..WINDOW_CELLS * k1];
-            im2col(|c, i| x[c * WINDOW_CELLS + i], p, 1, WINDOW, patches1);
+            for (c, plane) in x[..p * WINDOW_CELLS].chunks_exact(WINDOW_CELLS).enumerate() {
+                for (y, line) in plane.chunks_exact(WINDOW).enumerate() {
+                    let at = c * PADDED + (y + 1) * (WINDOW + 2) + 1;
+                    padded[at..at + WINDOW].copy_from_slice(line);
+                }
+            }
+            im2col(&padded, p, 1, WINDOW, patches1);
             gemm::<3, 1>(patches1, k1, &self.cw1, &self.cb1, &mut a1);
             relu(&mut a1);
             let k2 = f * TAPS;
             let patches2 = &mut patches[..CELLS2 * k2];
-            im2col(|c, i| a1[i * f + c], f, 2, SIDE2, patches2);
+            for (i, px) in a1.chunks_exact(f).enumerate() {
+                let at = (i / WINDOW + 1) * (WINDOW + 2) + i % WINDOW + 1;
+                for (c, &v) in px.iter().enumerate() {
+                    padded[c * PADDED + at] = v;
+                }
+            }
+            im2col(&padded, f, 2, SIDE2, patches2);
             gemm::<3, 1>(patches2, k2, &self.cw2, &self.cb2, &mut a2);
             relu(&mut a2);
             // PyTorch's flatten of [F, 5, 5]: filter-major.
@@ -296,37 +310,26 @@ fn relu(v: &mut [f32]) {
     }
 }
 
-/// The 3x3 patches of a 9x9 image with `channels` channels (`at(c, cell)`)
-/// around every output pixel of a `stride` convolution with zero padding 1,
-/// `side` pixels a side: row `o`, column `c * 9 + ky * 3 + kx`, as the
-/// weights are laid out.
+/// A 9x9 image with zero padding 1: 11x11.
+const PADDED: usize = (WINDOW + 2) * (WINDOW + 2);
+
+/// The 3x3 patches of a zero-padded image with `channels` channels
+/// (`padded`, channel-major, 11x11 each) around every output pixel of a
+/// `stride` convolution, `side` pixels a side: row `o`, column
+/// `c * 9 + ky * 3 + kx`, as the weights are laid out.
 #[inline(always)]
-fn im2col(
-    at: impl Fn(usize, usize) -> f32,
-    channels: usize,
-    stride: usize,
-    side: usize,
-    out: &mut [f32],
-) {
+fn im2col(padded: &[f32], channels: usize, stride: usize, side: usize, out: &mut [f32]) {
     let k = channels * TAPS;
+    let pw = WINDOW + 2;
     for (o, row) in out.chunks_exact_mut(k).enumerate().take(side * side) {
         let (oy, ox) = (o / side, o % side);
-        for ky in 0..3 {
-            let iy = (stride * oy + ky).checked_sub(1).filter(|&i| i < WINDOW);
-            for kx in 0..3 {
-                let ix = (stride * ox + kx).checked_sub(1).filter(|&i| i < WINDOW);
-                let tap = ky * 3 + kx;
-                match (iy, ix) {
-                    (Some(iy), Some(ix)) => {
-                        for c in 0..channels {
-                            row[c * TAPS + tap] = at(c, iy * WINDOW + ix);
-                        }
-                    }
-                    _ => {
-                        for c in 0..channels {
-                            row[c * TAPS + tap] = 0.0;
-                        }
-                    }
+        let (row, _) = row.as_chunks_mut::<TAPS>();
+        for (c, taps) in row.iter_mut().enumerate() {
+            let base = c * PADDED + stride * oy * pw + stride * ox;
+            let image = &padded[base..base + 2 * pw + 3];
+            for ky in 0..3 {
+                for kx in 0..3 {
+                    taps[ky * 3 + kx] = image[ky * pw + kx];
                 }
             }
         }
@@ -360,12 +363,12 @@ fn gemm<const R: usize, const B: usize>(
                     .expect("a whole block")
             });
             let mut acc = [bias; R];
-            for (i, wrow) in w.chunks_exact(n).enumerate() {
-                let wv: [&[f32; LANES]; B] = std::array::from_fn(|j| {
-                    wrow[lo + j * LANES..][..LANES]
-                        .try_into()
-                        .expect("a whole block")
-                });
+            // The weights' block column, whole vectors a row.
+            let (rows_w, _) = w.as_chunks::<LANES>();
+            let stride = n / LANES;
+            for i in 0..k {
+                let wv: [&[f32; LANES]; B] =
+                    std::array::from_fn(|j| &rows_w[i * stride + lo / LANES + j]);
                 for (a, xt) in acc.iter_mut().zip(&xs) {
                     let v = xt[i];
                     for (aj, wj) in a.iter_mut().zip(&wv) {
