@@ -669,16 +669,8 @@ mod tests {
             reference_update(&mut theirs, &batch);
         }
         let (a, b) = (ours.params().to_flat(), theirs.params().to_flat());
-        let worst = a
-            .iter()
-            .zip(&b)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0f32, f32::max);
-        let moved = a
-            .iter()
-            .zip(init.to_flat())
-            .map(|(x, y)| (x - y).abs())
-            .fold(0f32, f32::max);
+        let worst = worst_difference(&a, &b);
+        let moved = worst_difference(&a, &init.to_flat());
         assert!(moved > 0.05, "the networks should move: {moved}");
         assert!(worst < 1e-5, "parameters differ by up to {worst}");
     }
@@ -694,26 +686,12 @@ mod tests {
         };
         let mut dqn = Dqn::new(config, PAPER, &init);
         let start = dqn.params();
-        let worst = start
-            .to_flat()
-            .iter()
-            .zip(init.to_flat())
-            .map(|(a, b)| (a - b).abs())
-            .fold(0f32, f32::max);
+        let worst = worst_difference(&start.to_flat(), &init.to_flat());
         assert!(worst < 1e-5, "the folded head is the initial one: {worst}");
         let batch = fits_one_batch(&mut dqn, 300);
         // The folded network (what actors run) gives burn's Q-values.
         let net = dqn.params();
-        let mut x = Vec::new();
-        augmented(&batch.obs[..INPUTS], INPUTS, &mut x);
-        let x = Tensor::<2>::from_data(TensorData::new(x, [1, INPUTS + 1]), &dqn.device);
-        let burn_q = dqn
-            .online()
-            .forward(x)
-            .into_data()
-            .try_into_vec::<f32>()
-            .unwrap();
-        let q = net.q_values(&batch.obs[..INPUTS]);
+        let (q, burn_q) = both_q(&dqn, &batch);
         for (a, b) in q.iter().zip(&burn_q) {
             assert!((a - b).abs() < 1e-4, "{q:?} vs {burn_q:?}");
         }
@@ -768,7 +746,15 @@ mod tests {
         assert!(Dqn::load_state(config, &state[..state.len() / 2]).is_err());
     }
 
-    /// burn's Q-values of the first observation of `batch`, beside the kernel's.
+    /// The largest elementwise difference of two parameter vectors.
+    fn worst_difference(a: &[f32], b: &[f32]) -> f32 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max)
+    }
+
+    /// The kernel's Q-values of the first observation of `batch`, and burn's.
     fn both_q(dqn: &Dqn, batch: &Batch) -> ([f32; ACTIONS], Vec<f32>) {
         let inputs = dqn.layout.inputs();
         let mut x = Vec::new();
@@ -797,12 +783,7 @@ mod tests {
             };
             let mut dqn = Dqn::new(config, layout, &init);
             let start = dqn.params();
-            let worst = start
-                .to_flat()
-                .iter()
-                .zip(init.to_flat())
-                .map(|(a, b)| (a - b).abs())
-                .fold(0f32, f32::max);
+            let worst = worst_difference(&start.to_flat(), &init.to_flat());
             assert!(worst < 1e-5, "burn holds the initial CNN: {worst}");
             let batch = fits_one_batch_of(&mut dqn, &layout, 150);
             let (q, burn_q) = both_q(&dqn, &batch);
