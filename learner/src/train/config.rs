@@ -508,6 +508,30 @@ mod tests {
         );
     }
 
+    /// The shipped 3-step paper configuration changes the paper preset in
+    /// that one field.
+    #[test]
+    fn the_shipped_three_step_paper_configuration_resolves() {
+        let c = TrainArgs {
+            preset: "paper".into(),
+            config: Some(
+                std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                    .join("../deploy/train/paper-nstep3.toml"),
+            ),
+            ..TrainArgs::default()
+        }
+        .resolve()
+        .unwrap();
+        let paper = TrainArgs {
+            preset: "paper".into(),
+            ..TrainArgs::default()
+        }
+        .resolve()
+        .unwrap();
+        assert_eq!(c.n_steps, 3);
+        assert_eq!(TrainConfig { n_steps: 1, ..c }, paper);
+    }
+
     #[test]
     fn the_hybrid_preset_is_lock_step_unless_actors_are_asked_for() {
         let hybrid = |actors, transport| {
