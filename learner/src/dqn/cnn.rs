@@ -2,17 +2,14 @@
 //! same trick as the MLP: the hidden layer's bias is the last row of its
 //! weights, fed by the constant 1 at the end of each observation row.
 
-use super::{fold_head, head_outputs, unfold_head};
+use super::{bias_as_row, head, head_outputs, head_params, row_as_bias, tensor, values};
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Linear, LinearConfig, PaddingConfig2d};
 use burn::tensor::activation::relu;
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Device, Tensor};
 use shared::env::{WINDOW, WINDOW_CELLS};
-use shared::model::{ObsLayout, SmallCnn, planes};
-
-/// The second convolution's output side.
-const SIDE2: usize = WINDOW.div_ceil(2);
+use shared::model::{ObsLayout, SIDE2, SmallCnn, planes};
 
 #[derive(Module, Debug)]
 pub struct CnnNet {
@@ -20,16 +17,6 @@ pub struct CnnNet {
     c2: Conv2d,
     l3: Linear,
     l4: Linear,
-}
-
-fn tensor<const D: usize>(v: Vec<f32>, shape: [usize; D], device: &Device) -> Param<Tensor<D>> {
-    Param::from_tensor(Tensor::from_data(TensorData::new(v, shape), device))
-}
-
-fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data()
-        .try_into_vec::<f32>()
-        .expect("the network's parameters are f32 tensors")
 }
 
 fn conv(weight: Param<Tensor<4>>, bias: Param<Tensor<1>>, stride: usize) -> Conv2d {
@@ -53,8 +40,7 @@ impl CnnNet {
         dueling: bool,
         device: &Device,
     ) -> CnnNet {
-        let p = planes(layout);
-        let dense = SIDE2 * SIDE2 * filters + layout.inputs() - p * WINDOW_CELLS;
+        let dense = SmallCnn::dense_inputs_for(layout, filters);
         let conv = |cin: usize, stride: usize| {
             Conv2dConfig::new([cin, filters], [3, 3])
                 .with_stride([stride; 2])
@@ -62,7 +48,7 @@ impl CnnNet {
                 .init(device)
         };
         CnnNet {
-            c1: conv(p, 1),
+            c1: conv(planes(layout), 1),
             c2: conv(filters, 2),
             l3: LinearConfig::new(dense + 1, hidden)
                 .with_bias(false)
@@ -73,9 +59,7 @@ impl CnnNet {
 
     /// The network computing exactly `n`'s Q-values (see [`unfold_head`]).
     pub fn from_params(n: &SmallCnn, dueling: bool, device: &Device) -> CnnNet {
-        let (p, f, h) = (n.planes, n.filters, n.hidden);
-        let (w4, b4) = unfold_head(&n.w4, &n.b4, dueling);
-        let outputs = head_outputs(dueling);
+        let (p, f) = (n.planes, n.filters);
         CnnNet {
             c1: conv(
                 tensor(SmallCnn::conv_oihw(&n.cw1, p, f), [f, p, 3, 3], device),
@@ -87,37 +71,22 @@ impl CnnNet {
                 tensor(n.cb2.clone(), [f], device),
                 2,
             ),
-            l3: Linear {
-                weight: tensor(
-                    [&n.w3[..], &n.b3].concat(),
-                    [n.dense_inputs() + 1, h],
-                    device,
-                ),
-                bias: None,
-            },
-            l4: Linear {
-                weight: tensor(w4, [h, outputs], device),
-                bias: Some(tensor(b4, [outputs], device)),
-            },
+            l3: bias_as_row(&n.w3, &n.b3, device),
+            l4: head(&n.w4, &n.b4, dueling, device),
         }
     }
 
     pub fn params(&self, layout: &ObsLayout) -> SmallCnn {
         let [f, p, _, _] = self.c1.weight.val().dims();
-        let hidden = self.l3.weight.val().dims()[1];
         let bias =
             |c: &Conv2d| values(c.bias.as_ref().expect("the convolutions have biases").val());
-        let mut w3 = values(self.l3.weight.val());
-        let b3 = w3.split_off(w3.len() - hidden);
-        let (w4, b4) = fold_head(
-            values(self.l4.weight.val()),
-            values(self.l4.bias.as_ref().expect("the head has a bias").val()),
-        );
+        let (w3, b3) = row_as_bias(&self.l3);
+        let (w4, b4) = head_params(&self.l4);
         SmallCnn {
             inputs: layout.inputs(),
             planes: p,
             filters: f,
-            hidden,
+            hidden: b3.len(),
             cw1: SmallCnn::conv_from_oihw(&values(self.c1.weight.val()), p, f),
             cb1: bias(&self.c1),
             cw2: SmallCnn::conv_from_oihw(&values(self.c2.weight.val()), f, f),

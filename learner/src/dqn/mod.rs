@@ -46,54 +46,25 @@ impl MlpNet {
         }
     }
 
-    /// The network computing exactly `p`'s Q-values (see [`unfold_head`]).
+    /// The network computing exactly `p`'s Q-values.
     fn from_params(p: &PaperMlp, dueling: bool, device: &Device) -> MlpNet {
-        let (w2, b2) = unfold_head(&p.w2, &p.b2, dueling);
-        let outputs = head_outputs(dueling);
-        let tensor = |v: Vec<f32>, shape: Vec<usize>| {
-            Param::from_tensor(Tensor::from_data(TensorData::new(v, shape), device))
-        };
         MlpNet {
-            l1: Linear {
-                weight: tensor([&p.w1[..], &p.b1].concat(), vec![p.inputs + 1, p.hidden]),
-                bias: None,
-            },
-            l2: Linear {
-                weight: tensor(w2, vec![p.hidden, outputs]),
-                bias: Some(Param::from_tensor(Tensor::from_data(
-                    TensorData::new(b2, [outputs]),
-                    device,
-                ))),
-            },
+            l1: bias_as_row(&p.w1, &p.b1, device),
+            l2: head(&p.w2, &p.b2, dueling, device),
         }
     }
 
     fn params(&self, layout: &ObsLayout) -> PaperMlp {
-        let hidden = self.l1.weight.val().dims()[1];
-        let values = |t: Tensor<2>| t.into_data().try_into_vec::<f32>();
-        let (l1, w2, b2) = (
-            values(self.l1.weight.val()),
-            values(self.l2.weight.val()),
-            self.l2
-                .bias
-                .as_ref()
-                .map(|b| b.val().into_data().try_into_vec::<f32>()),
-        );
-        match (l1, w2, b2) {
-            (Ok(mut w1), Ok(w2), Some(Ok(b2))) => {
-                let b1 = w1.split_off(layout.inputs() * hidden);
-                let (w2, b2) = fold_head(w2, b2);
-                PaperMlp {
-                    inputs: layout.inputs(),
-                    exact: layout.exact_inputs(),
-                    hidden,
-                    w1,
-                    b1,
-                    w2,
-                    b2,
-                }
-            }
-            _ => unreachable!("the network's parameters are f32 tensors"),
+        let (w1, b1) = row_as_bias(&self.l1);
+        let (w2, b2) = head_params(&self.l2);
+        PaperMlp {
+            inputs: layout.inputs(),
+            exact: layout.exact_inputs(),
+            hidden: b1.len(),
+            w1,
+            b1,
+            w2,
+            b2,
         }
     }
 
@@ -156,6 +127,52 @@ fn dueling_q(y: Tensor<2>) -> Tensor<2> {
 
 fn head_outputs(dueling: bool) -> usize {
     if dueling { ACTIONS + 1 } else { ACTIONS }
+}
+
+fn tensor<const D: usize>(v: Vec<f32>, shape: [usize; D], device: &Device) -> Param<Tensor<D>> {
+    Param::from_tensor(Tensor::from_data(TensorData::new(v, shape), device))
+}
+
+fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data()
+        .try_into_vec::<f32>()
+        .expect("the network's parameters are f32 tensors")
+}
+
+/// A hidden layer (input-major weights `w`, biases `b`) whose bias is the
+/// last row of its weights, fed by the constant 1 at the end of each row.
+fn bias_as_row(w: &[f32], b: &[f32], device: &Device) -> Linear {
+    Linear {
+        weight: tensor([w, b].concat(), [w.len() / b.len() + 1, b.len()], device),
+        bias: None,
+    }
+}
+
+/// The weights and biases of a [`bias_as_row`] layer.
+fn row_as_bias(l: &Linear) -> (Vec<f32>, Vec<f32>) {
+    let outputs = l.weight.val().dims()[1];
+    let mut w = values(l.weight.val());
+    let b = w.split_off(w.len() - outputs);
+    (w, b)
+}
+
+/// The head computing exactly the 3-output head `w`, `b` (see [`unfold_head`]).
+fn head(w: &[f32], b: &[f32], dueling: bool, device: &Device) -> Linear {
+    let (w, b) = unfold_head(w, b, dueling);
+    let outputs = head_outputs(dueling);
+    let rows = w.len() / outputs;
+    Linear {
+        weight: tensor(w, [rows, outputs], device),
+        bias: Some(tensor(b, [outputs], device)),
+    }
+}
+
+/// A trained head's parameters as the 3-output head it computes.
+fn head_params(l: &Linear) -> (Vec<f32>, Vec<f32>) {
+    fold_head(
+        values(l.weight.val()),
+        values(l.bias.as_ref().expect("the head has a bias").val()),
+    )
 }
 
 /// A 3-output head (`hidden` rows of 3, then 3 biases) as the head to train:

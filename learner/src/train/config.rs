@@ -482,20 +482,26 @@ mod tests {
         );
     }
 
+    /// `preset` resolved with `deploy/train/FILE` (none: the preset alone).
+    fn shipped(preset: &str, file: Option<&str>) -> TrainConfig {
+        TrainArgs {
+            preset: preset.into(),
+            config: file.map(|f| {
+                std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                    .join("../deploy/train")
+                    .join(f)
+            }),
+            ..TrainArgs::default()
+        }
+        .resolve()
+        .unwrap()
+    }
+
     /// The shipped learn-alone configuration loads onto the hybrid preset
     /// and keeps what it says: no hint, coarse maps, the preset's γ.
     #[test]
     fn the_shipped_learned_configuration_resolves() {
-        let c = TrainArgs {
-            preset: "hybrid".into(),
-            config: Some(
-                std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-                    .join("../deploy/train/learned.toml"),
-            ),
-            ..TrainArgs::default()
-        }
-        .resolve()
-        .unwrap();
+        let c = shipped("hybrid", Some("learned.toml"));
         let f = c.observation;
         assert_eq!(
             (f.hint, f.coarse_maps, c.hint_bonus),
@@ -512,22 +518,8 @@ mod tests {
     /// that one field.
     #[test]
     fn the_shipped_three_step_paper_configuration_resolves() {
-        let c = TrainArgs {
-            preset: "paper".into(),
-            config: Some(
-                std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-                    .join("../deploy/train/paper-nstep3.toml"),
-            ),
-            ..TrainArgs::default()
-        }
-        .resolve()
-        .unwrap();
-        let paper = TrainArgs {
-            preset: "paper".into(),
-            ..TrainArgs::default()
-        }
-        .resolve()
-        .unwrap();
+        let c = shipped("paper", Some("paper-nstep3.toml"));
+        let paper = shipped("paper", None);
         assert_eq!(c.n_steps, 3);
         assert_eq!(TrainConfig { n_steps: 1, ..c }, paper);
     }

@@ -36,7 +36,7 @@ use actor::{EpisodeReport, RolloutConfig, VecRollout};
 use anyhow::{Context, bail};
 use serde_json::json;
 use shared::SweepRng;
-use shared::model::{ModelKind, Network, ObsLayout, encode, to_safetensors};
+use shared::model::{Network, ObsLayout, describe, encode, to_safetensors};
 use shared::rng::derive_seed;
 use std::collections::VecDeque;
 use std::io::Write;
@@ -187,18 +187,9 @@ impl Run {
             }
             .into());
         }
-        let saved = s.dqn.params();
-        let sizes = |kind: ModelKind, hidden: usize, filters: usize| match kind {
-            ModelKind::PaperMlp => format!("an MLP of {hidden} hidden units"),
-            ModelKind::Cnn => format!("a CNN of {filters} filters and {hidden} hidden units"),
-        };
-        let saved_filters = match &saved {
-            Network::Cnn(c) => c.filters,
-            Network::Mlp(_) => config.filters,
-        };
         let (have, want) = (
-            sizes(saved.kind(), saved.hidden(), saved_filters),
-            sizes(config.model, config.hidden_units, config.filters),
+            s.dqn.params().describe(),
+            describe(config.model, config.hidden_units, config.filters),
         );
         if have != want {
             return Err(StateError::Mismatch {

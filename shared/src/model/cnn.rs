@@ -57,6 +57,20 @@ pub struct SmallCnn {
     pub b4: Vec<f32>,
 }
 
+/// Each convolution weight's index in our order and in PyTorch's OIHW.
+fn conv_order(channels_in: usize, filters: usize) -> impl Iterator<Item = (usize, usize)> {
+    (0..channels_in).flat_map(move |c| {
+        (0..TAPS).flat_map(move |k| {
+            (0..filters).map(move |f| {
+                (
+                    (c * TAPS + k) * filters + f,
+                    (f * channels_in + c) * TAPS + k,
+                )
+            })
+        })
+    })
+}
+
 /// The 9x9 planes a layout's observation starts with.
 pub fn planes(layout: &ObsLayout) -> usize {
     let f = &layout.features;
@@ -83,12 +97,17 @@ impl SmallCnn {
     /// [`SmallCnn::to_flat`]).
     pub fn params_for(layout: &ObsLayout, filters: usize, hidden: usize) -> usize {
         let (p, f) = (planes(layout), filters);
-        let dense = CELLS2 * f + layout.inputs() - p * WINDOW_CELLS;
+        let dense = Self::dense_inputs_for(layout, f);
         p * TAPS * f + f + f * TAPS * f + f + dense * hidden + hidden + hidden * ACTIONS + ACTIONS
     }
 
-    /// Inputs of the hidden layer: the second convolution's features, then
-    /// the observation's inputs after the planes.
+    /// Inputs of the hidden layer for `layout` and `filters`: the second
+    /// convolution's features, then the observation's inputs after the planes.
+    pub fn dense_inputs_for(layout: &ObsLayout, filters: usize) -> usize {
+        CELLS2 * filters + layout.inputs() - planes(layout) * WINDOW_CELLS
+    }
+
+    /// Inputs of this network's hidden layer.
     pub fn dense_inputs(&self) -> usize {
         CELLS2 * self.filters + self.inputs - self.planes * WINDOW_CELLS
     }
@@ -107,7 +126,7 @@ impl SmallCnn {
                 .map(|_| ((rng.unit_f64() * 2.0 - 1.0) * bound) as f32)
                 .collect()
         };
-        let dense = CELLS2 * f + inputs - p * WINDOW_CELLS;
+        let dense = Self::dense_inputs_for(layout, f);
         SmallCnn {
             inputs,
             planes: p,
@@ -157,7 +176,7 @@ impl SmallCnn {
             return None;
         }
         let (inputs, planes, f) = (layout.inputs(), planes(layout), filters);
-        let dense = CELLS2 * f + inputs - planes * WINDOW_CELLS;
+        let dense = Self::dense_inputs_for(layout, f);
         let mut rest = p;
         let mut take = |n: usize| {
             let (a, b) = rest.split_at(n);
@@ -183,12 +202,8 @@ impl SmallCnn {
     /// A convolution's weights in PyTorch's `[out, in, kh, kw]` order.
     pub fn conv_oihw(w: &[f32], channels_in: usize, filters: usize) -> Vec<f32> {
         let mut t = vec![0.0; w.len()];
-        for c in 0..channels_in {
-            for k in 0..TAPS {
-                for f in 0..filters {
-                    t[(f * channels_in + c) * TAPS + k] = w[(c * TAPS + k) * filters + f];
-                }
-            }
+        for (ours, theirs) in conv_order(channels_in, filters) {
+            t[theirs] = w[ours];
         }
         t
     }
@@ -196,21 +211,10 @@ impl SmallCnn {
     /// The inverse of [`SmallCnn::conv_oihw`].
     pub fn conv_from_oihw(t: &[f32], channels_in: usize, filters: usize) -> Vec<f32> {
         let mut w = vec![0.0; t.len()];
-        for c in 0..channels_in {
-            for k in 0..TAPS {
-                for f in 0..filters {
-                    w[(c * TAPS + k) * filters + f] = t[(f * channels_in + c) * TAPS + k];
-                }
-            }
+        for (ours, theirs) in conv_order(channels_in, filters) {
+            w[ours] = t[theirs];
         }
         w
-    }
-
-    /// Q-values of one observation.
-    pub fn q_values(&self, obs: &[f32]) -> [f32; ACTIONS] {
-        let mut q = [0f32; ACTIONS];
-        self.q_batch(&obs[..self.inputs], &mut q);
-        q
     }
 
     /// Q-values of `obs.len() / self.inputs` observations into `out` (3 per row).
@@ -227,32 +231,55 @@ impl SmallCnn {
     /// call, slower but the same bits.
     #[allow(unsafe_code)] // runtime feature dispatch, checked just before
     pub fn q_batch(&self, obs: &[f32], out: &mut [f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: the CPU was just checked to support AVX2 and FMA.
-            unsafe { self.q_batch_avx2(obs, out) };
-            return;
-        }
-        self.q_batch_portable(obs, out);
+        // The scratch is borrowed out here: a closure would not inherit the
+        // AVX2 function's features, and `mul_add` would become a library call.
+        SCRATCH.with_borrow_mut(|s| {
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                // SAFETY: the CPU was just checked to support AVX2 and FMA.
+                unsafe { self.q_batch_avx2(s, obs, out) };
+                return;
+            }
+            self.q_batch_with(s, obs, out);
+        });
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    fn q_batch_avx2(&self, obs: &[f32], out: &mut [f32]) {
-        self.q_batch_portable(obs, out);
+    fn q_batch_avx2(&self, s: &mut Scratch, obs: &[f32], out: &mut [f32]) {
+        self.q_batch_with(s, obs, out);
+    }
+
+    /// The portable path (the tests compare it with the AVX2 one).
+    #[cfg(test)]
+    fn q_batch_portable(&self, obs: &[f32], out: &mut [f32]) {
+        self.q_batch_with(&mut Scratch::default(), obs, out);
     }
 
     #[inline(always)]
-    fn q_batch_portable(&self, obs: &[f32], out: &mut [f32]) {
+    fn q_batch_with(&self, s: &mut Scratch, obs: &[f32], out: &mut [f32]) {
         let (p, f) = (self.planes, self.filters);
-        let mut patches = vec![0f32; WINDOW_CELLS * TAPS * p.max(f)];
-        // Images with their zero border, written inside the border only.
-        let mut padded = vec![0f32; PADDED * p.max(f)];
-        let mut a1 = vec![0f32; WINDOW_CELLS * f];
-        let mut a2 = vec![0f32; CELLS2 * f];
-        let mut dense = vec![0f32; self.dense_inputs()];
-        let mut h = vec![0f32; self.hidden];
+        let channels = p.max(f);
+        // Every buffer is written before it is read, except the padded
+        // images' borders, which are never written and so stay zero.
+        grow(&mut s.patches, WINDOW_CELLS * TAPS * channels);
+        grow(&mut s.padded, PADDED * channels);
+        grow(&mut s.a1, WINDOW_CELLS * f);
+        grow(&mut s.a2, CELLS2 * f);
+        grow(&mut s.dense, self.dense_inputs());
+        grow(&mut s.h, self.hidden);
+        let Scratch {
+            patches,
+            padded,
+            a1,
+            a2,
+            dense,
+            h,
+        } = s;
+        let (a1, a2) = (&mut a1[..WINDOW_CELLS * f], &mut a2[..CELLS2 * f]);
+        let (dense, h) = (&mut dense[..self.dense_inputs()], &mut h[..self.hidden]);
         for (x, q) in obs
             .chunks_exact(self.inputs)
             .zip(out.chunks_exact_mut(ACTIONS))
@@ -266,9 +293,9 @@ impl SmallCnn {
                     padded[at..at + WINDOW].copy_from_slice(line);
                 }
             }
-            im2col(&padded, p, 1, WINDOW, patches1);
-            gemm::<3, 1>(patches1, k1, &self.cw1, &self.cb1, &mut a1);
-            relu(&mut a1);
+            im2col(padded, p, 1, WINDOW, patches1);
+            gemm::<3, 1>(patches1, k1, &self.cw1, &self.cb1, a1);
+            relu(a1);
             let k2 = f * TAPS;
             let patches2 = &mut patches[..CELLS2 * k2];
             for (i, px) in a1.chunks_exact(f).enumerate() {
@@ -277,9 +304,9 @@ impl SmallCnn {
                     padded[c * PADDED + at] = v;
                 }
             }
-            im2col(&padded, f, 2, SIDE2, patches2);
-            gemm::<3, 1>(patches2, k2, &self.cw2, &self.cb2, &mut a2);
-            relu(&mut a2);
+            im2col(padded, f, 2, SIDE2, patches2);
+            gemm::<3, 1>(patches2, k2, &self.cw2, &self.cb2, a2);
+            relu(a2);
             // PyTorch's flatten of [F, 5, 5]: filter-major.
             for (px, row) in a2.chunks_exact(f).enumerate() {
                 for (k, &v) in row.iter().enumerate() {
@@ -289,9 +316,9 @@ impl SmallCnn {
             dense[CELLS2 * f..].copy_from_slice(&x[p * WINDOW_CELLS..self.inputs]);
             // One row: wide tiles instead, for enough accumulators.
             if self.hidden.is_multiple_of(4 * LANES) {
-                gemm::<1, 4>(&dense, dense.len(), &self.w3, &self.b3, &mut h);
+                gemm::<1, 4>(dense, dense.len(), &self.w3, &self.b3, h);
             } else {
-                gemm::<1, 1>(&dense, dense.len(), &self.w3, &self.b3, &mut h);
+                gemm::<1, 1>(dense, dense.len(), &self.w3, &self.b3, h);
             }
             q.copy_from_slice(&self.b4);
             for (&hj, row) in h.iter().zip(self.w4.chunks_exact(ACTIONS)) {
@@ -301,6 +328,29 @@ impl SmallCnn {
                 }
             }
         }
+    }
+}
+
+/// The kernel's working buffers, kept per thread: a call allocates nothing
+/// (actors and evaluation call it every step).
+#[derive(Default)]
+struct Scratch {
+    patches: Vec<f32>,
+    padded: Vec<f32>,
+    a1: Vec<f32>,
+    a2: Vec<f32>,
+    dense: Vec<f32>,
+    h: Vec<f32>,
+}
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::new(Scratch::default());
+}
+
+/// `v` at least `n` long, new values zero.
+fn grow(v: &mut Vec<f32>, n: usize) {
+    if v.len() < n {
+        v.resize(n, 0.0);
     }
 }
 
@@ -466,6 +516,12 @@ mod tests {
         })
     }
 
+    fn q_values(net: &SmallCnn, x: &[f32]) -> [f32; ACTIONS] {
+        let mut q = [0f32; ACTIONS];
+        net.q_batch(x, &mut q);
+        q
+    }
+
     fn random_obs(layout: &ObsLayout, rng: &mut SweepRng) -> Vec<f32> {
         let exact = layout.exact_inputs();
         (0..layout.inputs())
@@ -503,7 +559,7 @@ mod tests {
             );
             for _ in 0..5 {
                 let x = random_obs(&layout, &mut rng);
-                let q = net.q_values(&x);
+                let q = q_values(&net, &x);
                 let want = reference(&net, &x);
                 for (a, b) in q.iter().zip(want) {
                     assert!(
@@ -535,7 +591,7 @@ mod tests {
             .chunks_exact(layout.inputs())
             .zip(out.chunks_exact(ACTIONS))
         {
-            assert_eq!(net.q_values(x), q);
+            assert_eq!(q_values(&net, x), q);
         }
         let back = SmallCnn::from_flat(&layout, FILTERS, HIDDEN, &net.to_flat()).unwrap();
         assert_eq!(back, net);

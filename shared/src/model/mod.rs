@@ -12,8 +12,8 @@ mod mlp;
 mod network;
 mod safetensors;
 
-pub use cnn::{FILTERS, MAX_FILTERS, SmallCnn, planes};
+pub use cnn::{FILTERS, MAX_FILTERS, SIDE2, SmallCnn, planes};
 pub use format::{FORMAT_VERSION, Header, ModelKind, ObsLayout, WeightsError, decode, encode};
 pub use mlp::{ACTIONS, HIDDEN, INPUTS, PaperMlp, argmax};
-pub use network::Network;
+pub use network::{Network, describe};
 pub use safetensors::to_safetensors;

@@ -82,9 +82,17 @@ impl Network {
 
     /// Q-values of one observation.
     pub fn q_values(&self, obs: &[f32]) -> [f32; ACTIONS] {
+        let mut q = [0f32; ACTIONS];
+        self.q_batch(&obs[..self.inputs()], &mut q);
+        q
+    }
+
+    /// What the network is, in words: "an MLP of 64 hidden units", "a CNN
+    /// of 16 filters and 64 hidden units".
+    pub fn describe(&self) -> String {
         match self {
-            Network::Mlp(n) => n.q_values(obs),
-            Network::Cnn(n) => n.q_values(obs),
+            Network::Mlp(n) => describe(ModelKind::PaperMlp, n.hidden, 0),
+            Network::Cnn(n) => describe(ModelKind::Cnn, n.hidden, n.filters),
         }
     }
 
@@ -94,5 +102,14 @@ impl Network {
             Network::Mlp(n) => Some(n),
             Network::Cnn(_) => None,
         }
+    }
+}
+
+/// A network of `kind` and these sizes in words, as [`Network::describe`]
+/// says it (`filters` matters only to the CNN).
+pub fn describe(kind: ModelKind, hidden: usize, filters: usize) -> String {
+    match kind {
+        ModelKind::PaperMlp => format!("an MLP of {hidden} hidden units"),
+        ModelKind::Cnn => format!("a CNN of {filters} filters and {hidden} hidden units"),
     }
 }
