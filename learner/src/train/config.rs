@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 use shared::View;
 use shared::epsilon::Sinusoidal;
 use shared::model::ModelKind;
-use shared::observation::{Features, ObsLayout};
+use shared::observation::{Cells, Features, Hint, ObsLayout};
 use std::path::PathBuf;
 
 /// How transitions travel from actors to the learner.
@@ -303,7 +303,7 @@ impl TrainConfig {
             }
             _ => {}
         }
-        if self.hint_bonus > 0.0 && self.observation.hint == shared::observation::Hint::None {
+        if self.hint_bonus > 0.0 && self.observation.hint == Hint::None {
             return bad("hint_bonus needs an observation with a search hint".into());
         }
         self.layout()
@@ -331,7 +331,68 @@ fn default_validation_rooms() -> usize {
     100
 }
 
-/// A `--config` file: any subset of the fields.
+/// A patch over a nested table: each field given replaces the preset's,
+/// the others stay the preset's (a file that sets `[dqn] gamma` alone keeps
+/// the preset's learning rate and target sync, and an `[observation]` that
+/// adds coarse maps keeps the preset's hint).
+macro_rules! patch {
+    ($(#[$doc:meta])* $name:ident for $target:ident { $($field:ident: $ty:ty),* $(,)? }) => {
+        $(#[$doc])*
+        #[derive(Debug, Clone, Default, Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct $name {
+            $($field: Option<$ty>,)*
+        }
+
+        impl $name {
+            fn apply(self, to: &mut $target) {
+                // Names every field: one added to the target and not here
+                // does not compile.
+                let $target { $($field: _),* } = to;
+                $(if let Some(v) = self.$field {
+                    to.$field = v;
+                })*
+            }
+        }
+    };
+}
+
+patch!(
+    /// `[dqn]` in a `--config` file.
+    DqnPatch for DqnConfig {
+        gamma: f32,
+        learning_rate: f64,
+        adam_epsilon: f32,
+        huber_delta: f32,
+        target_sync: u64,
+        double: bool,
+        dueling: bool,
+    }
+);
+
+patch!(
+    /// `[epsilon]` in a `--config` file (its `episodes` follows the run's).
+    EpsilonPatch for Sinusoidal {
+        start: f64,
+        decay: f64,
+        periods: u32,
+        episodes: u64,
+    }
+);
+
+patch!(
+    /// `[observation]` in a `--config` file.
+    FeaturesPatch for Features {
+        cells: Cells,
+        frontier: bool,
+        bump: bool,
+        hint: Hint,
+        mask_blocked: bool,
+        coarse_maps: u8,
+    }
+);
+
+/// A `--config` file: any subset of the fields, nested tables included.
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct TrainFile {
@@ -342,7 +403,7 @@ struct TrainFile {
     envs: Option<usize>,
     deterministic: Option<bool>,
     view: Option<View>,
-    observation: Option<Features>,
+    observation: Option<FeaturesPatch>,
     step_penalty: Option<f32>,
     hint_bonus: Option<f32>,
     n_steps: Option<usize>,
@@ -359,8 +420,8 @@ struct TrainFile {
     checkpoint_every: Option<u64>,
     log_every: Option<u64>,
     validation_rooms: Option<usize>,
-    epsilon: Option<Sinusoidal>,
-    dqn: Option<DqnConfig>,
+    epsilon: Option<EpsilonPatch>,
+    dqn: Option<DqnPatch>,
 }
 
 impl TrainArgs {
@@ -380,7 +441,6 @@ impl TrainArgs {
                 envs,
                 deterministic,
                 view,
-                observation,
                 step_penalty,
                 hint_bonus,
                 n_steps,
@@ -395,10 +455,17 @@ impl TrainArgs {
                 publish_every,
                 checkpoint_every,
                 log_every,
-                validation_rooms,
-                epsilon,
-                dqn
+                validation_rooms
             );
+            if let Some(p) = f.observation {
+                p.apply(&mut c.observation);
+            }
+            if let Some(p) = f.epsilon {
+                p.apply(&mut c.epsilon);
+            }
+            if let Some(p) = f.dqn {
+                p.apply(&mut c.dqn);
+            }
             if let Some(p) = f.prioritized {
                 c.prioritized = Some(p);
             }
@@ -503,10 +570,7 @@ mod tests {
     fn the_shipped_learned_configuration_resolves() {
         let c = shipped("hybrid", Some("learned.toml"));
         let f = c.observation;
-        assert_eq!(
-            (f.hint, f.coarse_maps, c.hint_bonus),
-            (shared::observation::Hint::None, 2, 0.0)
-        );
+        assert_eq!((f.hint, f.coarse_maps, c.hint_bonus), (Hint::None, 2, 0.0));
         assert!(c.deterministic && c.dqn.gamma == 0.9);
         assert_eq!(
             c.layout().name(),
@@ -562,10 +626,59 @@ mod tests {
     }
 
     #[test]
+    fn a_nested_table_patches_the_preset_field_by_field() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.toml");
+        let resolve = |preset: &str, text: &str| {
+            std::fs::write(&path, text).unwrap();
+            TrainArgs {
+                preset: preset.into(),
+                config: Some(path.clone()),
+                ..TrainArgs::default()
+            }
+            .resolve()
+        };
+        let c = resolve(
+            "hybrid",
+            "[dqn]\ngamma = 0.95\n[observation]\ncoarse_maps = 1\n",
+        )
+        .unwrap();
+        let hybrid = TrainConfig::hybrid();
+        assert_eq!(c.dqn.gamma, 0.95);
+        assert_eq!(
+            DqnConfig {
+                gamma: hybrid.dqn.gamma,
+                ..c.dqn
+            },
+            hybrid.dqn
+        );
+        assert_eq!(c.observation.coarse_maps, 1);
+        assert_eq!(
+            Features {
+                coarse_maps: 0,
+                ..c.observation
+            },
+            hybrid.observation
+        );
+        let c = resolve("paper", "[epsilon]\nperiods = 3\n").unwrap();
+        assert_eq!(c.epsilon.periods, 3);
+        assert_eq!(c.epsilon.decay, Sinusoidal::default().decay);
+        // A misspelt nested field is refused where it is written.
+        let e = resolve("paper", "episodes = 10\n[dqn]\ngama = 0.9\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("t.toml:3:1") && e.contains("gama"), "{e}");
+    }
+
+    #[test]
     fn flags_over_file_over_preset() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("t.toml");
-        std::fs::write(&path, "episodes = 50\nbatch_size = 32\n[dqn]\ngamma = 0.9\nlearning_rate = 1e-3\nadam_epsilon = 1e-8\nhuber_delta = 1.0\ntarget_sync = 10\ndouble = true\n").unwrap();
+        std::fs::write(
+            &path,
+            "episodes = 50\nbatch_size = 32\n[dqn]\ndouble = true\n",
+        )
+        .unwrap();
         let args = TrainArgs {
             preset: "paper".into(),
             config: Some(path),
