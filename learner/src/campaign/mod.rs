@@ -75,7 +75,7 @@ fn train_step(t: &TrainSpec, dir: &Path, stop: &AtomicBool) -> anyhow::Result<()
         std::fs::remove_dir_all(dir)?;
     }
     let args = TrainArgs {
-        preset: t.preset.clone(),
+        preset: (!resume).then(|| t.preset.clone()),
         episodes: (!resume).then_some(t.episodes).flatten(),
         seed: (!resume).then_some(t.seed),
         view: if resume { None } else { t.view },

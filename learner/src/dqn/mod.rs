@@ -240,6 +240,25 @@ pub struct DqnConfig {
     pub dueling: bool,
 }
 
+impl DqnConfig {
+    /// Refuses values that would train nothing, or nonsense, without a word.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(0.0..=1.0).contains(&self.gamma) {
+            return Err(format!("dqn.gamma must be from 0 to 1, not {}", self.gamma));
+        }
+        for (name, v) in [
+            ("dqn.learning_rate", self.learning_rate),
+            ("dqn.adam_epsilon", f64::from(self.adam_epsilon)),
+            ("dqn.huber_delta", f64::from(self.huber_delta)),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return Err(format!("{name} must be a positive number, not {v}"));
+            }
+        }
+        Ok(())
+    }
+}
+
 impl Default for DqnConfig {
     fn default() -> Self {
         DqnConfig {

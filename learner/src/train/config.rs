@@ -41,9 +41,10 @@ pub fn default_actors() -> usize {
 #[derive(Debug, Clone, Default, Args)]
 pub struct TrainArgs {
     /// Named defaults: `paper` (the paper's DQN) or `hybrid` (the paper's
-    /// network with the planner's search hint: the best agent).
-    #[arg(long, default_value = "paper")]
-    pub preset: String,
+    /// network with the planner's search hint: the best agent) [default:
+    /// the `--config` file's `preset`, else paper].
+    #[arg(long)]
+    pub preset: Option<String>,
     /// Training episodes X (the ε schedule spans them) [paper: 10000].
     #[arg(long)]
     pub episodes: Option<u64>,
@@ -97,6 +98,10 @@ pub struct TrainArgs {
     /// A TOML file with any field of the resolved configuration.
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// `sweep learner`: no actors of its own, gRPC, never lock-step, unless
+    /// the file or the flags say otherwise.
+    #[arg(skip)]
+    pub learner_defaults: bool,
 }
 
 /// The resolved configuration, saved as `config.toml` in the run directory.
@@ -271,6 +276,28 @@ impl TrainConfig {
         if !(self.samples_per_insert > 0.0 && self.samples_per_insert.is_finite()) {
             return bad("samples_per_insert must be positive".into());
         }
+        if self.learning_starts > self.replay_capacity {
+            return bad(format!(
+                "learning_starts ({}) must not exceed replay_capacity ({}): training would never start",
+                self.learning_starts, self.replay_capacity
+            ));
+        }
+        for (name, v) in [
+            ("publish_every", self.publish_every),
+            ("log_every", self.log_every),
+            ("dqn.target_sync", self.dqn.target_sync),
+        ] {
+            if v == 0 {
+                return bad(format!("{name} must be at least 1"));
+            }
+        }
+        if self.epsilon.episodes != self.episodes {
+            return bad(format!(
+                "epsilon.episodes ({}) must equal episodes ({}): the schedule spans the run",
+                self.epsilon.episodes, self.episodes
+            ));
+        }
+        self.dqn.validate().map_err(ConfigError::Value)?;
         for (name, v) in [
             ("step_penalty", self.step_penalty),
             ("hint_bonus", self.hint_bonus),
@@ -396,6 +423,8 @@ patch!(
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct TrainFile {
+    /// What a saved `config.toml` was resolved from.
+    preset: Option<String>,
     seed: Option<u64>,
     episodes: Option<u64>,
     actors: Option<usize>,
@@ -425,9 +454,34 @@ struct TrainFile {
 }
 
 impl TrainArgs {
-    /// Preset, then file, then flags.
+    /// The preset the run starts from: the flag's, else the file's, else
+    /// paper's.
+    pub fn preset_name(&self) -> Result<String, ConfigError> {
+        let file = match &self.config {
+            Some(path) => load_toml::<TrainFile>(path)?.preset,
+            None => None,
+        };
+        match (&self.preset, file) {
+            (Some(flag), Some(file)) if *flag != file => Err(ConfigError::Value(format!(
+                "--preset {flag} but {} was resolved from preset {file:?}: drop one of them",
+                self.config
+                    .as_ref()
+                    .map_or(String::new(), |p| p.display().to_string())
+            ))),
+            (Some(flag), _) => Ok(flag.clone()),
+            (None, file) => Ok(file.unwrap_or_else(|| "paper".into())),
+        }
+    }
+
+    /// Preset (with `sweep learner`'s defaults over it), then file, then
+    /// flags. A flag that conflicts with another is refused, not dropped.
     pub fn resolve(&self) -> Result<TrainConfig, ConfigError> {
-        let mut c = TrainConfig::preset(&self.preset)?;
+        let mut c = TrainConfig::preset(&self.preset_name()?)?;
+        if self.learner_defaults {
+            c.actors = 0;
+            c.transport = Transport::Grpc;
+            c.deterministic = false;
+        }
         if let Some(path) = &self.config {
             let f: TrainFile = load_toml(path)?;
             macro_rules! take {
@@ -461,6 +515,15 @@ impl TrainArgs {
                 p.apply(&mut c.observation);
             }
             if let Some(p) = f.epsilon {
+                // X of the schedule is the run's episode count, by definition.
+                if let Some(x) = p.episodes.filter(|x| *x != c.episodes) {
+                    return Err(ConfigError::Value(format!(
+                        "{}: epsilon.episodes = {x} but episodes = {}: the schedule spans the \
+                         run, so set episodes alone",
+                        path.display(),
+                        c.episodes
+                    )));
+                }
                 p.apply(&mut c.epsilon);
             }
             if let Some(p) = f.dqn {
@@ -496,18 +559,46 @@ impl TrainArgs {
             c.model = m;
         }
         if self.deterministic {
+            let given: Vec<&str> = [
+                ("--actors", self.actors.is_some()),
+                ("--transport", self.transport.is_some()),
+                ("--envs", self.envs.is_some()),
+            ]
+            .into_iter()
+            .filter_map(|(flag, set)| set.then_some(flag))
+            .collect();
+            if !given.is_empty() {
+                return Err(ConfigError::Value(format!(
+                    "--deterministic is one environment in lock-step: drop {}",
+                    given.join(" and ")
+                )));
+            }
             c.deterministic = true;
         } else if self.actors.is_some() || self.transport.is_some_and(|t| t != Transport::Thread) {
             // Asking for actors means actors, even where a preset is lock-step.
             c.deterministic = false;
         }
         if c.deterministic {
+            if self.envs.is_some() {
+                return Err(ConfigError::Value(
+                    "--envs sets each actor's environments, and this configuration is \
+                     lock-step (one environment): add --actors N or --transport, or drop --envs"
+                        .into(),
+                ));
+            }
             // Lock-step needs the environment inside the learner's loop.
             c.envs = 1;
             c.actors = 1;
             c.transport = Transport::Thread;
-        } else if c.transport == Transport::Thread {
+        } else if c.transport == Transport::Thread && self.actors.is_none() {
             c.actors = 1;
+        }
+        if self.learner_defaults && c.deterministic {
+            return Err(ConfigError::Value(
+                "sweep learner trains on actors started elsewhere, and deterministic = true \
+                 is lock-step inside one process: use sweep train for that"
+                    .into(),
+            ));
         }
         // The schedule spans the run: X is the episode count.
         c.epsilon.episodes = c.episodes;
@@ -536,7 +627,7 @@ mod tests {
         let path = dir.path().join("train.toml");
         std::fs::write(&path, &toml).unwrap();
         let c = TrainArgs {
-            preset: "paper".into(),
+            preset: Some("paper".into()),
             config: Some(path),
             ..TrainArgs::default()
         }
@@ -552,7 +643,7 @@ mod tests {
     /// `preset` resolved with `deploy/train/FILE` (none: the preset alone).
     fn shipped(preset: &str, file: Option<&str>) -> TrainConfig {
         TrainArgs {
-            preset: preset.into(),
+            preset: Some(preset.into()),
             config: file.map(|f| {
                 std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
                     .join("../deploy/train")
@@ -592,7 +683,7 @@ mod tests {
     fn the_hybrid_preset_is_lock_step_unless_actors_are_asked_for() {
         let hybrid = |actors, transport| {
             TrainArgs {
-                preset: "hybrid".into(),
+                preset: Some("hybrid".into()),
                 actors,
                 transport,
                 ..TrainArgs::default()
@@ -616,7 +707,7 @@ mod tests {
         let path = dir.path().join("t.toml");
         std::fs::write(&path, "hint_bonus = 1.0\n").unwrap();
         let e = TrainArgs {
-            preset: "paper".into(),
+            preset: Some("paper".into()),
             config: Some(path),
             ..TrainArgs::default()
         }
@@ -632,7 +723,7 @@ mod tests {
         let resolve = |preset: &str, text: &str| {
             std::fs::write(&path, text).unwrap();
             TrainArgs {
-                preset: preset.into(),
+                preset: Some(preset.into()),
                 config: Some(path.clone()),
                 ..TrainArgs::default()
             }
@@ -670,6 +761,165 @@ mod tests {
         assert!(e.contains("t.toml:3:1") && e.contains("gama"), "{e}");
     }
 
+    /// Resolves `text` as a `--config` file under `args`.
+    fn with_file(text: &str, args: TrainArgs) -> Result<TrainConfig, ConfigError> {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.toml");
+        std::fs::write(&path, text).unwrap();
+        TrainArgs {
+            config: Some(path),
+            ..args
+        }
+        .resolve()
+    }
+
+    #[test]
+    fn a_saved_configuration_resolves_to_itself() {
+        for preset in ["paper", "hybrid"] {
+            let saved = TrainArgs {
+                preset: Some(preset.into()),
+                episodes: Some(300),
+                ..TrainArgs::default()
+            }
+            .resolve()
+            .unwrap();
+            let text = toml::to_string(&saved).unwrap();
+            // Without --preset the file's own preset is the base.
+            assert_eq!(with_file(&text, TrainArgs::default()).unwrap(), saved);
+        }
+        let hybrid = toml::to_string(&TrainConfig::hybrid()).unwrap();
+        let e = with_file(
+            &hybrid,
+            TrainArgs {
+                preset: Some("paper".into()),
+                ..TrainArgs::default()
+            },
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("--preset paper") && e.contains("\"hybrid\""),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn conflicting_flags_are_refused_not_dropped() {
+        let refused = |args: TrainArgs, says: &str| {
+            let e = args.resolve().unwrap_err().to_string();
+            assert!(e.contains(says), "{e}");
+        };
+        refused(
+            TrainArgs {
+                deterministic: true,
+                envs: Some(4),
+                actors: Some(2),
+                ..TrainArgs::default()
+            },
+            "drop --actors and --envs",
+        );
+        refused(
+            TrainArgs {
+                preset: Some("hybrid".into()),
+                envs: Some(4),
+                ..TrainArgs::default()
+            },
+            "add --actors N",
+        );
+        refused(
+            TrainArgs {
+                transport: Some(Transport::Thread),
+                actors: Some(3),
+                ..TrainArgs::default()
+            },
+            "exactly one actor",
+        );
+        let c = TrainArgs {
+            preset: Some("hybrid".into()),
+            envs: Some(4),
+            actors: Some(1),
+            ..TrainArgs::default()
+        }
+        .resolve()
+        .unwrap();
+        assert_eq!((c.envs, c.actors, c.deterministic), (4, 1, false));
+    }
+
+    #[test]
+    fn the_learner_defaults_lie_under_the_file() {
+        let learner = |preset: &str| TrainArgs {
+            preset: Some(preset.into()),
+            learner_defaults: true,
+            ..TrainArgs::default()
+        };
+        let c = learner("hybrid").resolve().unwrap();
+        assert_eq!(
+            (c.actors, c.transport, c.deterministic),
+            (0, Transport::Grpc, false)
+        );
+        let c = with_file("actors = 2\ntransport = \"shm\"\n", learner("paper")).unwrap();
+        assert_eq!((c.actors, c.transport), (2, Transport::Shm));
+        let e = with_file("deterministic = true\n", learner("paper"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("use sweep train"), "{e}");
+    }
+
+    #[test]
+    fn values_that_would_train_nothing_are_refused() {
+        for (text, says) in [
+            ("learning_starts = 600000\n", "learning_starts (600000)"),
+            ("[dqn]\ngamma = 1.5\n", "dqn.gamma"),
+            ("[dqn]\nhuber_delta = 0.0\n", "dqn.huber_delta"),
+            ("[dqn]\nlearning_rate = -1e-3\n", "dqn.learning_rate"),
+            ("[dqn]\ntarget_sync = 0\n", "dqn.target_sync"),
+            ("publish_every = 0\n", "publish_every"),
+            (
+                "episodes = 50\n[epsilon]\nepisodes = 60\n",
+                "set episodes alone",
+            ),
+        ] {
+            let e = with_file(text, TrainArgs::default())
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(says), "{text}: {e}");
+        }
+        // The schedule's X may be written when it agrees.
+        let c = with_file(
+            "episodes = 50\n[epsilon]\nepisodes = 50\n",
+            TrainArgs::default(),
+        );
+        assert_eq!(c.unwrap().epsilon.episodes, 50);
+    }
+
+    #[test]
+    fn resume_refuses_every_flag_that_would_change_the_run() {
+        let resume = |args: TrainArgs| {
+            crate::train::check_resume_args(&TrainArgs {
+                resume: true,
+                run_dir: Some("r".into()),
+                ..args
+            })
+        };
+        let e = resume(TrainArgs {
+            actors: Some(2),
+            model: Some(ModelKind::Cnn),
+            ..TrainArgs::default()
+        })
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("drop --actors, --model"), "{e}");
+        // `sweep learner --resume`: its defaults are no flags.
+        assert!(
+            resume(TrainArgs {
+                learner_defaults: true,
+                listen: Some("127.0.0.1:1".into()),
+                ..TrainArgs::default()
+            })
+            .is_ok()
+        );
+    }
+
     #[test]
     fn flags_over_file_over_preset() {
         let dir = tempfile::tempdir().unwrap();
@@ -680,7 +930,7 @@ mod tests {
         )
         .unwrap();
         let args = TrainArgs {
-            preset: "paper".into(),
+            preset: Some("paper".into()),
             config: Some(path),
             episodes: Some(70),
             deterministic: true,
@@ -697,7 +947,7 @@ mod tests {
         assert_eq!(back, c);
         assert!(
             TrainArgs {
-                preset: "best".into(),
+                preset: Some("best".into()),
                 ..TrainArgs::default()
             }
             .resolve()

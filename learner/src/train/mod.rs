@@ -145,7 +145,12 @@ impl Run {
     }
 
     fn resume(dir: PathBuf) -> anyhow::Result<Run> {
-        let config: TrainConfig = load_toml(&dir.join(CONFIG_FILE))?;
+        let file = dir.join(CONFIG_FILE);
+        let config: TrainConfig = load_toml(&file)?;
+        // A hand-edited value is refused here, as it would be at the start.
+        config
+            .validate()
+            .with_context(|| format!("{}: not a configuration to resume", file.display()))?;
         let path = dir.join("checkpoints").join(RESUME_FILE);
         let bytes = std::fs::read(&path)
             .with_context(|| format!("{}: no saved state to resume from", path.display()))?;
@@ -370,8 +375,8 @@ pub struct LearnerArgs {
 pub fn run_learner(args: &LearnerArgs) -> anyhow::Result<()> {
     let mut train = args.train.clone();
     train.listen.get_or_insert_with(|| "127.0.0.1:50051".into());
-    train.actors.get_or_insert(0);
-    train.transport.get_or_insert(Transport::Grpc);
+    // Under the file, not over it: a file that says `actors = 2` gets two.
+    train.learner_defaults = true;
     check_resume_args(&train)?;
     run(&train)
 }
@@ -387,7 +392,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     let dir = match &args.run_dir {
         Some(d) => d.clone(),
         None => {
-            let d = fresh_run_dir(Path::new("runs"), &args.preset);
+            let d = fresh_run_dir(Path::new("runs"), &args.preset_name()?);
             eprintln!("writing the run to {}", d.display());
             d
         }
@@ -741,12 +746,30 @@ fn episode_done(
 
 /// Refuses flags that `--resume` cannot honour.
 pub fn check_resume_args(args: &TrainArgs) -> anyhow::Result<()> {
-    if args.resume && (args.episodes.is_some() || args.seed.is_some() || args.config.is_some()) {
-        return Err(ConfigError::Value(
-            "--resume continues the saved configuration: drop --episodes, --seed and --config"
-                .into(),
-        )
-        .into());
+    if args.resume {
+        let given: Vec<&str> = [
+            ("--preset", args.preset.is_some()),
+            ("--config", args.config.is_some()),
+            ("--episodes", args.episodes.is_some()),
+            ("--seed", args.seed.is_some()),
+            ("--actors", args.actors.is_some()),
+            ("--transport", args.transport.is_some()),
+            ("--envs", args.envs.is_some()),
+            ("--view", args.view.is_some()),
+            ("--observation", args.observation.is_some()),
+            ("--model", args.model.is_some()),
+            ("--deterministic", args.deterministic),
+        ]
+        .into_iter()
+        .filter_map(|(flag, set)| set.then_some(flag))
+        .collect();
+        if !given.is_empty() {
+            return Err(ConfigError::Value(format!(
+                "--resume continues the run's saved config.toml exactly: drop {}",
+                given.join(", ")
+            ))
+            .into());
+        }
     }
     if args.resume && args.run_dir.is_none() {
         bail!("--resume needs the --run-dir of the run to continue");
