@@ -108,22 +108,33 @@ impl EvalArgs {
             format: self.format.or(file.format).unwrap_or_default(),
             threads: self.threads.or(file.threads),
         };
+        // Named as the user wrote it: the flag, or the file's field.
+        let origin = |flag_given: bool, flag: &str, field: &str| match &self.config {
+            Some(path) if !flag_given => format!("{}: {field}", path.display()),
+            _ => flag.to_string(),
+        };
         if config.max_steps == 0 {
-            return Err(ConfigError::Value("--max-steps must be at least 1".into()));
+            let what = origin(self.max_steps.is_some(), "--max-steps", "max_steps");
+            return Err(ConfigError::Value(format!("{what} must be at least 1")));
         }
         if config.episodes_per_room == 0 {
-            return Err(ConfigError::Value(
-                "--episodes-per-room must be at least 1".into(),
-            ));
+            let what = origin(
+                self.episodes_per_room.is_some(),
+                "--episodes-per-room",
+                "episodes_per_room",
+            );
+            return Err(ConfigError::Value(format!("{what} must be at least 1")));
         }
         if !(0.0..=1.0).contains(&config.epsilon) {
+            let what = origin(self.epsilon.is_some(), "--epsilon", "epsilon");
             return Err(ConfigError::Value(format!(
-                "--epsilon {} is outside 0..=1",
+                "{what} {} is outside 0..=1",
                 config.epsilon
             )));
         }
         if config.threads == Some(0) {
-            return Err(ConfigError::Value("--threads must be at least 1".into()));
+            let what = origin(self.threads.is_some(), "--threads", "threads");
+            return Err(ConfigError::Value(format!("{what} must be at least 1")));
         }
         Ok(config)
     }
@@ -137,6 +148,13 @@ pub fn default_threads() -> usize {
 /// Runs an evaluation and returns each episode's statistics, in room order.
 pub fn evaluate(config: &EvalConfig) -> anyhow::Result<Vec<EpisodeRow>> {
     let agent = AgentSpec::parse(&config.agent)?;
+    if config.epsilon > 0.0 && matches!(agent, AgentSpec::Classical(_)) {
+        return Err(ConfigError::Value(format!(
+            "epsilon {} explores with a dqn agent's network; {} has none (drop --epsilon)",
+            config.epsilon, config.agent
+        ))
+        .into());
+    }
     let spec: RoomSpec = config.rooms.parse()?;
     let named = spec.load()?;
     let rooms: Vec<_> = named.iter().map(|n| n.room.clone()).collect();
@@ -207,5 +225,21 @@ mod tests {
         let e = args.resolve().unwrap_err().to_string();
         assert!(e.contains("eval.toml:2:1: unknown field `max_step`"), "{e}");
         assert!(EvalArgs::default().resolve().is_err());
+        // A bad value is named where it was written: the file's field, or the flag.
+        std::fs::write(
+            &path,
+            "agent = \"roomba\"\nrooms = \"generated:5@2\"\nmax_steps = 0\n",
+        )
+        .unwrap();
+        let e = args.resolve().unwrap_err().to_string();
+        assert!(e.contains("eval.toml: max_steps must be at least 1"), "{e}");
+        let e = EvalArgs {
+            max_steps: Some(0),
+            ..args.clone()
+        }
+        .resolve()
+        .unwrap_err()
+        .to_string();
+        assert!(e.starts_with("--max-steps must be"), "{e}");
     }
 }

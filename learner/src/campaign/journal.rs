@@ -102,6 +102,11 @@ impl Journal {
                             line: 1,
                             message: format!("not a campaign journal: {e}"),
                         })?;
+                    if h.fingerprint != fingerprint && last {
+                        // No result yet (a campaign that failed before its
+                        // first chunk): it belongs to whoever runs now.
+                        break;
+                    }
                     if h.fingerprint != fingerprint {
                         return Err(JournalError::Foreign {
                             path: path.display().to_string(),
@@ -218,6 +223,14 @@ mod tests {
         );
         let e = Journal::open(dir.path(), "xyz").unwrap_err().to_string();
         assert!(e.contains("another campaign"), "{e}");
+        // A journal with no result yet is taken over by another campaign.
+        let empty = tempfile::tempdir().unwrap();
+        drop(Journal::open(empty.path(), "abc").unwrap());
+        let j = Journal::open(empty.path(), "xyz").unwrap();
+        assert!(j.done.is_empty());
+        drop(j);
+        assert!(Journal::open(empty.path(), "xyz").is_ok());
+        assert!(Journal::open(empty.path(), "abc").is_ok(), "still empty");
         // A bad line that is not the last is corruption, named, and kept.
         let mut lines: Vec<String> = std::fs::read_to_string(&path)
             .unwrap()

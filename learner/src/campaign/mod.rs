@@ -15,6 +15,7 @@ use crate::train::{CONFIG_FILE, RESUME_FILE, TrainArgs};
 use actor::{EpisodeJob, Pool};
 use clap::Args;
 use journal::{Chunk, Episode, Journal};
+use shared::room_file;
 use shared::room_set::{NamedRoom, RoomSpec};
 use spec::{AgentEntry, Campaign, TrainSpec, expand_agents};
 use std::path::{Path, PathBuf};
@@ -132,15 +133,75 @@ fn curve(covered: &[u32], free: u32, every: u32, max_steps: u32) -> Vec<f64> {
         .collect()
 }
 
+/// The campaign's room sets, loaded, with their episode grids.
+fn load_sets(campaign: &Campaign) -> anyhow::Result<Vec<RoomSet>> {
+    campaign
+        .rooms
+        .iter()
+        .map(|r| {
+            let rooms = r
+                .parse::<RoomSpec>()
+                .and_then(|spec| spec.load())
+                .map_err(|e| anyhow::anyhow!("rooms: {r:?}: {e}"))?;
+            let jobs = EpisodeJob::grid(rooms.len(), campaign.episodes_per_room, campaign.seed);
+            Ok(RoomSet {
+                spec: r.clone(),
+                rooms,
+                jobs,
+            })
+        })
+        .collect()
+}
+
+/// What the results depend on: the campaign file, and the rooms it names as
+/// they are now (a directory that gained or lost a room, or an edited room
+/// file, must not reuse chunks run on the old ones).
+fn fingerprint(campaign: &Campaign, sets: &[RoomSet]) -> String {
+    let texts: Vec<String> = sets
+        .iter()
+        .flat_map(|s| {
+            std::iter::once(format!("{}\n", s.spec)).chain(
+                s.rooms
+                    .iter()
+                    .map(|r| format!("{}\n{}", r.name, room_file::to_text(&r.room, &[]))),
+            )
+        })
+        .collect();
+    let parts: Vec<&[u8]> = texts.iter().map(|t| t.as_bytes()).collect();
+    format!(
+        "{}-{:016x}",
+        campaign.fingerprint(),
+        actor::wire::fnv1a(&parts)
+    )
+}
+
 /// `sweep campaign`.
 pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
     let started = Instant::now();
     let campaign = Campaign::load(&args.file)?;
+    if args.threads == Some(0) {
+        return Err(ConfigError::Value("--threads must be at least 1".into()).into());
+    }
+    // Everything that does not need the training run is checked before it:
+    // a misspelt room set or agent costs no training, and leaves the output
+    // directory as it was.
+    let sets = load_sets(&campaign)?;
     let out = &args.out;
+    let train_dir = out.join("train");
+    let untrained: Vec<String> = campaign
+        .agents
+        .iter()
+        .filter(|a| !a.starts_with("trained:"))
+        .cloned()
+        .collect();
+    for a in expand_agents(&untrained, &train_dir).map_err(ConfigError::Value)? {
+        AgentSpec::parse(&a.spec)?;
+    }
     std::fs::create_dir_all(out).map_err(|e| {
         anyhow::anyhow!("{}: cannot create the output directory: {e}", out.display())
     })?;
-    let mut journal = Journal::open(out, &campaign.fingerprint())?;
+    let fingerprint = fingerprint(&campaign, &sets);
+    let mut journal = Journal::open(out, &fingerprint)?;
     write_atomic(
         &out.join("campaign.toml"),
         toml::to_string(&campaign)?.as_bytes(),
@@ -166,7 +227,6 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
         e
     };
     let stop = crate::signals::stop_flag();
-    let train_dir = out.join("train");
     if let Some(t) = &campaign.train {
         train_step(t, &train_dir, &stop).map_err(unfinished)?;
     }
@@ -175,19 +235,6 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
         .iter()
         .map(|a| AgentSpec::parse(&a.spec))
         .collect::<Result<Vec<_>, _>>()?;
-    let sets = campaign
-        .rooms
-        .iter()
-        .map(|r| {
-            let rooms = r.parse::<RoomSpec>()?.load()?;
-            let jobs = EpisodeJob::grid(rooms.len(), campaign.episodes_per_room, campaign.seed);
-            Ok(RoomSet {
-                spec: r.clone(),
-                rooms,
-                jobs,
-            })
-        })
-        .collect::<anyhow::Result<Vec<_>>>()?;
     let total: usize = sets.iter().map(|s| s.jobs.len()).sum::<usize>() * agents.len();
     let done_before: usize = journal.done.values().map(|c| c.episodes.len()).sum();
     let threads = args.threads.unwrap_or_else(crate::eval::default_threads);
@@ -276,7 +323,7 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
     }
     let meta = serde_json::json!({
         "campaign": campaign.name,
-        "fingerprint": campaign.fingerprint(),
+        "fingerprint": fingerprint,
         "git_commit": git_commit(Path::new(".")),
         "sweep_version": env!("CARGO_PKG_VERSION"),
         "cpu": cpu_model(),
@@ -313,6 +360,82 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_misspelt_room_set_or_agent_is_refused_before_any_training() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("c.toml");
+        let out = dir.path().join("out");
+        for (agents, rooms, says) in [
+            (
+                "[\"roomba\", \"trained:e?\"]",
+                "[\"generated:0@1\"]",
+                "generated:0@1",
+            ),
+            (
+                "[\"rumba\", \"trained:e?\"]",
+                "[\"generated:2@1\"]",
+                "rumba",
+            ),
+            (
+                "[\"dqn:/nonexistent/e1\"]",
+                "[\"generated:2@1\"]",
+                "/nonexistent/e1",
+            ),
+        ] {
+            std::fs::write(
+                &file,
+                format!(
+                    "agents = {agents}\nrooms = {rooms}\n[train]\npreset = \"paper\"\n\
+                     episodes = 5\nseed = 0\ndeterministic = true\n"
+                ),
+            )
+            .unwrap();
+            let e = run(&CampaignArgs {
+                file: file.clone(),
+                out: out.clone(),
+                threads: Some(1),
+            })
+            .unwrap_err();
+            assert!(format!("{e:#}").contains(says), "{e:#}");
+            assert!(
+                !out.join("train").exists(),
+                "trained before refusing {says}"
+            );
+        }
+    }
+
+    #[test]
+    fn the_fingerprint_follows_the_rooms_as_well_as_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let rooms = dir.path().join("rooms");
+        std::fs::create_dir(&rooms).unwrap();
+        let generated = "generated:3@1".parse::<RoomSpec>().unwrap().load().unwrap();
+        let write = |i: usize| {
+            std::fs::write(
+                rooms.join(format!("r{i}.room")),
+                room_file::to_text(&generated[i].room, &[]),
+            )
+            .unwrap();
+        };
+        write(0);
+        write(1);
+        let file = dir.path().join("c.toml");
+        std::fs::write(
+            &file,
+            format!(
+                "agents = [\"roomba\"]\nrooms = [{:?}]\n",
+                rooms.display().to_string()
+            ),
+        )
+        .unwrap();
+        let campaign = Campaign::load(&file).unwrap();
+        let of = |c: &Campaign| fingerprint(c, &load_sets(c).unwrap());
+        let before = of(&campaign);
+        assert_eq!(of(&campaign), before);
+        write(2);
+        assert_ne!(of(&campaign), before, "a room was added");
+    }
 
     #[test]
     fn curves_hold_their_last_value() {

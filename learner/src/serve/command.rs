@@ -104,9 +104,11 @@ impl ServeArgs {
         c.session_idle = self.session_idle.unwrap_or(c.session_idle);
         c.workers = self.workers.unwrap_or(c.workers);
         c.spin_ms = self.spin_ms.unwrap_or(c.spin_ms);
-        if !(c.spin_ms.is_finite() && c.spin_ms >= 0.0) {
+        // A second at most: the spinner keeps a core awake that long after
+        // each request, and far larger values overflow a Duration.
+        if !(c.spin_ms.is_finite() && (0.0..=1000.0).contains(&c.spin_ms)) {
             return Err(ConfigError::Value(format!(
-                "spin_ms: {} is not a number of milliseconds, 0 or more",
+                "spin_ms: {} is not a number of milliseconds from 0 to 1000",
                 c.spin_ms
             )));
         }
@@ -259,6 +261,13 @@ mod tests {
                 ..with.clone()
             })
             .starts_with("session_idle: NaN")
+        );
+        assert!(
+            bad(ServeArgs {
+                spin_ms: Some(1e30),
+                ..with.clone()
+            })
+            .starts_with("spin_ms: 1000000000000000000000000000000 is not")
         );
         std::fs::write(&f, "checkpoint = \"a\"\nmax_bach = 10\n").unwrap();
         let e = bad(ServeArgs {

@@ -66,6 +66,14 @@ pub fn is_loopback(listen: &str) -> bool {
 impl SecurityArgs {
     /// What a server on `listen` enforces, or why it must not start.
     pub fn resolve(&self, listen: &str) -> Result<Security, ConfigError> {
+        // First: an address that does not resolve is neither loopback nor
+        // anything else, and is best told so rather than asked for TLS.
+        if let Err(e) = listen.to_socket_addrs() {
+            return Err(ConfigError::Value(format!(
+                "--listen {listen:?} is not an address to listen on (HOST:PORT, e.g. \
+                 127.0.0.1:50051): {e}"
+            )));
+        }
         let token = read_token(self.token_file.as_ref())?;
         let tls = match (&self.tls_cert, &self.tls_key) {
             (Some(cert), Some(key)) => {
@@ -187,6 +195,11 @@ mod tests {
         };
         let s = insecure.resolve("0.0.0.0:50051").unwrap();
         assert!(s.tls.is_none());
+        // An address without a port is told so, even with --insecure.
+        for args in [&none, &insecure] {
+            let e = args.resolve("127.0.0.1").unwrap_err().to_string();
+            assert!(e.contains("not an address to listen on"), "{e}");
+        }
         let half = SecurityArgs {
             tls_cert: Some("c.pem".into()),
             ..Default::default()
