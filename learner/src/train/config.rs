@@ -358,6 +358,14 @@ fn default_validation_rooms() -> usize {
     100
 }
 
+/// Which of these flags were given, by name.
+pub(crate) fn given(flags: &[(&'static str, bool)]) -> Vec<&'static str> {
+    flags
+        .iter()
+        .filter_map(|&(flag, set)| set.then_some(flag))
+        .collect()
+}
+
 /// A patch over a nested table: each field given replaces the preset's,
 /// the others stay the preset's (a file that sets `[dqn] gamma` alone keeps
 /// the preset's learning rate and target sync, and an `[observation]` that
@@ -559,14 +567,11 @@ impl TrainArgs {
             c.model = m;
         }
         if self.deterministic {
-            let given: Vec<&str> = [
+            let given = given(&[
                 ("--actors", self.actors.is_some()),
                 ("--transport", self.transport.is_some()),
                 ("--envs", self.envs.is_some()),
-            ]
-            .into_iter()
-            .filter_map(|(flag, set)| set.then_some(flag))
-            .collect();
+            ]);
             if !given.is_empty() {
                 return Err(ConfigError::Value(format!(
                     "--deterministic is one environment in lock-step: drop {}",

@@ -747,7 +747,7 @@ fn episode_done(
 /// Refuses flags that `--resume` cannot honour.
 pub fn check_resume_args(args: &TrainArgs) -> anyhow::Result<()> {
     if args.resume {
-        let given: Vec<&str> = [
+        let given = config::given(&[
             ("--preset", args.preset.is_some()),
             ("--config", args.config.is_some()),
             ("--episodes", args.episodes.is_some()),
@@ -759,10 +759,7 @@ pub fn check_resume_args(args: &TrainArgs) -> anyhow::Result<()> {
             ("--observation", args.observation.is_some()),
             ("--model", args.model.is_some()),
             ("--deterministic", args.deterministic),
-        ]
-        .into_iter()
-        .filter_map(|(flag, set)| set.then_some(flag))
-        .collect();
+        ]);
         if !given.is_empty() {
             return Err(ConfigError::Value(format!(
                 "--resume continues the run's saved config.toml exactly: drop {}",
