@@ -11,7 +11,7 @@ pub mod stats;
 use crate::agent_spec::{AgentSpec, WEIGHTS_FILE};
 use crate::atomic::write_atomic;
 use crate::config::ConfigError;
-use crate::train::{CONFIG_FILE, RESUME_FILE, TrainArgs};
+use crate::train::{CONFIG_FILE, RESUME_FILE, TrainArgs, TrainConfig};
 use actor::{EpisodeJob, Pool};
 use clap::Args;
 use journal::{Chunk, Episode, Journal};
@@ -61,6 +61,37 @@ pub struct Finished<'a> {
 
 /// Runs (or finishes) the campaign's training run in `dir`.
 fn train_step(t: &TrainSpec, dir: &Path, stop: &AtomicBool) -> anyhow::Result<()> {
+    let fresh = TrainArgs {
+        preset: Some(t.preset.clone()),
+        episodes: t.episodes,
+        seed: Some(t.seed),
+        view: t.view,
+        deterministic: t.deterministic,
+        run_dir: Some(dir.to_path_buf()),
+        ..TrainArgs::default()
+    };
+    if dir.exists() {
+        // Only a run of this very [train] is continued, trusted as done or
+        // started again: anything else there is refused, and left alone.
+        let expected = fresh.resolve()?;
+        let saved = crate::config::load_toml::<TrainConfig>(&dir.join(CONFIG_FILE));
+        let same = saved.is_ok_and(|s| {
+            // The actor count follows the machine's cores; it changes no result
+            // a campaign keeps.
+            TrainConfig {
+                actors: expected.actors,
+                ..s
+            } == expected
+        });
+        if !same {
+            return Err(ConfigError::Value(format!(
+                "{} is in the way: it holds no training run of this campaign's [train]; \
+                 choose another --out, or move it aside",
+                dir.display()
+            ))
+            .into());
+        }
+    }
     if dir.join("checkpoints/final").join(WEIGHTS_FILE).exists() {
         eprintln!("training: done in an earlier run ({})", dir.display());
         return Ok(());
@@ -75,15 +106,14 @@ fn train_step(t: &TrainSpec, dir: &Path, stop: &AtomicBool) -> anyhow::Result<()
         );
         std::fs::remove_dir_all(dir)?;
     }
-    let args = TrainArgs {
-        preset: (!resume).then(|| t.preset.clone()),
-        episodes: (!resume).then_some(t.episodes).flatten(),
-        seed: (!resume).then_some(t.seed),
-        view: if resume { None } else { t.view },
-        deterministic: t.deterministic && !resume,
-        resume,
-        run_dir: Some(dir.to_path_buf()),
-        ..TrainArgs::default()
+    let args = if resume {
+        TrainArgs {
+            resume,
+            run_dir: Some(dir.to_path_buf()),
+            ..TrainArgs::default()
+        }
+    } else {
+        fresh
     };
     crate::train::check_resume_args(&args)?;
     crate::train::run(&args)?;
@@ -403,6 +433,38 @@ mod tests {
                 "trained before refusing {says}"
             );
         }
+    }
+
+    #[test]
+    fn a_train_directory_of_something_else_is_refused_and_left_alone() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("c.toml");
+        let out = dir.path().join("out");
+        std::fs::write(
+            &file,
+            "agents = [\"roomba\", \"trained:e?\"]\nrooms = [\"generated:2@1\"]\n\
+             [train]\npreset = \"paper\"\nepisodes = 5\n",
+        )
+        .unwrap();
+        let other = TrainArgs {
+            preset: Some("hybrid".into()),
+            episodes: Some(5),
+            ..TrainArgs::default()
+        }
+        .resolve()
+        .unwrap();
+        std::fs::create_dir_all(out.join("train/checkpoints")).unwrap();
+        let saved = toml::to_string(&other).unwrap();
+        std::fs::write(out.join("train").join(CONFIG_FILE), &saved).unwrap();
+        let e = run(&CampaignArgs {
+            file,
+            out: out.clone(),
+            threads: Some(1),
+        })
+        .unwrap_err();
+        assert!(format!("{e:#}").contains("is in the way"), "{e:#}");
+        let kept = std::fs::read_to_string(out.join("train").join(CONFIG_FILE)).unwrap();
+        assert_eq!(kept, saved, "the other run was touched");
     }
 
     #[test]
