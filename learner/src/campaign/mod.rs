@@ -224,8 +224,11 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
         .filter(|a| !a.starts_with("trained:"))
         .cloned()
         .collect();
+    // Kept, so that each checkpoint is read once.
+    let mut loaded = std::collections::HashMap::new();
     for a in expand_agents(&untrained, &train_dir).map_err(ConfigError::Value)? {
-        AgentSpec::parse(&a.spec)?;
+        let spec = AgentSpec::parse(&a.spec)?;
+        loaded.insert(a.spec, spec);
     }
     std::fs::create_dir_all(out).map_err(|e| {
         anyhow::anyhow!("{}: cannot create the output directory: {e}", out.display())
@@ -263,7 +266,11 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
     let agents = expand_agents(&campaign.agents, &train_dir).map_err(ConfigError::Value)?;
     let specs = agents
         .iter()
-        .map(|a| AgentSpec::parse(&a.spec))
+        .map(|a| {
+            loaded
+                .remove(&a.spec)
+                .map_or_else(|| AgentSpec::parse(&a.spec), Ok)
+        })
         .collect::<Result<Vec<_>, _>>()?;
     let total: usize = sets.iter().map(|s| s.jobs.len()).sum::<usize>() * agents.len();
     let done_before: usize = journal.done.values().map(|c| c.episodes.len()).sum();

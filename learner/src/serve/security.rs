@@ -54,13 +54,13 @@ pub fn read_token(file: Option<&PathBuf>) -> Result<Option<Arc<str>>, ConfigErro
 
 /// Whether every address `listen` names is a loopback one.
 pub fn is_loopback(listen: &str) -> bool {
-    match listen.to_socket_addrs() {
-        Ok(addrs) => {
-            let addrs: Vec<_> = addrs.collect();
-            !addrs.is_empty() && addrs.iter().all(|a| a.ip().is_loopback())
-        }
-        Err(_) => false,
-    }
+    listen
+        .to_socket_addrs()
+        .is_ok_and(|addrs| all_loopback(addrs.collect()))
+}
+
+fn all_loopback(addrs: Vec<std::net::SocketAddr>) -> bool {
+    !addrs.is_empty() && addrs.iter().all(|a| a.ip().is_loopback())
 }
 
 impl SecurityArgs {
@@ -68,12 +68,13 @@ impl SecurityArgs {
     pub fn resolve(&self, listen: &str) -> Result<Security, ConfigError> {
         // First: an address that does not resolve is neither loopback nor
         // anything else, and is best told so rather than asked for TLS.
-        if let Err(e) = listen.to_socket_addrs() {
-            return Err(ConfigError::Value(format!(
+        let addrs = listen.to_socket_addrs().map_err(|e| {
+            ConfigError::Value(format!(
                 "--listen {listen:?} is not an address to listen on (HOST:PORT, e.g. \
                  127.0.0.1:50051): {e}"
-            )));
-        }
+            ))
+        })?;
+        let loopback = all_loopback(addrs.collect());
         let token = read_token(self.token_file.as_ref())?;
         let tls = match (&self.tls_cert, &self.tls_key) {
             (Some(cert), Some(key)) => {
@@ -107,7 +108,7 @@ impl SecurityArgs {
                 ));
             }
         };
-        if !is_loopback(listen) {
+        if !loopback {
             let mut missing = Vec::new();
             if tls.is_none() {
                 missing.push("TLS (--tls-cert and --tls-key)");

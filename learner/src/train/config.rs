@@ -464,12 +464,8 @@ struct TrainFile {
 impl TrainArgs {
     /// The preset the run starts from: the flag's, else the file's, else
     /// paper's.
-    pub fn preset_name(&self) -> Result<String, ConfigError> {
-        let file = match &self.config {
-            Some(path) => load_toml::<TrainFile>(path)?.preset,
-            None => None,
-        };
-        match (&self.preset, file) {
+    fn preset_name(&self, file: Option<&TrainFile>) -> Result<String, ConfigError> {
+        match (&self.preset, file.and_then(|f| f.preset.clone())) {
             (Some(flag), Some(file)) if *flag != file => Err(ConfigError::Value(format!(
                 "--preset {flag} but {} was resolved from preset {file:?}: drop one of them",
                 self.config
@@ -484,14 +480,17 @@ impl TrainArgs {
     /// Preset (with `sweep learner`'s defaults over it), then file, then
     /// flags. A flag that conflicts with another is refused, not dropped.
     pub fn resolve(&self) -> Result<TrainConfig, ConfigError> {
-        let mut c = TrainConfig::preset(&self.preset_name()?)?;
+        let file = match &self.config {
+            Some(path) => Some((path, load_toml::<TrainFile>(path)?)),
+            None => None,
+        };
+        let mut c = TrainConfig::preset(&self.preset_name(file.as_ref().map(|(_, f)| f))?)?;
         if self.learner_defaults {
             c.actors = 0;
             c.transport = Transport::Grpc;
             c.deterministic = false;
         }
-        if let Some(path) = &self.config {
-            let f: TrainFile = load_toml(path)?;
+        if let Some((path, f)) = file {
             macro_rules! take {
                 ($($field:ident),*) => { $( if let Some(v) = f.$field { c.$field = v; } )* };
             }
@@ -723,16 +722,12 @@ mod tests {
 
     #[test]
     fn a_nested_table_patches_the_preset_field_by_field() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("t.toml");
         let resolve = |preset: &str, text: &str| {
-            std::fs::write(&path, text).unwrap();
-            TrainArgs {
+            let args = TrainArgs {
                 preset: Some(preset.into()),
-                config: Some(path.clone()),
                 ..TrainArgs::default()
-            }
-            .resolve()
+            };
+            with_file(text, args)
         };
         let c = resolve(
             "hybrid",

@@ -389,18 +389,23 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         .unwrap_or_else(|| "127.0.0.1:0".to_string());
     // Before anything is written: a refused address leaves no half-made run.
     let security = args.security.resolve(&listen)?;
-    let dir = match &args.run_dir {
-        Some(d) => d.clone(),
-        None => {
-            let d = fresh_run_dir(Path::new("runs"), &args.preset_name()?);
+    // A resumed run's configuration is its own; a fresh one's is resolved
+    // here, once (its preset names the default run directory).
+    let fresh = if args.resume {
+        None
+    } else {
+        Some(args.resolve()?)
+    };
+    let dir = match (&args.run_dir, &fresh) {
+        (Some(d), _) => d.clone(),
+        (None, c) => {
+            let preset = c.as_ref().map_or("paper", |c| c.preset.as_str());
+            let d = fresh_run_dir(Path::new("runs"), preset);
             eprintln!("writing the run to {}", d.display());
             d
         }
     };
-    let mut run = if args.resume {
-        Run::resume(dir)?
-    } else {
-        let config = args.resolve()?;
+    let mut run = if let Some(config) = fresh {
         if dir.join(CONFIG_FILE).exists() {
             return Err(ConfigError::Value(format!(
                 "{} already holds a run: continue it with --resume, or choose another --run-dir",
@@ -412,6 +417,8 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         // The untrained network, for comparison with what training made of it.
         run.checkpoint_validated("initial")?;
         run
+    } else {
+        Run::resume(dir)?
     };
     let stop = crate::signals::stop_flag();
     let remote = remote::Remote {
