@@ -18,6 +18,9 @@ pub enum AgentSpec {
         net: Arc<Network>,
         layout: shared::model::ObsLayout,
         version: u64,
+        /// Of the file's bytes: a campaign's journal must not outlive the
+        /// checkpoint its chunks were run with.
+        digest: u64,
     },
 }
 
@@ -63,6 +66,7 @@ impl AgentSpec {
             net: Arc::new(net),
             layout: header.layout,
             version: header.version,
+            digest: actor::wire::fnv1a(&[&bytes]),
         })
     }
 

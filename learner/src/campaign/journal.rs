@@ -47,8 +47,9 @@ pub enum JournalError {
     #[error("{path}: {message}")]
     Io { path: String, message: String },
     #[error(
-        "{path} holds results of another campaign (fingerprint {found}, this one {expected}): \
-         use another --out, or remove the directory"
+        "{path} holds results of another campaign, or of this one on other rooms or \
+         dqn: checkpoints (fingerprint {found}, this one {expected}): use another --out, \
+         or remove the directory"
     )]
     Foreign {
         path: String,

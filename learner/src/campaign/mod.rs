@@ -183,11 +183,17 @@ fn load_sets(campaign: &Campaign) -> anyhow::Result<Vec<RoomSet>> {
         .collect()
 }
 
-/// What the results depend on: the campaign file, and the rooms it names as
+/// What the results depend on: the campaign file, the rooms it names as
 /// they are now (a directory that gained or lost a room, or an edited room
-/// file, must not reuse chunks run on the old ones).
-fn fingerprint(campaign: &Campaign, sets: &[RoomSet]) -> String {
-    let texts: Vec<String> = sets
+/// file, must not reuse chunks run on the old ones), and the bytes of the
+/// `dqn:PATH` checkpoints it names (a rewritten one must not either). The
+/// campaign's own `trained:` checkpoints are held to its `[train]` instead.
+fn fingerprint(
+    campaign: &Campaign,
+    sets: &[RoomSet],
+    checkpoints: &std::collections::HashMap<String, AgentSpec>,
+) -> String {
+    let mut texts: Vec<String> = sets
         .iter()
         .flat_map(|s| {
             std::iter::once(format!("{}\n", s.spec)).chain(
@@ -197,6 +203,16 @@ fn fingerprint(campaign: &Campaign, sets: &[RoomSet]) -> String {
             )
         })
         .collect();
+    let mut digests: Vec<String> = checkpoints
+        .iter()
+        .filter_map(|(name, spec)| match spec {
+            AgentSpec::Dqn { digest, .. } => Some(format!("{name}\n{digest:016x}\n")),
+            AgentSpec::Classical(_) => None,
+        })
+        .collect();
+    // A HashMap's order is not the same from one run to the next.
+    digests.sort();
+    texts.extend(digests);
     let parts: Vec<&[u8]> = texts.iter().map(|t| t.as_bytes()).collect();
     format!(
         "{}-{:016x}",
@@ -233,7 +249,7 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(out).map_err(|e| {
         anyhow::anyhow!("{}: cannot create the output directory: {e}", out.display())
     })?;
-    let fingerprint = fingerprint(&campaign, &sets);
+    let fingerprint = fingerprint(&campaign, &sets, &loaded);
     let mut journal = Journal::open(out, &fingerprint)?;
     write_atomic(
         &out.join("campaign.toml"),
@@ -268,7 +284,8 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
         .iter()
         .map(|a| {
             loaded
-                .remove(&a.spec)
+                .get(&a.spec)
+                .cloned()
                 .map_or_else(|| AgentSpec::parse(&a.spec), Ok)
         })
         .collect::<Result<Vec<_>, _>>()?;
@@ -305,7 +322,7 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
                 };
                 let at = done;
                 let results = pool.run(
-                    || spec.build(0.0),
+                    || spec.build(agent.epsilon),
                     |n| bar.set_position((at + n) as u64),
                     &stop,
                     true,
@@ -499,11 +516,65 @@ mod tests {
         )
         .unwrap();
         let campaign = Campaign::load(&file).unwrap();
-        let of = |c: &Campaign| fingerprint(c, &load_sets(c).unwrap());
+        let none = std::collections::HashMap::new();
+        let of = |c: &Campaign| fingerprint(c, &load_sets(c).unwrap(), &none);
         let before = of(&campaign);
         assert_eq!(of(&campaign), before);
         write(2);
         assert_ne!(of(&campaign), before, "a room was added");
+    }
+
+    #[test]
+    fn dqn_agents_run_at_their_epsilon_and_a_rewritten_checkpoint_is_refused() {
+        use shared::model::{Network, ObsLayout, PaperMlp, encode};
+        let dir = tempfile::tempdir().unwrap();
+        let ckpt = dir.path().join("net.sweepnet");
+        let layout = ObsLayout::paper(shared::View::Egocentric);
+        let write = |seed: u64| {
+            let net = Network::from(PaperMlp::init(seed));
+            std::fs::write(&ckpt, encode(&net, layout, 1)).unwrap();
+        };
+        write(1);
+        let file = dir.path().join("c.toml");
+        std::fs::write(
+            &file,
+            format!(
+                "agents = [\"roomba\", \"dqn:{0}\", \"dqn:{0}@0.5\"]\n\
+                 rooms = [\"generated:2@1\"]\nmax_steps = 50\n",
+                ckpt.display()
+            ),
+        )
+        .unwrap();
+        let out = dir.path().join("out");
+        let args = CampaignArgs {
+            file,
+            out: out.clone(),
+            threads: Some(1),
+        };
+        run(&args).unwrap();
+        // The ε agent acts on the same checkpoint, but not as the greedy one.
+        let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+        let rows = |label: &str| -> Vec<String> {
+            csv.lines()
+                .filter_map(|l| l.strip_prefix(&format!("{label},")))
+                .map(str::to_string)
+                .collect()
+        };
+        let greedy = rows(&format!("dqn:{}", ckpt.display()));
+        let random = rows(&format!("dqn:{}@0.5", ckpt.display()));
+        assert_eq!((greedy.len(), random.len()), (2, 2), "{csv}");
+        assert_ne!(greedy, random, "{csv}");
+        let journal = std::fs::read(out.join("journal.jsonl")).unwrap();
+        write(2);
+        let e = run(&args).unwrap_err();
+        assert!(format!("{e:#}").contains("dqn: checkpoints"), "{e:#}");
+        assert_eq!(
+            std::fs::read(out.join("journal.jsonl")).unwrap(),
+            journal,
+            "the journal was touched"
+        );
+        write(1);
+        run(&args).unwrap();
     }
 
     #[test]

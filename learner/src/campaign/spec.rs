@@ -124,6 +124,8 @@ impl Campaign {
             ));
         }
         for a in &c.agents {
+            // Checked here as well, so that a `trained:` agent's costs no training.
+            split_epsilon(a).map_err(bad)?;
             if a.starts_with("trained:") && c.train.is_none() {
                 return Err(bad(format!(
                     "agents: {a:?} names the campaign's training run, but there is no [train]"
@@ -154,12 +156,32 @@ impl Campaign {
 }
 
 /// One agent of the campaign, after globs are expanded.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct AgentEntry {
     /// As reports name it: the campaign's spelling (`trained:e1`, `dqn:…/e3`).
     pub label: String,
     /// What `AgentSpec::parse` takes.
     pub spec: String,
+    /// A network's chance of a random action (`@ε` after its name); 0 is greedy.
+    pub epsilon: f64,
+}
+
+/// Splits `dqn:…@0.05` or `trained:…@0.05` into the agent and its ε. A
+/// tail that is not a number is left as part of the name (a path may hold
+/// `@`).
+fn split_epsilon(a: &str) -> Result<(&str, f64), String> {
+    let Some((head, Ok(eps))) = a.rsplit_once('@').map(|(h, t)| (h, t.parse::<f64>())) else {
+        return Ok((a, 0.0));
+    };
+    if !(head.starts_with("dqn:") || head.starts_with("trained:")) {
+        return Err(format!(
+            "agents: {a:?}: an ε (@{eps}) applies to dqn: and trained: agents only"
+        ));
+    }
+    if !(0.0..=1.0).contains(&eps) {
+        return Err(format!("agents: {a:?}: ε must be within [0, 1]"));
+    }
+    Ok((head, eps))
 }
 
 /// Whether `name` matches `pattern`, where `*` is any run and `?` one character.
@@ -210,15 +232,19 @@ pub fn natural_cmp(a: &str, b: &str) -> std::cmp::Ordering {
 /// checkpoints, and a glob in a path's last component becomes every match.
 pub fn expand_agents(agents: &[String], trained_run: &Path) -> Result<Vec<AgentEntry>, String> {
     let mut out = Vec::new();
-    for a in agents {
+    for written in agents {
+        let (a, epsilon) = split_epsilon(written)?;
+        // The label keeps the file's spelling of ε, so that it reads as written.
+        let suffix = written.strip_prefix(a).unwrap_or_default();
         let (path, label_prefix) = if let Some(name) = a.strip_prefix("trained:") {
             (trained_run.join("checkpoints").join(name), Some("trained:"))
         } else if let Some(p) = a.strip_prefix("dqn:") {
             (PathBuf::from(p), None)
         } else {
             out.push(AgentEntry {
-                label: a.clone(),
-                spec: a.clone(),
+                label: a.to_string(),
+                spec: a.to_string(),
+                epsilon,
             });
             continue;
         };
@@ -228,23 +254,24 @@ pub fn expand_agents(agents: &[String], trained_run: &Path) -> Result<Vec<AgentE
             .unwrap_or_default();
         let label = |p: &Path| match label_prefix {
             Some(pre) => format!(
-                "{pre}{}",
+                "{pre}{}{suffix}",
                 p.file_name()
                     .map(|f| f.to_string_lossy())
                     .unwrap_or_default()
             ),
-            None => format!("dqn:{}", p.display()),
+            None => format!("dqn:{}{suffix}", p.display()),
         };
         if !file.contains(['*', '?']) {
             out.push(AgentEntry {
                 label: label(&path),
                 spec: format!("dqn:{}", path.display()),
+                epsilon,
             });
             continue;
         }
         let dir = path.parent().unwrap_or(Path::new("."));
         let mut found: Vec<String> = std::fs::read_dir(dir)
-            .map_err(|e| format!("agents: {a:?}: cannot list {}: {e}", dir.display()))?
+            .map_err(|e| format!("agents: {written:?}: cannot list {}: {e}", dir.display()))?
             .filter_map(Result::ok)
             .map(|e| e.file_name().to_string_lossy().into_owned())
             .filter(|n| glob_match(&file, n))
@@ -252,7 +279,7 @@ pub fn expand_agents(agents: &[String], trained_run: &Path) -> Result<Vec<AgentE
         found.sort_by(|x, y| natural_cmp(x, y));
         if found.is_empty() {
             return Err(format!(
-                "agents: {a:?} matches no checkpoint in {}",
+                "agents: {written:?} matches no checkpoint in {}",
                 dir.display()
             ));
         }
@@ -261,6 +288,7 @@ pub fn expand_agents(agents: &[String], trained_run: &Path) -> Result<Vec<AgentE
             out.push(AgentEntry {
                 label: label(&p),
                 spec: format!("dqn:{}", p.display()),
+                epsilon,
             });
         }
     }
@@ -316,6 +344,77 @@ mod tests {
         assert!(e.contains("matches no checkpoint"), "{e}");
         let e = expand_agents(&["roomba".into(), "roomba".into()], dir.path()).unwrap_err();
         assert!(e.contains("listed twice"), "{e}");
+    }
+
+    #[test]
+    fn an_epsilon_after_a_network_is_its_own_agent() {
+        let dir = tempfile::tempdir().unwrap();
+        for n in ["e1", "e2"] {
+            std::fs::create_dir_all(dir.path().join("checkpoints").join(n)).unwrap();
+        }
+        let agents = [
+            "trained:e?".into(),
+            "trained:e?@0.05".into(),
+            "dqn:/x@y/e1@0.5".into(),
+            "dqn:/x@y/e2".into(),
+        ];
+        let got = expand_agents(&agents, dir.path()).unwrap();
+        let seen: Vec<_> = got
+            .iter()
+            .map(|e| (e.label.as_str(), e.epsilon, e.spec.starts_with("dqn:")))
+            .collect();
+        assert_eq!(
+            seen,
+            [
+                ("trained:e1", 0.0, true),
+                ("trained:e2", 0.0, true),
+                ("trained:e1@0.05", 0.05, true),
+                ("trained:e2@0.05", 0.05, true),
+                ("dqn:/x@y/e1@0.5", 0.5, true),
+                ("dqn:/x@y/e2", 0.0, true),
+            ]
+        );
+        assert_eq!(got[2].spec, got[0].spec, "the same checkpoint");
+        assert_eq!(got[4].spec, "dqn:/x@y/e1");
+        assert_eq!(got[5].spec, "dqn:/x@y/e2");
+        for (bad, says) in [
+            ("roomba@0.1", "dqn: and trained: agents only"),
+            ("trained:e1@1.5", "within [0, 1]"),
+            ("trained:e1@NaN", "within [0, 1]"),
+        ] {
+            let e = expand_agents(&[bad.into()], dir.path()).unwrap_err();
+            assert!(e.contains(says) && e.contains(bad), "{e}");
+        }
+        // Refused when the file is read, before any training.
+        let f = dir.path().join("c.toml");
+        std::fs::write(
+            &f,
+            "agents = [\"trained:e?@2\"]\nrooms = [\"generated:3@1\"]\n[train]\npreset = \"paper\"\n",
+        )
+        .unwrap();
+        let e = Campaign::load(&f).unwrap_err().to_string();
+        assert!(e.contains("c.toml") && e.contains("within [0, 1]"), "{e}");
+    }
+
+    #[test]
+    fn the_shipped_campaigns_load() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/campaigns");
+        let mut n = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                let c = Campaign::load(&path).unwrap_or_else(|e| panic!("{e}"));
+                let untrained: Vec<String> = c
+                    .agents
+                    .iter()
+                    .filter(|a| !a.starts_with("trained:"))
+                    .cloned()
+                    .collect();
+                expand_agents(&untrained, Path::new("/nonexistent")).unwrap();
+                n += 1;
+            }
+        }
+        assert!(n >= 3, "found {n} campaign files in {}", dir.display());
     }
 
     #[test]
