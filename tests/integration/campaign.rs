@@ -1,6 +1,7 @@
 //! `sweep campaign` end to end: a campaign that trains, then evaluates;
 //! interrupted with SIGINT and started again, it ends with the results of an
-//! uninterrupted run, and a lost journal tail is redone, not more.
+//! uninterrupted run (ε-greedy agents included), and a lost journal tail is
+//! redone, not more.
 
 use crate::{path_str, wait};
 use std::path::Path;
@@ -9,7 +10,7 @@ use std::time::{Duration, Instant};
 
 const CAMPAIGN: &str = r#"
 name = "resume"
-agents = ["roomba", "trained:e?", "frontier"]
+agents = ["roomba", "trained:e?", "trained:e?@0.05", "frontier"]
 rooms = ["generated:30@7"]
 chunk = 10
 
@@ -52,13 +53,14 @@ fn an_interrupted_campaign_resumes_to_the_same_results() {
     let (whole, parts) = (dir.path().join("whole"), dir.path().join("parts"));
     finish(&file, &whole);
     let csv = read(&whole.join("results.csv"));
-    // roomba, trained:e1 … e5, frontier: 7 agents on 30 rooms.
-    assert_eq!(csv.lines().count(), 1 + 7 * 30);
+    // roomba, trained:e1 … e5, the same at ε 0.05, frontier: 12 agents on 30 rooms.
+    assert_eq!(csv.lines().count(), 1 + 12 * 30);
     let report = read(&whole.join("report.md"));
     for agent in [
         "| roomba |",
         "| trained:e1 |",
         "| trained:e5 |",
+        "| trained:e5@0.05 |",
         "| frontier |",
     ] {
         assert!(report.contains(agent), "{agent} missing:\n{report}");

@@ -17,7 +17,7 @@ use clap::Args;
 use journal::{Chunk, Episode, Journal};
 use shared::room_file;
 use shared::room_set::{NamedRoom, RoomSpec};
-use spec::{AgentEntry, Campaign, TrainSpec, expand_agents};
+use spec::{AgentEntry, Campaign, TrainSpec, check_unique, expand_agent};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
@@ -234,17 +234,33 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
     let sets = load_sets(&campaign)?;
     let out = &args.out;
     let train_dir = out.join("train");
-    let untrained: Vec<String> = campaign
+    // The agents that need no training, expanded once: what the fingerprint
+    // covers is what runs, even if a glob's directory gains a file meanwhile.
+    let early: Vec<Option<Vec<AgentEntry>>> = campaign
         .agents
         .iter()
-        .filter(|a| !a.starts_with("trained:"))
-        .cloned()
-        .collect();
-    // Kept, so that each checkpoint is read once.
+        .map(|a| {
+            (!a.starts_with("trained:"))
+                .then(|| expand_agent(a, &train_dir))
+                .transpose()
+        })
+        .collect::<Result<_, _>>()
+        .map_err(ConfigError::Value)?;
+    check_unique(
+        &early
+            .iter()
+            .flatten()
+            .flatten()
+            .cloned()
+            .collect::<Vec<_>>(),
+    )
+    .map_err(ConfigError::Value)?;
+    // Each checkpoint is read once, whatever number of ε it runs at.
     let mut loaded = std::collections::HashMap::new();
-    for a in expand_agents(&untrained, &train_dir).map_err(ConfigError::Value)? {
-        let spec = AgentSpec::parse(&a.spec)?;
-        loaded.insert(a.spec, spec);
+    for a in early.iter().flatten().flatten() {
+        if let std::collections::hash_map::Entry::Vacant(v) = loaded.entry(a.spec.clone()) {
+            v.insert(AgentSpec::parse(&a.spec)?);
+        }
     }
     std::fs::create_dir_all(out).map_err(|e| {
         anyhow::anyhow!("{}: cannot create the output directory: {e}", out.display())
@@ -279,16 +295,21 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
     if let Some(t) = &campaign.train {
         train_step(t, &train_dir, &stop).map_err(unfinished)?;
     }
-    let agents = expand_agents(&campaign.agents, &train_dir).map_err(ConfigError::Value)?;
-    let specs = agents
-        .iter()
-        .map(|a| {
-            loaded
-                .get(&a.spec)
-                .cloned()
-                .map_or_else(|| AgentSpec::parse(&a.spec), Ok)
-        })
-        .collect::<Result<Vec<_>, _>>()?;
+    let mut agents = Vec::new();
+    for (written, early) in campaign.agents.iter().zip(early) {
+        match early {
+            Some(entries) => agents.extend(entries),
+            None => agents.extend(expand_agent(written, &train_dir).map_err(ConfigError::Value)?),
+        }
+    }
+    check_unique(&agents).map_err(ConfigError::Value)?;
+    let mut specs = Vec::with_capacity(agents.len());
+    for a in &agents {
+        if let std::collections::hash_map::Entry::Vacant(v) = loaded.entry(a.spec.clone()) {
+            v.insert(AgentSpec::parse(&a.spec)?);
+        }
+        specs.push(loaded[&a.spec].clone());
+    }
     let total: usize = sets.iter().map(|s| s.jobs.len()).sum::<usize>() * agents.len();
     let done_before: usize = journal.done.values().map(|c| c.episodes.len()).sum();
     let threads = args.threads.unwrap_or_else(crate::eval::default_threads);
@@ -575,6 +596,63 @@ mod tests {
         );
         write(1);
         run(&args).unwrap();
+    }
+
+    #[test]
+    fn journals_of_earlier_builds_keep_their_fingerprint() {
+        // The paper campaign as it stood before the checkpoints' digests
+        // joined the fingerprint, and the fingerprint its journal holds.
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("paper.toml");
+        std::fs::write(
+            &file,
+            "name = \"paper\"\n\
+             agents = [\"roomba\", \"trained:e?\", \"roomba-wall\", \"frontier\"]\n\
+             rooms = [\"generated:1000@4242\"]\nmax_steps = 1800\nepisodes_per_room = 1\n\
+             seed = 0\n[train]\npreset = \"paper\"\nepisodes = 10000\nseed = 0\n\
+             deterministic = true\n",
+        )
+        .unwrap();
+        let c = Campaign::load(&file).unwrap();
+        let sets = load_sets(&c).unwrap();
+        assert_eq!(
+            fingerprint(&c, &sets, &std::collections::HashMap::new()),
+            "8b131bace887475c-239ab8a1f190dff5"
+        );
+    }
+
+    #[test]
+    fn the_checkpoints_digests_do_not_depend_on_their_order() {
+        use shared::model::{Network, ObsLayout, PaperMlp, encode};
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("c.toml");
+        std::fs::write(
+            &file,
+            "agents = [\"roomba\"]\nrooms = [\"generated:2@1\"]\n",
+        )
+        .unwrap();
+        let c = Campaign::load(&file).unwrap();
+        let sets = load_sets(&c).unwrap();
+        let specs: Vec<(String, AgentSpec)> = (0..6)
+            .map(|k| {
+                let path = dir.path().join(format!("n{k}.sweepnet"));
+                let net = Network::from(PaperMlp::init(k));
+                let layout = ObsLayout::paper(shared::View::Egocentric);
+                std::fs::write(&path, encode(&net, layout, 1)).unwrap();
+                let name = format!("dqn:{}", path.display());
+                let spec = AgentSpec::parse(&name).unwrap();
+                (name, spec)
+            })
+            .collect();
+        let forward: std::collections::HashMap<_, _> = specs.iter().cloned().collect();
+        let first = fingerprint(&c, &sets, &forward);
+        // Each map has its own hash seed, so its own order.
+        for _ in 0..8 {
+            let backward: std::collections::HashMap<_, _> = specs.iter().rev().cloned().collect();
+            assert_eq!(fingerprint(&c, &sets, &backward), first);
+        }
+        let fewer: std::collections::HashMap<_, _> = specs[1..].iter().cloned().collect();
+        assert_ne!(fingerprint(&c, &sets, &fewer), first);
     }
 
     #[test]

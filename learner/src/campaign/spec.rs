@@ -57,7 +57,7 @@ pub struct Campaign {
     /// `random`, `roomba`, `roomba-wall`, `frontier`, `dqn:PATH` (the last
     /// path component may hold `*` and `?`: every match, in natural order),
     /// or `trained:NAME` (a checkpoint of the campaign's `[train]` run,
-    /// globs allowed: `trained:e*`).
+    /// globs allowed: `trained:e*`); `@ε` after a network makes it ε-greedy.
     pub agents: Vec<String>,
     /// `generated:N@SEED`, a `.room` file, or a directory of them.
     pub rooms: Vec<String>,
@@ -166,20 +166,34 @@ pub struct AgentEntry {
     pub epsilon: f64,
 }
 
-/// Splits `dqn:…@0.05` or `trained:…@0.05` into the agent and its ε. A
-/// tail that is not a number is left as part of the name (a path may hold
-/// `@`).
+/// Splits `dqn:…@0.05` or `trained:…@0.05` into the agent and its ε. In a
+/// `dqn:` path, a tail that is not a number is part of the path (a path may
+/// hold `@`; `dqn:dir@1/` names a directory `dir@1`). Checkpoint names never
+/// hold `@`, so in a `trained:` name the tail must be an ε.
 fn split_epsilon(a: &str) -> Result<(&str, f64), String> {
-    let Some((head, Ok(eps))) = a.rsplit_once('@').map(|(h, t)| (h, t.parse::<f64>())) else {
+    let Some((head, tail)) = a.rsplit_once('@') else {
         return Ok((a, 0.0));
+    };
+    let eps = match tail.parse::<f64>() {
+        Ok(eps) => eps,
+        Err(_) if a.starts_with("trained:") => {
+            return Err(format!(
+                "agents: {a:?}: after @ comes an ε, a number in (0, 1]; got {tail:?}"
+            ));
+        }
+        Err(_) => return Ok((a, 0.0)),
     };
     if !(head.starts_with("dqn:") || head.starts_with("trained:")) {
         return Err(format!(
-            "agents: {a:?}: an ε (@{eps}) applies to dqn: and trained: agents only"
+            "agents: {a:?}: an ε (@{tail}) applies to dqn: and trained: agents only"
         ));
     }
-    if !(0.0..=1.0).contains(&eps) {
-        return Err(format!("agents: {a:?}: ε must be within [0, 1]"));
+    // 0 is refused rather than taken as greedy: the same agent under two
+    // labels would run twice.
+    if !(eps > 0.0 && eps <= 1.0) {
+        return Err(format!(
+            "agents: {a:?}: ε must be in (0, 1], got {tail}; without @ the network is greedy"
+        ));
     }
     Ok((head, eps))
 }
@@ -233,72 +247,92 @@ pub fn natural_cmp(a: &str, b: &str) -> std::cmp::Ordering {
 pub fn expand_agents(agents: &[String], trained_run: &Path) -> Result<Vec<AgentEntry>, String> {
     let mut out = Vec::new();
     for written in agents {
-        let (a, epsilon) = split_epsilon(written)?;
-        // The label keeps the file's spelling of ε, so that it reads as written.
-        let suffix = written.strip_prefix(a).unwrap_or_default();
-        let (path, label_prefix) = if let Some(name) = a.strip_prefix("trained:") {
-            (trained_run.join("checkpoints").join(name), Some("trained:"))
-        } else if let Some(p) = a.strip_prefix("dqn:") {
-            (PathBuf::from(p), None)
-        } else {
-            out.push(AgentEntry {
-                label: a.to_string(),
-                spec: a.to_string(),
-                epsilon,
-            });
-            continue;
-        };
-        let file = path
-            .file_name()
-            .map(|f| f.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let label = |p: &Path| match label_prefix {
-            Some(pre) => format!(
-                "{pre}{}{suffix}",
-                p.file_name()
-                    .map(|f| f.to_string_lossy())
-                    .unwrap_or_default()
-            ),
-            None => format!("dqn:{}{suffix}", p.display()),
-        };
-        if !file.contains(['*', '?']) {
-            out.push(AgentEntry {
-                label: label(&path),
-                spec: format!("dqn:{}", path.display()),
-                epsilon,
-            });
-            continue;
+        out.extend(expand_agent(written, trained_run)?);
+    }
+    check_unique(&out)?;
+    Ok(out)
+}
+
+/// Refuses an agent listed twice: under one label, or under two spellings
+/// of the same checkpoint and ε (`@0.05`, `@5e-2`).
+pub fn check_unique(agents: &[AgentEntry]) -> Result<(), String> {
+    let mut labels = std::collections::HashSet::new();
+    let mut runs = std::collections::HashMap::new();
+    for e in agents {
+        if !labels.insert(&e.label) {
+            return Err(format!("agents: {} is listed twice", e.label));
         }
-        let dir = path.parent().unwrap_or(Path::new("."));
-        let mut found: Vec<String> = std::fs::read_dir(dir)
-            .map_err(|e| format!("agents: {written:?}: cannot list {}: {e}", dir.display()))?
-            .filter_map(Result::ok)
-            .map(|e| e.file_name().to_string_lossy().into_owned())
-            .filter(|n| glob_match(&file, n))
-            .collect();
-        found.sort_by(|x, y| natural_cmp(x, y));
-        if found.is_empty() {
+        if let Some(other) = runs.insert((&e.spec, e.epsilon.to_bits()), &e.label) {
             return Err(format!(
-                "agents: {written:?} matches no checkpoint in {}",
-                dir.display()
+                "agents: {} and {other} are the same agent",
+                e.label
             ));
         }
-        for n in found {
+    }
+    Ok(())
+}
+
+/// One entry of the file's `agents`, expanded.
+pub fn expand_agent(written: &str, trained_run: &Path) -> Result<Vec<AgentEntry>, String> {
+    let (a, epsilon) = split_epsilon(written)?;
+    // The label keeps the file's spelling of ε, so that it reads as written.
+    let suffix = written.strip_prefix(a).unwrap_or_default();
+    let (path, label_prefix) = if let Some(name) = a.strip_prefix("trained:") {
+        (trained_run.join("checkpoints").join(name), Some("trained:"))
+    } else if let Some(p) = a.strip_prefix("dqn:") {
+        (PathBuf::from(p), None)
+    } else {
+        return Ok(vec![AgentEntry {
+            label: a.to_string(),
+            spec: a.to_string(),
+            epsilon,
+        }]);
+    };
+    let file = path
+        .file_name()
+        .map(|f| f.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let label = |p: &Path| match label_prefix {
+        Some(pre) => format!(
+            "{pre}{}{suffix}",
+            p.file_name()
+                .map(|f| f.to_string_lossy())
+                .unwrap_or_default()
+        ),
+        None => format!("dqn:{}{suffix}", p.display()),
+    };
+    if !file.contains(['*', '?']) {
+        return Ok(vec![AgentEntry {
+            label: label(&path),
+            spec: format!("dqn:{}", path.display()),
+            epsilon,
+        }]);
+    }
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let mut found: Vec<String> = std::fs::read_dir(dir)
+        .map_err(|e| format!("agents: {written:?}: cannot list {}: {e}", dir.display()))?
+        .filter_map(Result::ok)
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| glob_match(&file, n))
+        .collect();
+    found.sort_by(|x, y| natural_cmp(x, y));
+    if found.is_empty() {
+        return Err(format!(
+            "agents: {written:?} matches no checkpoint in {}",
+            dir.display()
+        ));
+    }
+    Ok(found
+        .into_iter()
+        .map(|n| {
             let p = dir.join(n);
-            out.push(AgentEntry {
+            AgentEntry {
                 label: label(&p),
                 spec: format!("dqn:{}", p.display()),
                 epsilon,
-            });
-        }
-    }
-    let mut seen = std::collections::HashSet::new();
-    for e in &out {
-        if !seen.insert(&e.label) {
-            return Err(format!("agents: {} is listed twice", e.label));
-        }
-    }
-    Ok(out)
+            }
+        })
+        .collect())
 }
 
 #[cfg(test)]
@@ -379,12 +413,22 @@ mod tests {
         assert_eq!(got[5].spec, "dqn:/x@y/e2");
         for (bad, says) in [
             ("roomba@0.1", "dqn: and trained: agents only"),
-            ("trained:e1@1.5", "within [0, 1]"),
-            ("trained:e1@NaN", "within [0, 1]"),
+            ("trained:e1@1.5", "must be in (0, 1]"),
+            ("trained:e1@NaN", "must be in (0, 1]"),
+            ("dqn:/x@y/e1@-0", "must be in (0, 1]"),
+            ("trained:e1@0", "without @ the network is greedy"),
+            ("trained:e1@", "after @ comes an ε"),
+            ("trained:e?@x", "after @ comes an ε"),
         ] {
             let e = expand_agents(&[bad.into()], dir.path()).unwrap_err();
             assert!(e.contains(says) && e.contains(bad), "{e}");
         }
+        let e = expand_agents(
+            &["trained:e1@0.05".into(), "trained:e?@5e-2".into()],
+            dir.path(),
+        )
+        .unwrap_err();
+        assert!(e.contains("are the same agent"), "{e}");
         // Refused when the file is read, before any training.
         let f = dir.path().join("c.toml");
         std::fs::write(
@@ -393,7 +437,10 @@ mod tests {
         )
         .unwrap();
         let e = Campaign::load(&f).unwrap_err().to_string();
-        assert!(e.contains("c.toml") && e.contains("within [0, 1]"), "{e}");
+        assert!(
+            e.contains("c.toml") && e.contains("must be in (0, 1]"),
+            "{e}"
+        );
     }
 
     #[test]
