@@ -598,23 +598,28 @@ mod tests {
         run(&args).unwrap();
     }
 
+    /// The campaign `text`, written to `dir/c.toml`, loaded with its rooms.
+    fn loaded_from(dir: &Path, text: &str) -> (Campaign, Vec<RoomSet>) {
+        let file = dir.join("c.toml");
+        std::fs::write(&file, text).unwrap();
+        let c = Campaign::load(&file).unwrap();
+        let sets = load_sets(&c).unwrap();
+        (c, sets)
+    }
+
     #[test]
     fn journals_of_earlier_builds_keep_their_fingerprint() {
         // The paper campaign as it stood before the checkpoints' digests
         // joined the fingerprint, and the fingerprint its journal holds.
         let dir = tempfile::tempdir().unwrap();
-        let file = dir.path().join("paper.toml");
-        std::fs::write(
-            &file,
+        let (c, sets) = loaded_from(
+            dir.path(),
             "name = \"paper\"\n\
              agents = [\"roomba\", \"trained:e?\", \"roomba-wall\", \"frontier\"]\n\
              rooms = [\"generated:1000@4242\"]\nmax_steps = 1800\nepisodes_per_room = 1\n\
              seed = 0\n[train]\npreset = \"paper\"\nepisodes = 10000\nseed = 0\n\
              deterministic = true\n",
-        )
-        .unwrap();
-        let c = Campaign::load(&file).unwrap();
-        let sets = load_sets(&c).unwrap();
+        );
         assert_eq!(
             fingerprint(&c, &sets, &std::collections::HashMap::new()),
             "8b131bace887475c-239ab8a1f190dff5"
@@ -625,14 +630,10 @@ mod tests {
     fn the_checkpoints_digests_do_not_depend_on_their_order() {
         use shared::model::{Network, ObsLayout, PaperMlp, encode};
         let dir = tempfile::tempdir().unwrap();
-        let file = dir.path().join("c.toml");
-        std::fs::write(
-            &file,
+        let (c, sets) = loaded_from(
+            dir.path(),
             "agents = [\"roomba\"]\nrooms = [\"generated:2@1\"]\n",
-        )
-        .unwrap();
-        let c = Campaign::load(&file).unwrap();
-        let sets = load_sets(&c).unwrap();
+        );
         let specs: Vec<(String, AgentSpec)> = (0..6)
             .map(|k| {
                 let path = dir.path().join(format!("n{k}.sweepnet"));
