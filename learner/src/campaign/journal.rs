@@ -36,10 +36,46 @@ pub struct Chunk {
     pub curve: Vec<f64>,
 }
 
+/// What a campaign's results depend on: `id` decides, and `inputs` (each
+/// input's own hash, by name) say which one changed when it differs.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Fingerprint {
+    pub id: String,
+    /// `file`, `rooms SPEC` per room set, and `dqn:PATH` per checkpoint.
+    pub inputs: BTreeMap<String, String>,
+}
+
 #[derive(Debug, Serialize, Deserialize)]
 struct Header {
     kind: String,
     fingerprint: String,
+    // Journals of earlier builds have none: only the id can be compared.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    inputs: BTreeMap<String, String>,
+}
+
+/// Which inputs differ between the journal's and this run's, in words.
+fn what_changed(found: &BTreeMap<String, String>, now: &BTreeMap<String, String>) -> String {
+    if found.is_empty() {
+        return "or this one on other rooms or dqn: checkpoints".into();
+    }
+    let mut said = Vec::new();
+    for (name, hash) in now {
+        match found.get(name) {
+            Some(h) if h == hash => {}
+            Some(_) if name == "file" => said.push("the campaign file differs".to_string()),
+            Some(_) => said.push(format!("{name} changed")),
+            None => said.push(format!("{name} is new")),
+        }
+    }
+    for name in found.keys().filter(|k| !now.contains_key(*k)) {
+        said.push(format!("{name} is no longer named"));
+    }
+    if said.is_empty() {
+        // Inputs equal but ids not: a build that fingerprints differently.
+        said.push("made by a build that fingerprints campaigns differently".into());
+    }
+    said.join("; ")
 }
 
 #[derive(Debug, Error)]
@@ -47,12 +83,12 @@ pub enum JournalError {
     #[error("{path}: {message}")]
     Io { path: String, message: String },
     #[error(
-        "{path} holds results of another campaign, or of this one on other rooms or \
-         dqn: checkpoints (fingerprint {found}, this one {expected}): use another --out, \
-         or remove the directory"
+        "{path} holds results of another campaign ({what}; fingerprint {found}, this one \
+         {expected}): use another --out, or remove the directory"
     )]
     Foreign {
         path: String,
+        what: String,
         found: String,
         expected: String,
     },
@@ -84,7 +120,7 @@ impl Journal {
     /// Opens (or starts) the journal in `dir` for a campaign with this
     /// fingerprint. A last line cut short by a crash is dropped; any other
     /// bad line is an error that names it, and nothing is overwritten.
-    pub fn open(dir: &Path, fingerprint: &str) -> Result<Journal, JournalError> {
+    pub fn open(dir: &Path, fingerprint: &Fingerprint) -> Result<Journal, JournalError> {
         let path = dir.join(JOURNAL_FILE);
         let mut done = BTreeMap::new();
         let mut keep = 0u64;
@@ -103,16 +139,17 @@ impl Journal {
                             line: 1,
                             message: format!("not a campaign journal: {e}"),
                         })?;
-                    if h.fingerprint != fingerprint && last {
+                    if h.fingerprint != fingerprint.id && last {
                         // No result yet (a campaign that failed before its
                         // first chunk): it belongs to whoever runs now.
                         break;
                     }
-                    if h.fingerprint != fingerprint {
+                    if h.fingerprint != fingerprint.id {
                         return Err(JournalError::Foreign {
                             path: path.display().to_string(),
+                            what: what_changed(&h.inputs, &fingerprint.inputs),
                             found: h.fingerprint,
-                            expected: fingerprint.to_string(),
+                            expected: fingerprint.id.clone(),
                         });
                     }
                 } else {
@@ -148,7 +185,8 @@ impl Journal {
         if keep == 0 {
             let h = Header {
                 kind: "campaign".into(),
-                fingerprint: fingerprint.into(),
+                fingerprint: fingerprint.id.clone(),
+                inputs: fingerprint.inputs.clone(),
             };
             writeln!(
                 file,
@@ -182,6 +220,14 @@ impl Journal {
 mod tests {
     use super::*;
 
+    /// A fingerprint without inputs, as earlier builds wrote them.
+    fn fp(id: &str) -> Fingerprint {
+        Fingerprint {
+            id: id.into(),
+            inputs: BTreeMap::new(),
+        }
+    }
+
     fn chunk(agent: &str, k: usize) -> Chunk {
         Chunk {
             agent: agent.into(),
@@ -203,7 +249,7 @@ mod tests {
     #[test]
     fn resumes_drops_a_torn_line_and_refuses_other_campaigns() {
         let dir = tempfile::tempdir().unwrap();
-        let mut j = Journal::open(dir.path(), "abc").unwrap();
+        let mut j = Journal::open(dir.path(), &fp("abc")).unwrap();
         j.record(chunk("roomba", 0)).unwrap();
         j.record(chunk("roomba", 1)).unwrap();
         drop(j);
@@ -212,26 +258,34 @@ mod tests {
         let mut text = std::fs::read_to_string(&path).unwrap();
         text.push_str("{\"agent\":\"frontier\",\"roo");
         std::fs::write(&path, &text).unwrap();
-        let mut j = Journal::open(dir.path(), "abc").unwrap();
+        let mut j = Journal::open(dir.path(), &fp("abc")).unwrap();
         assert!(j.has("roomba", "generated:2@1", 1) && !j.has("frontier", "generated:2@1", 0));
         j.record(chunk("frontier", 0)).unwrap();
         drop(j);
-        let j = Journal::open(dir.path(), "abc").unwrap();
+        let j = Journal::open(dir.path(), &fp("abc")).unwrap();
         assert_eq!(j.done.len(), 3);
         assert_eq!(
             j.done[&("roomba".into(), "generated:2@1".into(), 1)],
             chunk("roomba", 1)
         );
-        let e = Journal::open(dir.path(), "xyz").unwrap_err().to_string();
-        assert!(e.contains("another campaign"), "{e}");
+        let e = Journal::open(dir.path(), &fp("xyz"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("another campaign") && e.contains("or this one on other rooms"),
+            "{e}"
+        );
         // A journal with no result yet is taken over by another campaign.
         let empty = tempfile::tempdir().unwrap();
-        drop(Journal::open(empty.path(), "abc").unwrap());
-        let j = Journal::open(empty.path(), "xyz").unwrap();
+        drop(Journal::open(empty.path(), &fp("abc")).unwrap());
+        let j = Journal::open(empty.path(), &fp("xyz")).unwrap();
         assert!(j.done.is_empty());
         drop(j);
-        assert!(Journal::open(empty.path(), "xyz").is_ok());
-        assert!(Journal::open(empty.path(), "abc").is_ok(), "still empty");
+        assert!(Journal::open(empty.path(), &fp("xyz")).is_ok());
+        assert!(
+            Journal::open(empty.path(), &fp("abc")).is_ok(),
+            "still empty"
+        );
         // A bad line that is not the last is corruption, named, and kept.
         let mut lines: Vec<String> = std::fs::read_to_string(&path)
             .unwrap()
@@ -240,8 +294,62 @@ mod tests {
             .collect();
         lines[1] = "garbage".into();
         std::fs::write(&path, lines.join("\n") + "\n").unwrap();
-        let e = Journal::open(dir.path(), "abc").unwrap_err().to_string();
+        let e = Journal::open(dir.path(), &fp("abc"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("journal.jsonl:2:"), "{e}");
         assert!(std::fs::read_to_string(&path).unwrap().contains("garbage"));
+    }
+
+    #[test]
+    fn a_refusal_names_the_inputs_that_changed() {
+        let of = |pairs: &[(&str, &str)]| Fingerprint {
+            id: pairs.iter().map(|(k, v)| format!("{k}={v}")).collect(),
+            inputs: pairs
+                .iter()
+                .map(|(k, v)| (k.to_string(), v.to_string()))
+                .collect(),
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let first = of(&[
+            ("file", "1"),
+            ("rooms generated:2@1", "2"),
+            ("dqn:a", "3"),
+            ("dqn:b", "4"),
+        ]);
+        let mut j = Journal::open(dir.path(), &first).unwrap();
+        j.record(chunk("roomba", 0)).unwrap();
+        drop(j);
+        let journal = std::fs::read(dir.path().join(JOURNAL_FILE)).unwrap();
+        let now = of(&[
+            ("file", "1"),
+            ("rooms generated:2@1", "2"),
+            ("dqn:a", "5"),
+            ("dqn:c", "6"),
+        ]);
+        let e = Journal::open(dir.path(), &now).unwrap_err().to_string();
+        assert!(
+            e.contains("dqn:a changed; dqn:c is new; dqn:b is no longer named"),
+            "{e}"
+        );
+        assert!(!e.contains("campaign file differs"), "{e}");
+        let e = Journal::open(
+            dir.path(),
+            &of(&[("file", "9"), ("rooms generated:2@1", "7")]),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("the campaign file differs; rooms generated:2@1 changed"),
+            "{e}"
+        );
+        assert_eq!(
+            std::fs::read(dir.path().join(JOURNAL_FILE)).unwrap(),
+            journal
+        );
+        assert!(
+            Journal::open(dir.path(), &first).is_ok(),
+            "the same inputs resume"
+        );
     }
 }

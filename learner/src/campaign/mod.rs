@@ -14,7 +14,7 @@ use crate::config::ConfigError;
 use crate::train::{CONFIG_FILE, RESUME_FILE, TrainArgs, TrainConfig};
 use actor::{EpisodeJob, Pool};
 use clap::Args;
-use journal::{Chunk, Episode, Journal};
+use journal::{Chunk, Episode, Fingerprint, Journal};
 use shared::room_file;
 use shared::room_set::{NamedRoom, RoomSpec};
 use spec::{AgentEntry, Campaign, TrainSpec, check_unique, expand_agent};
@@ -192,33 +192,41 @@ fn fingerprint(
     campaign: &Campaign,
     sets: &[RoomSet],
     checkpoints: &std::collections::HashMap<String, AgentSpec>,
-) -> String {
-    let mut texts: Vec<String> = sets
-        .iter()
-        .flat_map(|s| {
-            std::iter::once(format!("{}\n", s.spec)).chain(
+) -> Fingerprint {
+    let file = campaign.fingerprint();
+    let mut inputs = std::collections::BTreeMap::new();
+    inputs.insert("file".to_string(), file.clone());
+    let mut texts: Vec<String> = Vec::new();
+    for s in sets {
+        let set: Vec<String> = std::iter::once(format!("{}\n", s.spec))
+            .chain(
                 s.rooms
                     .iter()
                     .map(|r| format!("{}\n{}", r.name, room_file::to_text(&r.room, &[]))),
             )
-        })
-        .collect();
-    let mut digests: Vec<String> = checkpoints
-        .iter()
-        .filter_map(|(name, spec)| match spec {
-            AgentSpec::Dqn { digest, .. } => Some(format!("{name}\n{digest:016x}\n")),
-            AgentSpec::Classical(_) => None,
-        })
-        .collect();
+            .collect();
+        let parts: Vec<&[u8]> = set.iter().map(|t| t.as_bytes()).collect();
+        inputs.insert(
+            format!("rooms {}", s.spec),
+            format!("{:016x}", actor::wire::fnv1a(&parts)),
+        );
+        texts.extend(set);
+    }
+    let mut digests: Vec<String> = Vec::new();
+    for (name, spec) in checkpoints {
+        if let AgentSpec::Dqn { digest, .. } = spec {
+            digests.push(format!("{name}\n{digest:016x}\n"));
+            inputs.insert(name.clone(), format!("{digest:016x}"));
+        }
+    }
     // A HashMap's order is not the same from one run to the next.
     digests.sort();
     texts.extend(digests);
     let parts: Vec<&[u8]> = texts.iter().map(|t| t.as_bytes()).collect();
-    format!(
-        "{}-{:016x}",
-        campaign.fingerprint(),
-        actor::wire::fnv1a(&parts)
-    )
+    Fingerprint {
+        id: format!("{file}-{:016x}", actor::wire::fnv1a(&parts)),
+        inputs,
+    }
 }
 
 /// `sweep campaign`.
@@ -398,7 +406,7 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
     }
     let meta = serde_json::json!({
         "campaign": campaign.name,
-        "fingerprint": fingerprint,
+        "fingerprint": fingerprint.id,
         "git_commit": git_commit(Path::new(".")),
         "sweep_version": env!("CARGO_PKG_VERSION"),
         "cpu": cpu_model(),
@@ -588,7 +596,10 @@ mod tests {
         let journal = std::fs::read(out.join("journal.jsonl")).unwrap();
         write(2);
         let e = run(&args).unwrap_err();
-        assert!(format!("{e:#}").contains("dqn: checkpoints"), "{e:#}");
+        assert!(
+            format!("{e:#}").contains(&format!("dqn:{} changed", ckpt.display())),
+            "{e:#}"
+        );
         assert_eq!(
             std::fs::read(out.join("journal.jsonl")).unwrap(),
             journal,
@@ -621,7 +632,7 @@ mod tests {
              deterministic = true\n",
         );
         assert_eq!(
-            fingerprint(&c, &sets, &std::collections::HashMap::new()),
+            fingerprint(&c, &sets, &std::collections::HashMap::new()).id,
             "8b131bace887475c-239ab8a1f190dff5"
         );
     }
