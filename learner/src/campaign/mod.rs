@@ -229,6 +229,17 @@ fn fingerprint(
     }
 }
 
+/// The agent `spec` names, read once however many agents (ε) share it.
+fn read_once<'a>(
+    loaded: &'a mut std::collections::HashMap<String, AgentSpec>,
+    spec: &str,
+) -> Result<&'a AgentSpec, crate::agent_spec::AgentSpecError> {
+    if !loaded.contains_key(spec) {
+        loaded.insert(spec.to_string(), AgentSpec::parse(spec)?);
+    }
+    Ok(&loaded[spec])
+}
+
 /// `sweep campaign`.
 pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
     let started = Instant::now();
@@ -263,12 +274,9 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
             .collect::<Vec<_>>(),
     )
     .map_err(ConfigError::Value)?;
-    // Each checkpoint is read once, whatever number of ε it runs at.
     let mut loaded = std::collections::HashMap::new();
     for a in early.iter().flatten().flatten() {
-        if let std::collections::hash_map::Entry::Vacant(v) = loaded.entry(a.spec.clone()) {
-            v.insert(AgentSpec::parse(&a.spec)?);
-        }
+        read_once(&mut loaded, &a.spec)?;
     }
     std::fs::create_dir_all(out).map_err(|e| {
         anyhow::anyhow!("{}: cannot create the output directory: {e}", out.display())
@@ -311,13 +319,10 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
         }
     }
     check_unique(&agents).map_err(ConfigError::Value)?;
-    let mut specs = Vec::with_capacity(agents.len());
-    for a in &agents {
-        if let std::collections::hash_map::Entry::Vacant(v) = loaded.entry(a.spec.clone()) {
-            v.insert(AgentSpec::parse(&a.spec)?);
-        }
-        specs.push(loaded[&a.spec].clone());
-    }
+    let specs = agents
+        .iter()
+        .map(|a| read_once(&mut loaded, &a.spec).cloned())
+        .collect::<Result<Vec<_>, _>>()?;
     let total: usize = sets.iter().map(|s| s.jobs.len()).sum::<usize>() * agents.len();
     let done_before: usize = journal.done.values().map(|c| c.episodes.len()).sum();
     let threads = args.threads.unwrap_or_else(crate::eval::default_threads);

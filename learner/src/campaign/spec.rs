@@ -242,17 +242,6 @@ pub fn natural_cmp(a: &str, b: &str) -> std::cmp::Ordering {
     pa.len().cmp(&pb.len())
 }
 
-/// Expands the agents: `trained:` names point into `trained_run`'s
-/// checkpoints, and a glob in a path's last component becomes every match.
-pub fn expand_agents(agents: &[String], trained_run: &Path) -> Result<Vec<AgentEntry>, String> {
-    let mut out = Vec::new();
-    for written in agents {
-        out.extend(expand_agent(written, trained_run)?);
-    }
-    check_unique(&out)?;
-    Ok(out)
-}
-
 /// Refuses an agent listed twice: under one label, or under two spellings
 /// of the same checkpoint and ε (`@0.05`, `@5e-2`).
 pub fn check_unique(agents: &[AgentEntry]) -> Result<(), String> {
@@ -272,7 +261,9 @@ pub fn check_unique(agents: &[AgentEntry]) -> Result<(), String> {
     Ok(())
 }
 
-/// One entry of the file's `agents`, expanded.
+/// One entry of the file's `agents`, expanded: a `trained:` name points
+/// into `trained_run`'s checkpoints, and a glob in a path's last component
+/// becomes every match.
 pub fn expand_agent(written: &str, trained_run: &Path) -> Result<Vec<AgentEntry>, String> {
     let (a, epsilon) = split_epsilon(written)?;
     // The label keeps the file's spelling of ε, so that it reads as written.
@@ -338,6 +329,16 @@ pub fn expand_agent(written: &str, trained_run: &Path) -> Result<Vec<AgentEntry>
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The file's agents, expanded and checked as a campaign does.
+    fn expand_agents(agents: &[String], trained_run: &Path) -> Result<Vec<AgentEntry>, String> {
+        let mut out = Vec::new();
+        for written in agents {
+            out.extend(expand_agent(written, trained_run)?);
+        }
+        check_unique(&out)?;
+        Ok(out)
+    }
 
     #[test]
     fn globs_and_natural_order() {

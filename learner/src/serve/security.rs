@@ -52,13 +52,7 @@ pub fn read_token(file: Option<&PathBuf>) -> Result<Option<Arc<str>>, ConfigErro
         .map_err(|e| ConfigError::Value(e.to_string()))
 }
 
-/// Whether every address `listen` names is a loopback one.
-pub fn is_loopback(listen: &str) -> bool {
-    listen
-        .to_socket_addrs()
-        .is_ok_and(|addrs| all_loopback(addrs.collect()))
-}
-
+/// Whether every one of these addresses is a loopback one.
 fn all_loopback(addrs: Vec<std::net::SocketAddr>) -> bool {
     !addrs.is_empty() && addrs.iter().all(|a| a.ip().is_loopback())
 }
@@ -177,6 +171,13 @@ impl tonic::service::Interceptor for Auth {
 mod tests {
     use super::*;
     use tonic::service::Interceptor;
+
+    /// Whether every address `listen` names is a loopback one.
+    fn is_loopback(listen: &str) -> bool {
+        listen
+            .to_socket_addrs()
+            .is_ok_and(|addrs| all_loopback(addrs.collect()))
+    }
 
     #[test]
     fn loopback_needs_nothing_and_elsewhere_needs_tls_and_a_token() {

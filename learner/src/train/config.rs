@@ -922,21 +922,17 @@ mod tests {
 
     #[test]
     fn flags_over_file_over_preset() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("t.toml");
-        std::fs::write(
-            &path,
-            "episodes = 50\nbatch_size = 32\n[dqn]\ndouble = true\n",
-        )
-        .unwrap();
         let args = TrainArgs {
             preset: Some("paper".into()),
-            config: Some(path),
             episodes: Some(70),
             deterministic: true,
             ..TrainArgs::default()
         };
-        let c = args.resolve().unwrap();
+        let c = with_file(
+            "episodes = 50\nbatch_size = 32\n[dqn]\ndouble = true\n",
+            args,
+        )
+        .unwrap();
         assert_eq!(c.episodes, 70);
         assert_eq!(c.epsilon.episodes, 70);
         assert_eq!(c.batch_size, 32);
