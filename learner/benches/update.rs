@@ -1,5 +1,5 @@
 //! One DQN update (Huber on the taken action, backward, Adam) at batch 32,
-//! 64 and 256, and of the small CNN at batch 64.
+//! 64 and 256, with Double DQN at batch 64, and of the small CNN at batch 64.
 
 use learner::dqn::{Dqn, DqnConfig};
 use learner::replay::{Batch, Replay};
@@ -23,6 +23,22 @@ fn update(b: divan::Bencher, batch_size: usize) {
     let mut rng = SweepRng::new(2);
     let mut batch = Batch::default();
     replay.sample(batch_size, &PAPER, &mut rng, &mut batch);
+    b.bench_local(|| dqn.update(&batch));
+}
+
+/// Double DQN: the online network also rates s′, through the parameters
+/// it hands actors.
+#[divan::bench]
+fn update_double_64(b: divan::Bencher) {
+    let replay = filled();
+    let config = DqnConfig {
+        double: true,
+        ..DqnConfig::default()
+    };
+    let mut dqn = Dqn::new(config, PAPER, &PaperMlp::init(1).into());
+    let mut rng = SweepRng::new(2);
+    let mut batch = Batch::default();
+    replay.sample(64, &PAPER, &mut rng, &mut batch);
     b.bench_local(|| dqn.update(&batch));
 }
 
