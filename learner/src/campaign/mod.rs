@@ -265,15 +265,7 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
         })
         .collect::<Result<_, _>>()
         .map_err(ConfigError::Value)?;
-    check_unique(
-        &early
-            .iter()
-            .flatten()
-            .flatten()
-            .cloned()
-            .collect::<Vec<_>>(),
-    )
-    .map_err(ConfigError::Value)?;
+    check_unique(early.iter().flatten().flatten()).map_err(ConfigError::Value)?;
     let mut loaded = std::collections::HashMap::new();
     for a in early.iter().flatten().flatten() {
         read_once(&mut loaded, &a.spec)?;
@@ -560,14 +552,9 @@ mod tests {
 
     #[test]
     fn dqn_agents_run_at_their_epsilon_and_a_rewritten_checkpoint_is_refused() {
-        use shared::model::{Network, ObsLayout, PaperMlp, encode};
         let dir = tempfile::tempdir().unwrap();
         let ckpt = dir.path().join("net.sweepnet");
-        let layout = ObsLayout::paper(shared::View::Egocentric);
-        let write = |seed: u64| {
-            let net = Network::from(PaperMlp::init(seed));
-            std::fs::write(&ckpt, encode(&net, layout, 1)).unwrap();
-        };
+        let write = |seed: u64| write_checkpoint(&ckpt, seed);
         write(1);
         let file = dir.path().join("c.toml");
         std::fs::write(
@@ -614,6 +601,14 @@ mod tests {
         run(&args).unwrap();
     }
 
+    /// An untrained paper network from `seed`, as a checkpoint file.
+    fn write_checkpoint(path: &Path, seed: u64) {
+        use shared::model::{Network, ObsLayout, PaperMlp, encode};
+        let net = Network::from(PaperMlp::init(seed));
+        let layout = ObsLayout::paper(shared::View::Egocentric);
+        std::fs::write(path, encode(&net, layout, 1)).unwrap();
+    }
+
     /// The campaign `text`, written to `dir/c.toml`, loaded with its rooms.
     fn loaded_from(dir: &Path, text: &str) -> (Campaign, Vec<RoomSet>) {
         let file = dir.join("c.toml");
@@ -644,7 +639,6 @@ mod tests {
 
     #[test]
     fn the_checkpoints_digests_do_not_depend_on_their_order() {
-        use shared::model::{Network, ObsLayout, PaperMlp, encode};
         let dir = tempfile::tempdir().unwrap();
         let (c, sets) = loaded_from(
             dir.path(),
@@ -653,9 +647,7 @@ mod tests {
         let specs: Vec<(String, AgentSpec)> = (0..6)
             .map(|k| {
                 let path = dir.path().join(format!("n{k}.sweepnet"));
-                let net = Network::from(PaperMlp::init(k));
-                let layout = ObsLayout::paper(shared::View::Egocentric);
-                std::fs::write(&path, encode(&net, layout, 1)).unwrap();
+                write_checkpoint(&path, k);
                 let name = format!("dqn:{}", path.display());
                 let spec = AgentSpec::parse(&name).unwrap();
                 (name, spec)

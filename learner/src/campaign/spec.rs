@@ -124,7 +124,8 @@ impl Campaign {
             ));
         }
         for a in &c.agents {
-            // Checked here as well, so that a `trained:` agent's costs no training.
+            // Checked here as well as when expanded: a bad ε on a `trained:`
+            // agent must cost no training.
             split_epsilon(a).map_err(bad)?;
             if a.starts_with("trained:") && c.train.is_none() {
                 return Err(bad(format!(
@@ -244,7 +245,7 @@ pub fn natural_cmp(a: &str, b: &str) -> std::cmp::Ordering {
 
 /// Refuses an agent listed twice: under one label, or under two spellings
 /// of the same checkpoint and ε (`@0.05`, `@5e-2`).
-pub fn check_unique(agents: &[AgentEntry]) -> Result<(), String> {
+pub fn check_unique<'a>(agents: impl IntoIterator<Item = &'a AgentEntry>) -> Result<(), String> {
     let mut labels = std::collections::HashSet::new();
     let mut runs = std::collections::HashMap::new();
     for e in agents {
