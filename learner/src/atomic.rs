@@ -47,6 +47,9 @@ mod tests {
             1,
             "no temporary left"
         );
-        assert!(write_atomic(&dir.path().join("no/such/dir/x"), b"z").is_err());
+        let missing = dir.path().join("no/such/dir/x");
+        let e = write_atomic(&missing, b"z").unwrap_err().to_string();
+        // Callers pass this on as it is, so it must name the file, once.
+        assert_eq!(e.matches(&*missing.to_string_lossy()).count(), 1, "{e}");
     }
 }

@@ -238,8 +238,7 @@ pub fn run(args: &PlotArgs) -> anyhow::Result<()> {
     ];
     for (name, svg) in figures {
         let p = out.join(name);
-        write_atomic(&p, svg.as_bytes())
-            .with_context(|| format!("{}: cannot write", p.display()))?;
+        write_atomic(&p, svg.as_bytes())?;
         println!("{}", p.display());
     }
     Ok(())

@@ -1,7 +1,6 @@
 //! `sweep room`: print or write a generated (or out-of-distribution) room.
 
 use crate::atomic::write_atomic;
-use anyhow::Context;
 use clap::Args;
 use shared::generator::generate;
 use shared::room_file;
@@ -66,8 +65,7 @@ pub fn run(args: &RoomArgs) -> anyhow::Result<()> {
 
 fn emit(args: &RoomArgs, text: &str) -> anyhow::Result<()> {
     match &args.out {
-        Some(path) => write_atomic(path, text.as_bytes())
-            .with_context(|| format!("{}: cannot write the room", path.display()))?,
+        Some(path) => write_atomic(path, text.as_bytes())?,
         None => print!("{text}"),
     }
     Ok(())

@@ -5,7 +5,7 @@ mod svg;
 mod terminal;
 
 use crate::atomic::write_atomic;
-use anyhow::{Context, bail};
+use anyhow::bail;
 use clap::Args;
 use shared::agents::ClassicalAgent;
 use shared::env::{DEFAULT_MAX_STEPS, Env};
@@ -131,7 +131,8 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
             args.out
         ),
     };
-    write_atomic(&path, &bytes).with_context(|| format!("{}: cannot write", path.display()))?;
+    // The error names the file.
+    write_atomic(&path, &bytes)?;
     println!("{}", scene.caption());
     Ok(())
 }
