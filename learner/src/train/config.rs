@@ -67,7 +67,10 @@ pub struct TrainArgs {
     /// runs/PRESET, or runs/PRESET-2, -3, … if that holds a run].
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
-    /// Observation orientation [paper preset: egocentric].
+    /// Observation orientation: egocentric (the window turned with the
+    /// robot) or allocentric (north up: the paper's input taken literally,
+    /// with no heading, where a greedy network that turns once turns for
+    /// the rest of the episode; BENCHMARKS.md) [paper preset: egocentric].
     #[arg(long)]
     pub view: Option<View>,
     /// The whole observation layout: a view, then options joined by `+`
