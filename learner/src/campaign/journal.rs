@@ -100,6 +100,13 @@ pub enum JournalError {
     },
 }
 
+/// Whether `start`, a first line with no newline, is a header this module
+/// began to write (and a crash cut short), rather than some other file.
+fn torn_header(start: &[u8]) -> bool {
+    const BEGIN: &[u8] = br#"{"kind":"campaign""#;
+    start.starts_with(BEGIN) || BEGIN.starts_with(start)
+}
+
 /// The journal of one output directory.
 #[derive(Debug)]
 pub struct Journal {
@@ -126,20 +133,44 @@ impl Journal {
         let mut keep = 0u64;
         if path.exists() {
             let f = File::open(&path).map_err(|e| io(&path, e))?;
-            let mut lines = BufReader::new(f).lines().enumerate().peekable();
-            let mut offset = 0u64;
-            while let Some((i, line)) = lines.next() {
-                let line = line.map_err(|e| io(&path, e))?;
-                let last = lines.peek().is_none();
-                let end = offset + line.len() as u64 + 1;
+            let mut reader = BufReader::new(f);
+            let mut buf = Vec::new();
+            for i in 0.. {
+                buf.clear();
+                let n = reader
+                    .read_until(b'\n', &mut buf)
+                    .map_err(|e| io(&path, e))?;
+                if n == 0 {
+                    break;
+                }
+                // A line is whole once its newline is written: one without
+                // it was cut short, even where what was written parses.
+                let Some(line) = buf.strip_suffix(b"\n") else {
+                    if i == 0 && !torn_header(&buf) {
+                        return Err(JournalError::Corrupt {
+                            path: path.display().to_string(),
+                            line: 1,
+                            message: "not a campaign journal".into(),
+                        });
+                    }
+                    break;
+                };
+                let line = std::str::from_utf8(line).map_err(|e| JournalError::Corrupt {
+                    path: path.display().to_string(),
+                    line: i + 1,
+                    message: e.to_string(),
+                })?;
+                let end = keep + n as u64;
                 if i == 0 {
                     let h: Header =
-                        serde_json::from_str(&line).map_err(|e| JournalError::Corrupt {
+                        serde_json::from_str(line).map_err(|e| JournalError::Corrupt {
                             path: path.display().to_string(),
                             line: 1,
                             message: format!("not a campaign journal: {e}"),
                         })?;
-                    if h.fingerprint != fingerprint.id && last {
+                    if h.fingerprint != fingerprint.id
+                        && reader.fill_buf().map_err(|e| io(&path, e))?.is_empty()
+                    {
                         // No result yet (a campaign that failed before its
                         // first chunk): it belongs to whoever runs now.
                         break;
@@ -153,22 +184,14 @@ impl Journal {
                         });
                     }
                 } else {
-                    match serde_json::from_str::<Chunk>(&line) {
-                        Ok(c) => {
-                            done.insert((c.agent.clone(), c.rooms.clone(), c.chunk), c);
-                        }
-                        // Cut short while it was written: that chunk runs again.
-                        Err(_) if last => break,
-                        Err(e) => {
-                            return Err(JournalError::Corrupt {
-                                path: path.display().to_string(),
-                                line: i + 1,
-                                message: e.to_string(),
-                            });
-                        }
-                    }
+                    let c: Chunk =
+                        serde_json::from_str(line).map_err(|e| JournalError::Corrupt {
+                            path: path.display().to_string(),
+                            line: i + 1,
+                            message: e.to_string(),
+                        })?;
+                    done.insert((c.agent.clone(), c.rooms.clone(), c.chunk), c);
                 }
-                offset = end;
                 keep = end;
             }
         }
@@ -188,13 +211,10 @@ impl Journal {
                 fingerprint: fingerprint.id.clone(),
                 inputs: fingerprint.inputs.clone(),
             };
-            writeln!(
-                file,
-                "{}",
-                serde_json::to_string(&h).expect("a header serialises")
-            )
-            .and_then(|()| file.sync_data())
-            .map_err(|e| io(&path, e))?;
+            let line = serde_json::to_string(&h).expect("a header serialises") + "\n";
+            file.write_all(line.as_bytes())
+                .and_then(|()| file.sync_data())
+                .map_err(|e| io(&path, e))?;
         }
         Ok(Journal { path, file, done })
     }
@@ -206,8 +226,12 @@ impl Journal {
 
     /// Appends a finished chunk and makes it durable before returning.
     pub fn record(&mut self, c: Chunk) -> Result<(), JournalError> {
-        let line = serde_json::to_string(&c).expect("a chunk serialises");
-        writeln!(self.file, "{line}")
+        // One write, newline included: `writeln!` would make the newline a
+        // write of its own, and a crash between the two would leave a line
+        // that parses but that the next append runs into.
+        let line = serde_json::to_string(&c).expect("a chunk serialises") + "\n";
+        self.file
+            .write_all(line.as_bytes())
             .and_then(|()| self.file.sync_data())
             .map_err(|e| io(&self.path, e))?;
         self.done
@@ -286,6 +310,41 @@ mod tests {
             Journal::open(empty.path(), &fp("abc")).is_ok(),
             "still empty"
         );
+        // A whole chunk written without its newline (a crash between the
+        // two) is cut short too: it runs again, and the next line is whole.
+        let whole = std::fs::read_to_string(&path).unwrap();
+        let unterminated = serde_json::to_string(&chunk("frontier", 1)).unwrap();
+        std::fs::write(&path, format!("{whole}{unterminated}")).unwrap();
+        let mut j = Journal::open(dir.path(), &fp("abc")).unwrap();
+        assert!(!j.has("frontier", "generated:2@1", 1));
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), whole);
+        j.record(chunk("frontier", 1)).unwrap();
+        drop(j);
+        assert_eq!(Journal::open(dir.path(), &fp("abc")).unwrap().done.len(), 4);
+        // So is a header: the journal starts again. Any other first line
+        // is not ours, and is left alone.
+        let torn = tempfile::tempdir().unwrap();
+        let header = torn.path().join(JOURNAL_FILE);
+        std::fs::write(&header, "{\"kind\":\"camp").unwrap();
+        assert!(
+            Journal::open(torn.path(), &fp("abc"))
+                .unwrap()
+                .done
+                .is_empty()
+        );
+        assert!(
+            Journal::open(torn.path(), &fp("abc")).is_ok(),
+            "a whole header now"
+        );
+        std::fs::write(&header, "my notes").unwrap();
+        let e = Journal::open(torn.path(), &fp("abc"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("journal.jsonl:1:") && e.contains("not a campaign journal"),
+            "{e}"
+        );
+        assert_eq!(std::fs::read_to_string(&header).unwrap(), "my notes");
         // A bad line that is not the last is corruption, named, and kept.
         let mut lines: Vec<String> = std::fs::read_to_string(&path)
             .unwrap()
