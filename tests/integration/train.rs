@@ -80,8 +80,8 @@ fn a_hybrid_run_with_priorities_n_steps_and_dueling_resumes_exactly() {
 }
 
 /// A lock-step run of `preset` (with `extra` configuration) stopped after 10
-/// of 24 episodes and resumed ends as the uninterrupted one: weights and
-/// every episode.
+/// of 24 episodes and resumed ends as the uninterrupted one: weights, the
+/// best checkpoint, and every metrics line but the speeds.
 fn resumes_exactly(preset: &str, extra: &str) {
     let dir = tempfile::tempdir().unwrap();
     let (whole, parts) = (dir.path().join("whole"), dir.path().join("parts"));
@@ -90,7 +90,8 @@ fn resumes_exactly(preset: &str, extra: &str) {
     let config = dir.path().join("small-replay.toml");
     std::fs::write(
         &config,
-        format!("replay_capacity = 5000\nlearning_starts = 1000\n{extra}"),
+        // Metrics windows of 100 updates, so that one spans the stop.
+        format!("replay_capacity = 5000\nlearning_starts = 1000\nlog_every = 100\n{extra}"),
     )
     .unwrap();
     let common = [
@@ -119,13 +120,54 @@ fn resumes_exactly(preset: &str, extra: &str) {
         &[&common[..], &["--run-dir", path_str(&parts)]].concat(),
         64,
     );
+    // A crash after a later best than the saved state knew: that best is
+    // undone with the rest of what followed the state.
+    let best = parts.join("checkpoints/best");
+    std::fs::copy(
+        parts.join("checkpoints/initial/weights.sweepnet"),
+        best.join("weights.sweepnet"),
+    )
+    .unwrap();
+    std::fs::write(
+        best.join("checkpoint.json"),
+        r#"{"name":"best","from":"e9","validation_coverage":0.99}"#,
+    )
+    .unwrap();
     sweep_ok(&["train", "--resume", "--run-dir", path_str(&parts)]);
-    let weights = |d: &Path| std::fs::read(d.join("checkpoints/final/weights.sweepnet")).unwrap();
-    assert_eq!(weights(&whole), weights(&parts), "final weights differ");
+    let file = |d: &Path, f: &str| std::fs::read(d.join("checkpoints").join(f)).unwrap();
+    for f in [
+        "final/weights.sweepnet",
+        "best/weights.sweepnet",
+        "best/checkpoint.json",
+    ] {
+        assert_eq!(file(&whole, f), file(&parts, f), "{f} differs");
+    }
     let (a, b) = (crate::metrics(&whole), crate::metrics(&parts));
-    let (a, b) = (crate::of_kind(&a, "episode"), crate::of_kind(&b, "episode"));
-    assert_eq!(a.len(), 24);
-    assert_eq!(a, b);
+    let (episodes, resumed) = (crate::of_kind(&a, "episode"), crate::of_kind(&b, "episode"));
+    assert_eq!(episodes.len(), 24);
+    assert_eq!(episodes, resumed);
+    let (checked, resumed) = (
+        crate::of_kind(&a, "validation"),
+        crate::of_kind(&b, "validation"),
+    );
+    assert!(checked.len() >= 3, "initial, troughs, final");
+    assert_eq!(checked, resumed);
+    // Training lines too, but for the speeds, which are the machine's.
+    let learned = |lines: &[serde_json::Value]| -> Vec<serde_json::Value> {
+        crate::of_kind(lines, "train")
+            .into_iter()
+            .map(|l| {
+                let mut l = l.clone();
+                let o = l.as_object_mut().unwrap();
+                o.remove("updates_per_s");
+                o.remove("env_steps_per_s");
+                l
+            })
+            .collect()
+    };
+    let (trained, resumed) = (learned(&a), learned(&b));
+    assert!(trained.len() >= 2, "a window spans the stop");
+    assert_eq!(trained, resumed);
 }
 
 #[test]

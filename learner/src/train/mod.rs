@@ -24,7 +24,7 @@ mod state;
 mod validate;
 
 pub use config::{TrainArgs, TrainConfig, Transport, default_actors};
-pub use state::{Counters, RunState, StateError, StateRef};
+pub use state::{Best, Counters, RunState, StateError, StateRef, Window};
 
 use crate::agent_spec::WEIGHTS_FILE;
 use crate::atomic::write_atomic;
@@ -36,7 +36,7 @@ use actor::{EpisodeReport, RolloutConfig, VecRollout};
 use anyhow::{Context, bail};
 use serde_json::json;
 use shared::SweepRng;
-use shared::model::{Network, ObsLayout, describe, encode, to_safetensors};
+use shared::model::{Network, ObsLayout, decode, describe, encode, to_safetensors};
 use shared::rng::derive_seed;
 use std::collections::VecDeque;
 use std::io::Write;
@@ -86,6 +86,10 @@ struct Run {
     counters: Counters,
     metrics: std::fs::File,
     validation: validate::Validation,
+    /// The metrics window in progress.
+    window: Window,
+    /// What `checkpoints/best` holds, kept for the resume state.
+    best: Option<Best>,
 }
 
 impl Run {
@@ -139,6 +143,8 @@ impl Run {
                 config.validation_rooms,
                 config.max_steps,
             ),
+            window: Window::default(),
+            best: None,
             config,
             dir,
         })
@@ -210,6 +216,18 @@ impl Run {
         metrics.set_len(s.counters.metrics_len)?;
         let mut metrics = metrics;
         std::io::Seek::seek(&mut metrics, std::io::SeekFrom::End(0))?;
+        let best = match s.best {
+            Some(best) => {
+                // A best found after the state was saved is undone with the
+                // rest of what followed it.
+                if let Some(b) = &best {
+                    restore_best(&dir, b, &path)?;
+                }
+                best
+            }
+            // An earlier build's state: the directory is all there is.
+            None => best_from_dir(&dir),
+        };
         tracing::info!(episodes = s.counters.episodes, "resuming");
         Ok(Run {
             layout: config.layout(),
@@ -227,9 +245,11 @@ impl Run {
                     config.validation_rooms,
                     config.max_steps,
                 );
-                v.best = best_so_far(&dir);
+                v.best = best.as_ref().map(|b| b.coverage);
                 v
             },
+            window: s.window,
+            best,
             config,
             dir,
         })
@@ -261,6 +281,8 @@ impl Run {
             published: &self.published,
             published_version: self.published_version,
             replay: &self.replay,
+            window: self.window,
+            best: self.best.as_ref(),
         };
         write_atomic(
             &self.dir.join("checkpoints").join(RESUME_FILE),
@@ -321,6 +343,11 @@ impl Run {
                 self.dqn.updates(),
                 &note,
             )?;
+            self.best = Some(Best {
+                coverage: score.coverage,
+                weights: encode(&net, self.layout, self.dqn.updates()),
+                note: note.to_string(),
+            });
         }
         Ok(())
     }
@@ -343,10 +370,37 @@ impl Run {
     }
 }
 
-/// The validation coverage of a run's `checkpoints/best`, if it has one.
-fn best_so_far(dir: &Path) -> Option<f64> {
-    let text = std::fs::read_to_string(dir.join("checkpoints/best/checkpoint.json")).ok()?;
-    serde_json::from_str::<serde_json::Value>(&text).ok()?["validation_coverage"].as_f64()
+/// A run's `checkpoints/best` as its files hold it, if they can be read
+/// (resuming the state of an earlier build, which kept no copy).
+fn best_from_dir(dir: &Path) -> Option<Best> {
+    let best = dir.join("checkpoints/best");
+    let note = std::fs::read_to_string(best.join("checkpoint.json")).ok()?;
+    let coverage =
+        serde_json::from_str::<serde_json::Value>(&note).ok()?["validation_coverage"].as_f64()?;
+    let weights = std::fs::read(best.join(WEIGHTS_FILE)).ok()?;
+    Some(Best {
+        coverage,
+        weights,
+        note,
+    })
+}
+
+/// Writes `checkpoints/best` back as the resume state at `state` saw it.
+fn restore_best(dir: &Path, best: &Best, state: &Path) -> anyhow::Result<()> {
+    let damaged = |what: &str| StateError::Damaged {
+        path: state.display().to_string(),
+        what: format!("best checkpoint: {what}"),
+    };
+    let (header, net) = decode(&best.weights).map_err(|e| damaged(&e.to_string()))?;
+    let note: serde_json::Value =
+        serde_json::from_str(&best.note).map_err(|e| damaged(&e.to_string()))?;
+    write_checkpoint(
+        &dir.join("checkpoints/best"),
+        &net,
+        header.layout,
+        header.version,
+        &note,
+    )
 }
 
 /// `BASE/PRESET`, or the first of `BASE/PRESET-2`, `-3`, … that holds no run:
@@ -452,11 +506,7 @@ struct Loop {
     bar: indicatif::ProgressBar,
     recent: VecDeque<(f64, u32)>,
     batch: Batch,
-    window: (f64, f64, u64),
     window_start: (Instant, u64),
-    /// Over the window's inserted transitions: the sum of the actors'
-    /// initial priorities, how many carried one, and how many there were.
-    initial: (f64, u64, u64),
 }
 
 impl Loop {
@@ -468,9 +518,7 @@ impl Loop {
             bar,
             recent: VecDeque::with_capacity(100),
             batch: Batch::default(),
-            window: (0.0, 0.0, 0),
             window_start: (Instant::now(), run.counters.env_steps),
-            initial: (0.0, 0, 0),
         }
     }
 
@@ -492,12 +540,12 @@ impl Loop {
         run.counters.env_steps += transitions.len() as u64;
         for t in transitions {
             if let Some(p) = t.actor_priority() {
-                self.initial.0 += f64::from(p);
-                self.initial.1 += 1;
+                run.window.priority_sum += f64::from(p);
+                run.window.prioritized += 1;
             }
             run.replay.push(*t);
         }
-        self.initial.2 += transitions.len() as u64;
+        run.window.inserted += transitions.len() as u64;
         if run.replay.len() < c.learning_starts {
             return Ok(());
         }
@@ -509,9 +557,9 @@ impl Loop {
             let s = run.dqn.update(&self.batch);
             run.replay
                 .update_priorities(&self.batch.slots, run.dqn.td_errors());
-            self.window.0 += f64::from(s.loss);
-            self.window.1 += f64::from(s.mean_q);
-            self.window.2 += 1;
+            run.window.loss += f64::from(s.loss);
+            run.window.mean_q += f64::from(s.mean_q);
+            run.window.updates += 1;
             let updates = run.dqn.updates();
             if updates.is_multiple_of(c.publish_every.max(1)) {
                 run.published = run.dqn.params();
@@ -519,26 +567,27 @@ impl Loop {
             }
             if updates.is_multiple_of(c.log_every.max(1)) {
                 let secs = self.window_start.0.elapsed().as_secs_f64().max(1e-9);
-                let n = self.window.2 as f64;
+                let w = run.window;
+                let n = w.updates as f64;
                 let mut line = json!({
                     "kind": "train",
                     "updates": updates,
                     "episode": run.counters.episodes,
-                    "loss": self.window.0 / n,
-                    "mean_q": self.window.1 / n,
+                    "loss": w.loss / n,
+                    "mean_q": w.mean_q / n,
                     "updates_per_s": n / secs,
                     "env_steps_per_s": (run.counters.env_steps - self.window_start.1) as f64 / secs,
                 });
                 if run.config.prioritized.is_some() {
-                    let (sum, with, all) = self.initial;
                     // What share of new transitions came with the actor's
                     // priority, and how large those were.
-                    line["actor_prioritized"] = json!(with as f64 / all.max(1) as f64);
-                    line["initial_priority_mean"] = json!(sum / with.max(1) as f64);
+                    line["actor_prioritized"] =
+                        json!(w.prioritized as f64 / w.inserted.max(1) as f64);
+                    line["initial_priority_mean"] =
+                        json!(w.priority_sum / w.prioritized.max(1) as f64);
                 }
                 run.log(&line)?;
-                self.initial = (0.0, 0, 0);
-                self.window = (0.0, 0.0, 0);
+                run.window = Window::default();
                 self.window_start = (Instant::now(), run.counters.env_steps);
             }
         }

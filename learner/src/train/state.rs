@@ -2,7 +2,8 @@
 //!
 //! Little-endian binary: magic `SWEEPRUN`, a version, the counters, the RNG
 //! positions, the learner (networks and optimizer), the published network, the
-//! replay buffer, and a CRC-32 of all of it.
+//! replay buffer, the metrics window in progress, `checkpoints/best` as it
+//! stood, and a CRC-32 of all of it.
 
 use crate::dqn::{Dqn, DqnConfig};
 use crate::replay::Replay;
@@ -11,13 +12,18 @@ use shared::transition::{PACKED_SIZE, Transition};
 use thiserror::Error;
 
 const MAGIC: &[u8; 8] = b"SWEEPRUN";
-const VERSION: u32 = 3;
+const VERSION: u32 = 4;
+/// Version 3 lacks the metrics window and the best checkpoint; it is still
+/// read, so that a run of an earlier build can be resumed.
+const LEGACY: u32 = 3;
 
 #[derive(Debug, Error)]
 pub enum StateError {
     #[error("{path}: not a sweep run state")]
     Magic { path: String },
-    #[error("{path}: run state version {got} is not supported (this build reads {VERSION})")]
+    #[error(
+        "{path}: run state version {got} is not supported (this build reads {LEGACY} and {VERSION})"
+    )]
     Version { path: String, got: u32 },
     #[error("{path}: the run state is damaged ({what})")]
     Damaged { path: String, what: String },
@@ -36,6 +42,32 @@ pub struct Counters {
     pub metrics_len: u64,
 }
 
+/// The sums behind the next `"kind":"train"` metrics line: saved, so that a
+/// resumed run logs the averages an uninterrupted one would.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Window {
+    pub loss: f64,
+    pub mean_q: f64,
+    pub updates: u64,
+    /// Over the window's inserted transitions: the sum of the actors'
+    /// initial priorities, how many carried one, and how many there were.
+    pub priority_sum: f64,
+    pub prioritized: u64,
+    pub inserted: u64,
+}
+
+/// `checkpoints/best` as it stood: a resume writes it back, since a best
+/// found after the state was saved belongs to a run that is being redone.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Best {
+    /// Its validation coverage, 0..=1.
+    pub coverage: f64,
+    /// Its `weights.sweepnet`.
+    pub weights: Vec<u8>,
+    /// Its `checkpoint.json`.
+    pub note: String,
+}
+
 /// Everything a run needs to continue.
 pub struct RunState {
     pub counters: Counters,
@@ -46,6 +78,9 @@ pub struct RunState {
     pub published: Network,
     pub published_version: u64,
     pub replay: Replay,
+    pub window: Window,
+    /// `None` from a version-3 state, which kept no record of it.
+    pub best: Option<Option<Best>>,
 }
 
 impl std::fmt::Debug for RunState {
@@ -72,6 +107,8 @@ pub struct StateRef<'a> {
     pub published: &'a Network,
     pub published_version: u64,
     pub replay: &'a Replay,
+    pub window: Window,
+    pub best: Option<&'a Best>,
 }
 
 impl StateRef<'_> {
@@ -113,6 +150,22 @@ impl StateRef<'_> {
                 }
             }
         }
+        let w = &self.window;
+        for v in [w.loss, w.mean_q, w.priority_sum] {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        for v in [w.updates, w.prioritized, w.inserted] {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        match self.best {
+            None => out.push(0),
+            Some(b) => {
+                out.push(1);
+                out.extend_from_slice(&b.coverage.to_le_bytes());
+                put_bytes(&mut out, &b.weights);
+                put_bytes(&mut out, b.note.as_bytes());
+            }
+        }
         let crc = crc32fast::hash(&out);
         out.extend_from_slice(&crc.to_le_bytes());
         Ok(out)
@@ -141,7 +194,7 @@ impl RunState {
             Ok(s)
         };
         let version = u32::from_le_bytes(take(4)?.try_into().expect("4 bytes"));
-        if version != VERSION {
+        if version != VERSION && version != LEGACY {
             return Err(StateError::Version {
                 path: path.to_string(),
                 got: version,
@@ -203,6 +256,42 @@ impl RunState {
                 .with_priorities(config, &values, max)
                 .ok_or_else(|| damaged("replay priorities"))?;
         }
+        let (mut window, mut best) = (Window::default(), None);
+        if version == VERSION {
+            let (loss, mean_q, priority_sum) = (f64_()?, f64_()?, f64_()?);
+            let mut u64_ = || -> Result<u64, StateError> {
+                Ok(u64::from_le_bytes(take(8)?.try_into().expect("8")))
+            };
+            window = Window {
+                loss,
+                mean_q,
+                priority_sum,
+                updates: u64_()?,
+                prioritized: u64_()?,
+                inserted: u64_()?,
+            };
+            best = Some(match take(1)?[0] {
+                0 => None,
+                1 => {
+                    let coverage = f64::from_le_bytes(take(8)?.try_into().expect("8"));
+                    let len = u64::from_le_bytes(take(8)?.try_into().expect("8")) as usize;
+                    let weights = take(len)?.to_vec();
+                    decode(&weights).map_err(|e| damaged(&format!("best checkpoint: {e}")))?;
+                    let len = u64::from_le_bytes(take(8)?.try_into().expect("8")) as usize;
+                    let note = String::from_utf8(take(len)?.to_vec())
+                        .map_err(|_| damaged("best checkpoint note"))?;
+                    Some(Best {
+                        coverage,
+                        weights,
+                        note,
+                    })
+                }
+                _ => return Err(damaged("best checkpoint")),
+            });
+        }
+        if at != body.len() {
+            return Err(damaged("trailing bytes"));
+        }
         Ok(RunState {
             counters: Counters {
                 episodes,
@@ -217,6 +306,77 @@ impl RunState {
             published,
             published_version: header.version,
             replay,
+            window,
+            best,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use shared::model::{ObsLayout, PaperMlp};
+
+    fn saved(best: Option<&Best>, window: Window) -> Vec<u8> {
+        let layout = ObsLayout::paper(shared::View::Egocentric);
+        let net: Network = PaperMlp::init(1).into();
+        let dqn = Dqn::new(DqnConfig::default(), layout, &net);
+        StateRef {
+            counters: Counters {
+                episodes: 7,
+                env_steps: 70,
+                credit: 0.5,
+                metrics_len: 99,
+            },
+            sampler_rng: [3; 56],
+            rollout_rng: &[4; 56],
+            rollout_episodes: &[1, 2],
+            dqn: &dqn,
+            published: &net,
+            published_version: 5,
+            replay: &Replay::new(16),
+            window,
+            best,
+        }
+        .encode()
+        .unwrap()
+    }
+
+    #[test]
+    fn the_window_and_the_best_checkpoint_come_back_and_version_3_still_reads() {
+        let layout = ObsLayout::paper(shared::View::Egocentric);
+        let best = Best {
+            coverage: 0.625,
+            weights: encode(&PaperMlp::init(2).into(), layout, 11),
+            note: r#"{"name":"best"}"#.into(),
+        };
+        let window = Window {
+            loss: 1.5,
+            mean_q: -2.25,
+            updates: 3,
+            priority_sum: 0.75,
+            prioritized: 4,
+            inserted: 6,
+        };
+        let s = RunState::decode(&saved(Some(&best), window), DqnConfig::default(), "s").unwrap();
+        assert_eq!((s.window, s.best), (window, Some(Some(best))));
+        let s = RunState::decode(&saved(None, window), DqnConfig::default(), "s").unwrap();
+        assert_eq!(s.best, Some(None));
+
+        // Version 3: the same without the window and the best.
+        let v4 = saved(None, window);
+        let mut v3 = v4[..v4.len() - 4 - (6 * 8 + 1)].to_vec();
+        v3[8..12].copy_from_slice(&LEGACY.to_le_bytes());
+        v3.extend_from_slice(&crc32fast::hash(&v3).to_le_bytes());
+        let s = RunState::decode(&v3, DqnConfig::default(), "s").unwrap();
+        assert_eq!((s.window, s.best), (Window::default(), None));
+        assert_eq!(s.counters.episodes, 7);
+
+        // Bytes past the end are damage, not a newer field to skip.
+        let mut long = v4[..v4.len() - 4].to_vec();
+        long.push(0);
+        long.extend_from_slice(&crc32fast::hash(&long).to_le_bytes());
+        let e = RunState::decode(&long, DqnConfig::default(), "s").unwrap_err();
+        assert!(e.to_string().contains("trailing bytes"), "{e}");
     }
 }
