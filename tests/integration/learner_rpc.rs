@@ -126,7 +126,8 @@ fn malformed_duplicate_and_stranger_batches_are_counted_and_train_nothing() {
                 let stranger = stats
                     .actors
                     .iter()
-                    .find(|a| a.actor_id == id + 1000)
+                    // Every id nobody registered is counted on account 0.
+                    .find(|a| a.actor_id == 0)
                     .cloned();
                 break (a, stranger);
             }

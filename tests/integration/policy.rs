@@ -255,7 +255,12 @@ fn serve_answers_refuses_bad_input_and_reloads() {
             .await
             .unwrap_err();
         assert_eq!(e.code(), Code::InvalidArgument);
-        assert!(e.message().contains("at most 65536"), "{}", e.message());
+        assert!(
+            e.message().starts_with("packed.times: 65537 observations")
+                && e.message().contains("at most 65536"),
+            "{}",
+            e.message()
+        );
         let huge = v1::PackedObservations {
             cells: vec![0u8; 9 << 20].into(),
             times: vec![],

@@ -146,7 +146,7 @@ impl Harness {
 pub fn shm_one_actor() -> anyhow::Result<Harness> {
     let names = names("tx");
     let (hub, rx) = Hub::new(info("bench-shm", Some(names.clone())), first_weights());
-    let id = hub.register("bench", "shm");
+    let id = hub.register("bench", "shm")?;
     let ingest = crate::serve::shm::ShmIngest::start(hub.clone(), &names, 1)?;
     let reg = v1::RegisterResponse {
         run_id: "bench-shm".into(),
@@ -181,7 +181,7 @@ pub fn grpc_one_actor() -> anyhow::Result<Harness> {
         .enable_all()
         .build()?;
     let (hub, rx) = Hub::new(info("bench-grpc", None), first_weights());
-    let id = hub.register("bench", "grpc");
+    let id = hub.register("bench", "grpc")?;
     let listener = rt.block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))?;
     let addr = listener.local_addr()?;
     rt.spawn(crate::serve::grpc::serve(

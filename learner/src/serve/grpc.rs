@@ -1,7 +1,7 @@
 //! The `Learner` gRPC service: registration, transition streams, weights
 //! streams and stats, with health and reflection beside it.
 
-use super::hub::{DropReason, Hub, Ingress};
+use super::hub::{DropReason, Hub, Ingress, RegisterError};
 use actor::wire;
 use proto::v1;
 use proto::v1::learner_server::{Learner, LearnerServer};
@@ -194,7 +194,13 @@ impl Learner for LearnerService {
         let r = request.into_inner();
         let transport = check_registration(&self.hub, &r)?;
         let info = &self.hub.info;
-        let id = self.hub.register(&r.actor_name, transport);
+        let id = self
+            .hub
+            .register(&r.actor_name, transport)
+            .map_err(|e| match e {
+                RegisterError::NameTooLong(_) => Status::invalid_argument(e.to_string()),
+                RegisterError::Full => Status::resource_exhausted(e.to_string()),
+            })?;
         tracing::info!(actor_id = id, name = %r.actor_name, transport, "actor registered");
         let (prefix, root) = info
             .shm
@@ -246,10 +252,8 @@ impl Learner for LearnerService {
                 summary.dropped += n;
                 continue;
             }
-            if actor.id.is_none() {
-                actor.id = Some(b.actor_id);
-                hub.set_connected(b.actor_id, true);
-            }
+            // `received` marked it connected; the guard marks the end.
+            actor.id.get_or_insert(b.actor_id);
             match unpack(&b) {
                 Ok(ingress) => {
                     // Waits while the trainer is behind: HTTP/2 flow control

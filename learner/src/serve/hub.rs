@@ -38,10 +38,29 @@ impl DropReason {
     }
 }
 
+/// The account of every batch whose actor id nobody registered: one for
+/// all of them, so that made-up ids cannot grow the books (real ids start
+/// at 1).
+pub const UNREGISTERED: u32 = 0;
+/// Registrations a run takes; actors restart with new ids, but not this
+/// many times.
+pub const MAX_ACTORS: usize = 1 << 16;
+/// The longest `actor_name` a registration may give, in bytes.
+pub const MAX_NAME: usize = 256;
+
+/// Why a registration was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum RegisterError {
+    #[error("actor_name: {0} bytes, at most {MAX_NAME}")]
+    NameTooLong(usize),
+    #[error("this run has taken {MAX_ACTORS} registrations, as many as it takes")]
+    Full,
+}
+
 /// One actor's counters.
 #[derive(Debug, Clone, Default)]
 pub struct Account {
-    /// False for an id no actor registered (its batches are dropped).
+    /// False for [`UNREGISTERED`] (its batches are dropped).
     pub registered: bool,
     pub name: String,
     pub transport: &'static str,
@@ -164,20 +183,37 @@ impl Hub {
         self.accounts.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// A new actor id and its account.
-    pub fn register(&self, name: &str, transport: &'static str) -> u32 {
+    /// A new actor id and its account. It counts as connected from its
+    /// first batch on: an actor whose reply was lost registers again, and
+    /// the id it never learnt must not hold the end of a run.
+    pub fn register(&self, name: &str, transport: &'static str) -> Result<u32, RegisterError> {
+        if name.len() > MAX_NAME {
+            return Err(RegisterError::NameTooLong(name.len()));
+        }
+        let mut accounts = self.accounts();
+        if accounts.len() >= MAX_ACTORS {
+            return Err(RegisterError::Full);
+        }
         let id = self.next_actor.fetch_add(1, Ordering::SeqCst);
-        self.accounts().insert(
+        accounts.insert(
             id,
             Account {
                 registered: true,
                 name: name.into(),
                 transport,
-                connected: true,
                 ..Account::default()
             },
         );
-        id
+        Ok(id)
+    }
+
+    /// The account `actor_id`'s batches go to.
+    fn key(accounts: &BTreeMap<u32, Account>, actor_id: u32) -> u32 {
+        if accounts.get(&actor_id).is_some_and(|a| a.registered) {
+            actor_id
+        } else {
+            UNREGISTERED
+        }
     }
 
     pub fn is_registered(&self, actor_id: u32) -> bool {
@@ -186,17 +222,24 @@ impl Hub {
 
     /// Counts a batch as received and notes a gap in its sequence numbers;
     /// `Err` says why the caller must drop it instead of training on it: its
-    /// actor never registered, or its sequence number was taken already (a
-    /// batch sent twice must not be trained on twice).
+    /// actor never registered (it is counted on [`UNREGISTERED`]), its
+    /// sequence number was taken already (a batch sent twice must not be
+    /// trained on twice), or is `u64::MAX`.
     pub fn received(&self, actor_id: u32, seq: u64, n: u64) -> Result<(), DropReason> {
         let mut accounts = self.accounts();
-        let a = accounts.entry(actor_id).or_insert_with(|| Account {
+        let key = Self::key(&accounts, actor_id);
+        let a = accounts.entry(key).or_insert_with(|| Account {
             name: "unregistered".into(),
             ..Account::default()
         });
         a.received += n;
         if !a.registered {
             return Err(DropReason::UnknownActor);
+        }
+        // No actor sends that many batches, and nothing could follow it:
+        // a resend would look new.
+        if seq == u64::MAX {
+            return Err(DropReason::Malformed);
         }
         if seq < a.next_seq {
             tracing::warn!(actor_id, seq, expected = a.next_seq, "a batch came twice");
@@ -206,7 +249,8 @@ impl Hub {
             a.lost_batches += seq - a.next_seq;
             tracing::warn!(actor_id, seq, expected = a.next_seq, "batches went missing");
         }
-        a.next_seq = seq.saturating_add(1);
+        a.next_seq = seq + 1;
+        a.connected = true;
         Ok(())
     }
 
@@ -215,7 +259,8 @@ impl Hub {
             return;
         }
         let mut accounts = self.accounts();
-        let a = accounts.entry(actor_id).or_default();
+        let key = Self::key(&accounts, actor_id);
+        let a = accounts.entry(key).or_default();
         *a.dropped.entry(reason).or_default() += n;
     }
 
@@ -230,7 +275,8 @@ impl Hub {
         learner_version: u64,
     ) {
         let mut accounts = self.accounts();
-        let a = accounts.entry(actor_id).or_default();
+        let key = Self::key(&accounts, actor_id);
+        let a = accounts.entry(key).or_default();
         let stale = learner_version.saturating_sub(version);
         a.inserted += n;
         a.episodes += episodes;
@@ -365,7 +411,7 @@ mod tests {
         assert!(!hub.is_registered(7), "counting it must not register it");
         assert_eq!(hub.received(7, 1, 64), Err(DropReason::UnknownActor));
         hub.dropped(7, DropReason::UnknownActor, 128);
-        let id = hub.register("a", "grpc");
+        let id = hub.register("a", "grpc").unwrap();
         assert_eq!(hub.received(id, 0, 10), Ok(()));
         assert_eq!(hub.received(id, 3, 10), Ok(()), "seq 1 and 2 went missing");
         // A batch sent again is refused, and the sequence stays where it was.
@@ -379,9 +425,45 @@ mod tests {
         assert_eq!((a.received, a.inserted, a.lost_batches), (50, 30, 2));
         assert_eq!(a.dropped["duplicate"], 20);
         assert_eq!((a.staleness_mean, a.staleness_max), (4.0, 4));
-        let stranger = stats.actors.iter().find(|a| a.actor_id == 7).unwrap();
-        assert_eq!(stranger.received, 128);
-        assert_eq!(stranger.dropped["unknown_actor"], 128);
-        assert!(!stranger.connected);
+        let strangers = stats
+            .actors
+            .iter()
+            .find(|a| a.actor_id == UNREGISTERED)
+            .unwrap();
+        assert_eq!(strangers.received, 128);
+        assert_eq!(strangers.dropped["unknown_actor"], 128);
+        assert!(!strangers.connected);
+    }
+
+    #[test]
+    fn made_up_ids_share_one_account_and_registrations_are_bounded() {
+        let hub = hub();
+        for id in 100..1100 {
+            assert_eq!(hub.received(id, 0, 1), Err(DropReason::UnknownActor));
+            hub.dropped(id, DropReason::UnknownActor, 1);
+        }
+        let stats = hub.stats();
+        assert_eq!(stats.actors.len(), 1, "one account for every made-up id");
+        assert_eq!(stats.actors[0].dropped["unknown_actor"], 1000);
+
+        let long = "x".repeat(MAX_NAME + 1);
+        assert_eq!(
+            hub.register(&long, "grpc"),
+            Err(RegisterError::NameTooLong(MAX_NAME + 1))
+        );
+        let id = hub.register("a", "grpc").unwrap();
+        assert_eq!(hub.connected(), 0, "not before its first batch");
+        assert_eq!(hub.received(id, u64::MAX, 1), Err(DropReason::Malformed));
+        assert_eq!(hub.connected(), 0, "nor after a bad one");
+        assert_eq!(hub.received(id, u64::MAX - 1, 1), Ok(()));
+        assert_eq!(hub.connected(), 1);
+        assert_eq!(
+            hub.received(id, u64::MAX - 1, 1),
+            Err(DropReason::Duplicate)
+        );
+        for _ in hub.snapshot().len()..MAX_ACTORS {
+            hub.register("a", "grpc").unwrap();
+        }
+        assert_eq!(hub.register("one more", "grpc"), Err(RegisterError::Full));
     }
 }

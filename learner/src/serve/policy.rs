@@ -159,8 +159,13 @@ impl Policy for PolicyService {
             None => r.observations.len(),
         };
         if n > self.limits.max_batch {
+            let field = if r.packed.is_some() {
+                "packed.times"
+            } else {
+                "observations"
+            };
             return Err(self.invalid(format!(
-                "observations: {n} in one call, at most {} (split the batch)",
+                "{field}: {n} observations in one call, at most {} (split the batch)",
                 self.limits.max_batch
             )));
         }

@@ -152,16 +152,22 @@ impl tonic::service::Interceptor for Auth {
         let Some(token) = &self.token else {
             return Ok(request);
         };
-        let given = request
-            .metadata()
-            .get("authorization")
-            .and_then(|v| v.to_str().ok())
-            .and_then(|v| v.strip_prefix("Bearer "));
+        let Some(header) = request.metadata().get("authorization") else {
+            return Err(Status::unauthenticated(
+                "missing token: send `authorization: Bearer TOKEN` metadata",
+            ));
+        };
+        // The scheme's name is case-insensitive (RFC 7235); the token is not.
+        let given = header
+            .to_str()
+            .ok()
+            .and_then(|v| v.split_once(' '))
+            .filter(|(scheme, _)| scheme.eq_ignore_ascii_case("bearer"));
         match given {
-            Some(g) if same(g.as_bytes(), token.as_bytes()) => Ok(request),
+            Some((_, g)) if same(g.as_bytes(), token.as_bytes()) => Ok(request),
             Some(_) => Err(Status::unauthenticated("wrong token")),
             None => Err(Status::unauthenticated(
-                "missing token: send `authorization: Bearer TOKEN` metadata",
+                "authorization: not a Bearer token (send `authorization: Bearer TOKEN`)",
             )),
         }
     }
@@ -265,6 +271,14 @@ mod tests {
         assert_eq!(e.code(), tonic::Code::Unauthenticated);
         let e = auth.call(Request::new(())).unwrap_err();
         assert!(e.message().contains("missing token"));
+        // The scheme in any case; another scheme is named as such.
+        assert!(auth.call(with("bearer s3cret-token-0123456789")).is_ok());
+        let e = auth.call(with("Basic czNjcmV0")).unwrap_err();
+        assert!(
+            e.message().contains("not a Bearer token"),
+            "{}",
+            e.message()
+        );
         assert!(Auth::new(None).call(Request::new(())).is_ok());
     }
 }
