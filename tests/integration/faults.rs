@@ -630,6 +630,20 @@ fn a_corrupted_checkpoint_or_resume_state_is_refused_by_name() {
     assert_eq!(err.matches("checksum").count(), 1, "said once: {err}");
     let state = run.join("checkpoints/resume.state");
     let before = std::fs::read(run.join("metrics.jsonl")).unwrap();
+    // A config.toml edited to another replay than the state holds.
+    let config = run.join("config.toml");
+    let saved = std::fs::read_to_string(&config).unwrap();
+    std::fs::write(
+        &config,
+        saved.replace("replay_capacity = 500000", "replay_capacity = 400000"),
+    )
+    .unwrap();
+    let err = crate::sweep_fails(&["train", "--resume", "--run-dir", path_str(&run)], 65);
+    assert!(
+        err.contains("replay holds 500000 transitions") && err.contains("replay_capacity = 400000"),
+        "{err}"
+    );
+    std::fs::write(&config, saved).unwrap();
     flip(&state);
     let err = crate::sweep_fails(&["train", "--resume", "--run-dir", path_str(&run)], 65);
     assert!(

@@ -187,6 +187,17 @@ impl Run {
             }
             .into());
         }
+        if s.replay.capacity() != config.replay_capacity {
+            return Err(StateError::Mismatch {
+                path: path.display().to_string(),
+                what: format!(
+                    "its replay holds {} transitions, config.toml says replay_capacity = {}",
+                    s.replay.capacity(),
+                    config.replay_capacity
+                ),
+            }
+            .into());
+        }
         if s.dqn.layout() != config.layout() {
             return Err(StateError::Mismatch {
                 path: path.display().to_string(),
