@@ -92,6 +92,8 @@ pub enum ActorError {
     Runtime(#[from] std::io::Error),
     #[error(transparent)]
     Credentials(#[from] crate::credentials::CredentialsError),
+    #[error("the learner's run does not fit this actor: {0}")]
+    Mismatch(String),
 }
 
 /// What one registration session sent: printed as a JSON line on stdout when
@@ -126,6 +128,9 @@ enum Ended {
     RunOver,
     Stopped,
     Lost(String),
+    /// The learner asks for what this actor cannot do: registering again
+    /// would only be told the same.
+    Mismatch(String),
 }
 
 /// Runs the actor until the run is over or `stop` is set; reconnects when
@@ -158,7 +163,7 @@ pub fn run(args: &ActorArgs, stop: &Arc<AtomicBool>) -> Result<(), ActorError> {
         // Over shared memory the weights come on the slice service; the gRPC
         // stream then only tells that the learner lives and when it is over.
         let control_only = args.transport == ActorTransport::Shm;
-        rt.spawn(link::follow_weights(
+        let follow = rt.spawn(link::follow_weights(
             client.clone(),
             r.actor_id,
             control_only,
@@ -167,7 +172,7 @@ pub fn run(args: &ActorArgs, stop: &Arc<AtomicBool>) -> Result<(), ActorError> {
         let sink: Box<dyn Sink> = match args.transport {
             ActorTransport::Grpc => Box::new(GrpcSink::open(&rt, client, r.actor_id)),
             ActorTransport::Shm => Box::new(
-                crate::shm::ShmSink::open(&r, cell.clone())
+                crate::shm::ShmSink::open(&r, cell.clone(), stop.clone())
                     .map_err(|e| ActorError::Shm(e.to_string()))?,
             ),
         };
@@ -178,14 +183,18 @@ pub fn run(args: &ActorArgs, stop: &Arc<AtomicBool>) -> Result<(), ActorError> {
             ..SessionSummary::default()
         };
         let ended = session(&r, &cell, sink, stop, &mut summary);
+        // Its stream would stay open as long as the learner lives.
+        follow.abort();
         summary.ended = match &ended {
             Ended::RunOver => "run_over",
             Ended::Stopped => "stopped",
             Ended::Lost(_) => "lost",
+            Ended::Mismatch(_) => "mismatch",
         };
         println!("{}", summary.json());
         match ended {
             Ended::RunOver | Ended::Stopped => return Ok(()),
+            Ended::Mismatch(why) => return Err(ActorError::Mismatch(why)),
             Ended::Lost(why) => {
                 tracing::warn!(%why, "lost the learner; reconnecting");
             }
@@ -200,8 +209,13 @@ fn default_name() -> String {
     format!("{host}:{}", std::process::id())
 }
 
+/// The most environments and transitions per batch a learner may ask of an
+/// actor: far above any run's, and below what would exhaust its memory.
+const MAX_ENVS: u32 = 1 << 16;
+const MAX_BATCH: u32 = 1 << 20;
+
 /// One registration: steps and streams until the run ends, the actor is
-/// stopped, or the link breaks.
+/// stopped, the link breaks, or the learner asks for what it cannot do.
 fn session(
     r: &proto::v1::RegisterResponse,
     cell: &PolicyCell,
@@ -211,7 +225,7 @@ fn session(
 ) -> Ended {
     let layout = match r.view.parse::<ObsLayout>() {
         Ok(v) => v,
-        Err(e) => return Ended::Lost(format!("the learner's observation layout: {e}")),
+        Err(e) => return Ended::Mismatch(format!("the learner's observation layout: {e}")),
     };
     if ![r.step_penalty, r.hint_bonus, r.gamma]
         .iter()
@@ -219,9 +233,15 @@ fn session(
         || r.gamma > 1.0
         || r.n_steps as usize > shared::transition::Transition::MAX_STEPS
     {
-        return Ended::Lost(format!(
+        return Ended::Mismatch(format!(
             "the learner's reward settings (step penalty {}, hint bonus {}, {} steps, gamma {})",
             r.step_penalty, r.hint_bonus, r.n_steps, r.gamma
+        ));
+    }
+    if r.envs > MAX_ENVS || r.batch_size > MAX_BATCH {
+        return Ended::Mismatch(format!(
+            "{} environments and batches of {} (at most {MAX_ENVS} and {MAX_BATCH})",
+            r.envs, r.batch_size
         ));
     }
     // Wait for the first weights: acting before them would waste episodes.
@@ -231,7 +251,7 @@ fn session(
         if p.layout == layout {
             Ok(())
         } else {
-            Err(Ended::Lost(format!(
+            Err(Ended::Mismatch(format!(
                 "weights version {} take the {} observation, but the learner registered {layout}",
                 p.version, p.layout
             )))
@@ -314,6 +334,8 @@ fn session(
                     summary.sent_transitions += transitions.len() as u64;
                     summary.episodes += episodes.len() as u64;
                 }
+                // A sink waiting for room gives up when asked to stop.
+                Err(SinkError::Gone(_)) if stop.load(Ordering::SeqCst) => return Ended::Stopped,
                 Err(SinkError::Gone(why)) => return Ended::Lost(why),
             }
             transitions.clear();

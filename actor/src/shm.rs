@@ -373,10 +373,12 @@ impl std::fmt::Debug for ShmSink {
 
 impl ShmSink {
     /// Opens the run's services named in the registration. `policy` receives
-    /// the weights published over shared memory.
+    /// the weights published over shared memory; waiting for room ends when
+    /// the learner is lost or `stop` is set.
     pub fn open(
         r: &proto::v1::RegisterResponse,
         policy: std::sync::Arc<crate::link::PolicyCell>,
+        stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
     ) -> Result<ShmSink, ShmError> {
         let cfg = config(&r.shm_prefix, &r.shm_root)?;
         let node = node(&cfg, &format!("actor-{}", r.actor_id))?;
@@ -433,7 +435,9 @@ impl ShmSink {
                 episodes: [ShmEpisode::default(); RECORD_EPISODES],
                 transitions: [EMPTY; RECORD_TRANSITIONS],
             }),
-            alive: Box::new(move || lost.lost().is_none()),
+            alive: Box::new(move || {
+                lost.lost().is_none() && !stop.load(std::sync::atomic::Ordering::SeqCst)
+            }),
             policy,
         })
     }

@@ -656,3 +656,64 @@ fn a_corrupted_checkpoint_or_resume_state_is_refused_by_name() {
         "a refused resume changes nothing"
     );
 }
+
+#[test]
+fn a_learner_stopped_with_actors_from_elsewhere_stops_and_they_wait_to_rejoin() {
+    for transport in ["grpc", "shm"] {
+        stop_with_an_outside_actor(transport);
+    }
+}
+
+/// SIGINT to `sweep learner` while an actor it did not start streams over
+/// `transport`: the learner saves its state and exits at once (the actor's
+/// streams no longer hold its servers open), and the actor, never told that
+/// the run is over, waits to rejoin; SIGINT stops it too, even while it waits.
+fn stop_with_an_outside_actor(transport: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let addr = format!("127.0.0.1:{}", crate::free_port());
+    let mut learner = Reaped::new(
+        Command::new(exe())
+            .args(["learner", "--listen", &addr, "--run-dir", path_str(&run)])
+            .args(["--transport", transport, "--episodes", "100000"])
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let mut actor = Reaped::new(
+        Command::new(exe())
+            .args(["actor", "--learner", &format!("http://{addr}")])
+            .args(["--transport", transport, "--retry-for", "120"])
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    wait_until("training", Duration::from_secs(60), || {
+        episodes_logged(&run) >= 5
+    });
+    let int = |pid: u32| {
+        assert!(
+            Command::new("kill")
+                .args(["-INT", &pid.to_string()])
+                .status()
+                .unwrap()
+                .success()
+        );
+    };
+    int(learner.id());
+    let status = wait(&mut learner, Duration::from_secs(30));
+    assert!(status.success(), "{transport}: stopped, saving its state: {status}");
+    assert!(run.join("checkpoints/resume.state").exists(), "{transport}");
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(
+        actor.try_wait().unwrap().is_none(),
+        "{transport}: the actor waits to rejoin"
+    );
+    int(actor.id());
+    let status = wait(&mut actor, Duration::from_secs(20));
+    assert!(status.success(), "{transport}: {status}");
+}

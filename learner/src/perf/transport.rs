@@ -158,7 +158,8 @@ pub fn shm_one_actor() -> anyhow::Result<Harness> {
     let data = transitions(PER_ROUND);
     let (go, go_rx) = std::sync::mpsc::sync_channel::<bool>(1);
     let actor = std::thread::spawn(move || {
-        let mut sink = ShmSink::open(&reg, Arc::new(PolicyCell::default())).expect("shm opens");
+        let mut sink = ShmSink::open(&reg, Arc::new(PolicyCell::default()), Arc::default())
+            .expect("shm opens");
         send_on_request(&mut sink, &data, &go_rx);
     });
     Ok(Harness {

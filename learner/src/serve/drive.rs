@@ -86,7 +86,7 @@ fn heading(h: v1::Heading) -> Heading {
 }
 
 /// Resolves once `stopping` turns true (never, if its sender is gone).
-async fn stopped(rx: &mut watch::Receiver<bool>) {
+pub async fn stopped(rx: &mut watch::Receiver<bool>) {
     while !*rx.borrow_and_update() {
         if rx.changed().await.is_err() {
             std::future::pending::<()>().await;

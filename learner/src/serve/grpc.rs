@@ -16,6 +16,9 @@ use tonic::{Request, Response, Status, Streaming};
 #[derive(Debug, Clone)]
 pub struct LearnerService {
     hub: Arc<Hub>,
+    /// Turns true when the server shuts down: open streams end then, since
+    /// an actor's would hold the graceful shutdown open for good.
+    stopping: tokio::sync::watch::Receiver<bool>,
 }
 
 /// A received batch on its way into the ingress queue; if the stream's
@@ -55,8 +58,13 @@ pub const STREAM_WINDOW: u32 = 256 << 10;
 pub const MAX_MESSAGE: usize = 16 << 20;
 
 impl LearnerService {
-    pub fn server(hub: Arc<Hub>) -> LearnerServer<LearnerService> {
-        LearnerServer::new(LearnerService { hub })
+    /// The service over `hub`; its streams end when `stopping` turns true
+    /// (never, if its sender is gone).
+    pub fn server(
+        hub: Arc<Hub>,
+        stopping: tokio::sync::watch::Receiver<bool>,
+    ) -> LearnerServer<LearnerService> {
+        LearnerServer::new(LearnerService { hub, stopping })
             .max_decoding_message_size(MAX_MESSAGE)
             .max_encoding_message_size(MAX_MESSAGE)
     }
@@ -239,8 +247,15 @@ impl Learner for LearnerService {
         // Marks the actor disconnected however the stream ends, also when
         // its connection dies and this future is dropped mid-wait.
         let mut actor = Connected { hub, id: None };
+        let mut stopping = self.stopping.clone();
         let result = loop {
-            let b = match stream.message().await {
+            let next = tokio::select! {
+                m = stream.message() => m,
+                () = super::drive::stopped(&mut stopping) => {
+                    break Err(Status::unavailable("the learner is shutting down"));
+                }
+            };
+            let b = match next {
                 Ok(Some(b)) => b,
                 Ok(None) => break Ok(()),
                 Err(s) => break Err(s),
@@ -301,6 +316,7 @@ impl Learner for LearnerService {
         }
         let mut rx = self.hub.weights.subscribe();
         let (have, control_only) = (r.have_version, r.control_only);
+        let mut stopping = self.stopping.clone();
         let stream = async_stream(move |tx| async move {
             let mut first = true;
             loop {
@@ -314,8 +330,19 @@ impl Learner for LearnerService {
                     return;
                 }
                 first = false;
-                if rx.changed().await.is_err() {
-                    return;
+                tokio::select! {
+                    changed = rx.changed() => {
+                        if changed.is_err() {
+                            return;
+                        }
+                    }
+                    () = super::drive::stopped(&mut stopping) => {
+                        // The actor reconnects, to a resumed run if one comes.
+                        let _ = tx
+                            .send(Err(Status::unavailable("the learner is shutting down")))
+                            .await;
+                        return;
+                    }
                 }
             }
         });
@@ -420,7 +447,7 @@ pub async fn serve(
     use tonic::service::interceptor::InterceptedService;
     let served = super::live::follow_training(hub.weights.subscribe(), hub.info.layout);
     let (stop_tx, stopping) = tokio::sync::watch::channel(false);
-    let policy = super::policy::PolicyService::new(served, Default::default(), stopping);
+    let policy = super::policy::PolicyService::new(served, Default::default(), stopping.clone());
     let (health, reflection) = health_and_reflection(&[
         "",
         LearnerServer::<LearnerService>::NAME,
@@ -432,13 +459,14 @@ pub async fn serve(
         .add_service(health)
         .add_service(InterceptedService::new(reflection, auth.clone()))
         .add_service(InterceptedService::new(
-            LearnerService::server(hub),
+            LearnerService::server(hub, stopping),
             auth.clone(),
         ))
         .add_service(InterceptedService::new(policy.server(), auth))
         .serve_with_incoming_shutdown(incoming(listener), async move {
             shutdown.await;
-            // Drive sessions would hold the graceful shutdown open.
+            // Drive sessions and actors' streams would hold the graceful
+            // shutdown open.
             let _ = stop_tx.send(true);
         })
         .await

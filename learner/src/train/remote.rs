@@ -173,8 +173,14 @@ pub(super) fn with_actor_processes(
             run_over: true,
             ..published(run, Some(&last))
         });
-    } else if let Some(s) = supervisor.as_mut() {
-        s.ask_to_stop();
+    } else {
+        if let Some(s) = supervisor.as_mut() {
+            s.ask_to_stop();
+        }
+        // Actors from elsewhere are not told that the run is over: they wait
+        // to rejoin it when it resumes. Their streams end with the servers,
+        // now, or they would hold the servers' shutdown open.
+        let _ = quit_tx.send(true);
     }
     hub.set_progress(progress(run));
     let deadline = Instant::now() + DRAIN;
