@@ -8,6 +8,9 @@ use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use thiserror::Error;
 
+/// The most rooms a `generated:` or `ood:` set may name.
+pub const MAX_ROOMS: usize = 10_000_000;
+
 /// Where rooms come from.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum RoomSpec {
@@ -59,6 +62,10 @@ impl FromStr for RoomSpec {
             .map_err(|_| bad("N must be a whole number of rooms".into()))?;
         if count == 0 {
             return Err(bad("N must be at least 1".into()));
+        }
+        // Every room of a set is held at once (about 0.5 KB each).
+        if count > MAX_ROOMS {
+            return Err(bad(format!("N must be at most {MAX_ROOMS}")));
         }
         let seed: u64 = seed
             .parse()
@@ -157,6 +164,7 @@ mod tests {
             "generated:10",
             "generated:x@1",
             "generated:0@1",
+            "generated:10000001@1",
             "generated:5@-1",
             "ood:7",
         ] {

@@ -201,17 +201,33 @@ fn split_epsilon(a: &str) -> Result<(&str, f64), String> {
 
 /// Whether `name` matches `pattern`, where `*` is any run and `?` one character.
 pub fn glob_match(pattern: &str, name: &str) -> bool {
-    fn go(p: &[char], n: &[char]) -> bool {
-        match (p.first(), n.first()) {
-            (None, None) => true,
-            (Some('*'), _) => go(&p[1..], n) || (!n.is_empty() && go(p, &n[1..])),
-            (Some('?'), Some(_)) => go(&p[1..], &n[1..]),
-            (Some(a), Some(b)) if a == b => go(&p[1..], &n[1..]),
-            _ => false,
+    let (p, n): (Vec<char>, Vec<char>) = (pattern.chars().collect(), name.chars().collect());
+    let (mut i, mut j) = (0, 0);
+    // The last `*` and where its run now ends: on a mismatch only that run
+    // grows, since what an earlier `*` took can never matter again. Time
+    // stays at most the product of the lengths, whatever the pattern.
+    let mut star: Option<(usize, usize)> = None;
+    while j < n.len() {
+        match p.get(i) {
+            Some('*') => {
+                star = Some((i, j));
+                i += 1;
+            }
+            Some(&c) if c == '?' || c == n[j] => {
+                i += 1;
+                j += 1;
+            }
+            _ => match star {
+                Some((si, sj)) => {
+                    star = Some((si, sj + 1));
+                    i = si + 1;
+                    j = sj + 1;
+                }
+                None => return false,
+            },
         }
     }
-    let (p, n): (Vec<char>, Vec<char>) = (pattern.chars().collect(), name.chars().collect());
-    go(&p, &n)
+    p[i..].iter().all(|&c| c == '*')
 }
 
 /// Orders `e2` before `e10`: digit runs compare as numbers.
@@ -345,6 +361,22 @@ mod tests {
     fn globs_and_natural_order() {
         assert!(glob_match("e*", "e10") && glob_match("e?", "e1") && !glob_match("e?", "e10"));
         assert!(glob_match("*", "") && !glob_match("e*", "final"));
+        for (p, n, m) in [
+            ("*a*b", "xaxb", true),
+            ("*a*b", "xaxbx", false),
+            ("a*b*c", "abbbc", true),
+            ("a**?", "ab", true),
+            ("a*?", "a", false),
+            ("?*e?", "ep-e1", true),
+            ("", "", true),
+            ("", "x", false),
+        ] {
+            assert_eq!(glob_match(p, n), m, "{p} against {n}");
+        }
+        // Many stars against a long name that almost matches: at once,
+        // where backtracking over every split would take ages.
+        let long = "a".repeat(400);
+        assert!(!glob_match(&format!("{}b", "*a".repeat(12)), &long));
         let mut v = vec!["e10", "e2", "e1", "ep-0000100"];
         v.sort_by(|a, b| natural_cmp(a, b));
         assert_eq!(v, ["e1", "e2", "e10", "ep-0000100"]);

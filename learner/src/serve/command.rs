@@ -3,7 +3,7 @@
 
 use super::grpc::{health_and_reflection, incoming, secured};
 use super::live::watch_checkpoint;
-use super::policy::{Limits, MAX_BATCH, PolicyService};
+use super::policy::{Limits, MAX_BATCH, MAX_SESSIONS, PolicyService};
 use crate::config::{ConfigError, load_toml};
 use anyhow::Context;
 use clap::Args;
@@ -130,6 +130,12 @@ impl ServeArgs {
             return Err(ConfigError::Value(
                 "max_sessions and workers must be at least 1".into(),
             ));
+        }
+        if c.max_sessions > MAX_SESSIONS {
+            return Err(ConfigError::Value(format!(
+                "max_sessions: {} is not in 1..={MAX_SESSIONS}",
+                c.max_sessions
+            )));
         }
         Ok(c)
     }

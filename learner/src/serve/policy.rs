@@ -40,6 +40,8 @@ impl Default for Limits {
 
 /// The default and the most of [`Limits::max_batch`].
 pub const MAX_BATCH: usize = 65_536;
+/// The most of [`Limits::max_sessions`] (`Info` reports it as 32 bits).
+pub const MAX_SESSIONS: usize = 1 << 20;
 
 /// Largest request: `MAX_BATCH` observations of the paper's size take about
 /// 6 MiB on the wire.

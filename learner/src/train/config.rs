@@ -107,6 +107,9 @@ pub struct TrainArgs {
     pub learner_defaults: bool,
 }
 
+/// Validation rooms a run may ask for: every checkpoint plays them all.
+const MAX_VALIDATION_ROOMS: usize = 100_000;
+
 /// The resolved configuration, saved as `config.toml` in the run directory.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -269,6 +272,15 @@ impl TrainConfig {
         }
         if self.envs == 0 {
             return bad("envs must be at least 1".into());
+        }
+        if self.max_steps == 0 {
+            return bad("max_steps must be at least 1".into());
+        }
+        if self.validation_rooms > MAX_VALIDATION_ROOMS {
+            return bad(format!(
+                "validation_rooms: {}, at most {MAX_VALIDATION_ROOMS}",
+                self.validation_rooms
+            ));
         }
         if self.transport == Transport::Thread && self.actors != 1 {
             return bad("the thread transport runs exactly one actor: --actors 1".into());
@@ -877,6 +889,8 @@ mod tests {
             ("[dqn]\nlearning_rate = -1e-3\n", "dqn.learning_rate"),
             ("[dqn]\ntarget_sync = 0\n", "dqn.target_sync"),
             ("publish_every = 0\n", "publish_every"),
+            ("max_steps = 0\n", "max_steps must be at least 1"),
+            ("validation_rooms = 100001\n", "validation_rooms: 100001"),
             (
                 "episodes = 50\n[epsilon]\nepisodes = 60\n",
                 "set episodes alone",
