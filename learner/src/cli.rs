@@ -88,19 +88,26 @@ fn exit_code(err: &anyhow::Error) -> u8 {
         if cause.downcast_ref::<ConfigError>().is_some() {
             return EXIT_USAGE;
         }
+        // A room file or checkpoint that cannot be read is EX_IOERR; one
+        // that reads but is not what it should be, EX_DATAERR.
+        let unreadable = |e: &shared::room_file::RoomFileError| {
+            matches!(e.kind, shared::room_file::RoomFileErrorKind::Io(_))
+        };
         match cause.downcast_ref::<RoomSetError>() {
             Some(RoomSetError::Spec { .. }) => return EXIT_USAGE,
+            Some(RoomSetError::Path { .. }) => return EXIT_IO,
+            Some(RoomSetError::File(e)) if unreadable(e) => return EXIT_IO,
             Some(_) => return EXIT_DATA,
             None => {}
         }
-        if cause
-            .downcast_ref::<shared::room_file::RoomFileError>()
-            .is_some()
-        {
-            return EXIT_DATA;
+        match cause.downcast_ref::<shared::room_file::RoomFileError>() {
+            Some(e) if unreadable(e) => return EXIT_IO,
+            Some(_) => return EXIT_DATA,
+            None => {}
         }
         match cause.downcast_ref::<AgentSpecError>() {
             Some(AgentSpecError::Unknown(_)) => return EXIT_USAGE,
+            Some(AgentSpecError::Read { .. }) => return EXIT_IO,
             Some(_) => return EXIT_DATA,
             None => {}
         }

@@ -15,6 +15,10 @@ use shared::stats::Summary;
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 
+/// The most episodes `--episodes-per-room` may ask for: every job of a set
+/// is listed before it runs.
+pub const MAX_EPISODES_PER_ROOM: u32 = 1_000_000;
+
 /// Command-line arguments of `sweep eval`, as typed. Every field is optional
 /// here so that a value from `--config` can stand where a flag is absent.
 #[derive(Debug, Clone, Default, Args)]
@@ -117,13 +121,15 @@ impl EvalArgs {
             let what = origin(self.max_steps.is_some(), "--max-steps", "max_steps");
             return Err(ConfigError::Value(format!("{what} must be at least 1")));
         }
-        if config.episodes_per_room == 0 {
+        if !(1..=MAX_EPISODES_PER_ROOM).contains(&config.episodes_per_room) {
             let what = origin(
                 self.episodes_per_room.is_some(),
                 "--episodes-per-room",
                 "episodes_per_room",
             );
-            return Err(ConfigError::Value(format!("{what} must be at least 1")));
+            return Err(ConfigError::Value(format!(
+                "{what} must be in 1..={MAX_EPISODES_PER_ROOM}"
+            )));
         }
         if !(0.0..=1.0).contains(&config.epsilon) {
             let what = origin(self.epsilon.is_some(), "--epsilon", "epsilon");

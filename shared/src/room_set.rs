@@ -34,8 +34,11 @@ pub struct NamedRoom {
 pub enum RoomSetError {
     #[error(transparent)]
     File(#[from] RoomFileError),
+    /// The path could not be read.
     #[error("{path}: {reason}")]
     Path { path: String, reason: String },
+    #[error("{path}: no .room files in this directory")]
+    NoRooms { path: String },
     #[error("bad room set {spec:?}: {reason}")]
     Spec { spec: String, reason: String },
 }
@@ -135,9 +138,8 @@ fn load_path(path: &Path) -> Result<Vec<NamedRoom>, RoomSetError> {
         .collect();
     files.sort();
     if files.is_empty() {
-        return Err(RoomSetError::Path {
+        return Err(RoomSetError::NoRooms {
             path: path.display().to_string(),
-            reason: "no .room files in this directory".into(),
         });
     }
     files.iter().map(|p| named(p)).collect()

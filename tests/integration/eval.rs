@@ -84,6 +84,21 @@ fn eval_reads_a_directory_and_refuses_a_malformed_file() {
     let err = String::from_utf8_lossy(&out.stderr);
     let expected = format!("{}:3:5: row length", bad.display());
     assert!(err.contains(&expected), "{err}");
+
+    // What cannot be read at all is an I/O error, named.
+    let missing = dir.path().join("no-such-rooms");
+    for (flag, value) in [
+        ("--rooms", path_str(&missing).to_string()),
+        ("--agent", format!("dqn:{}", missing.display())),
+    ] {
+        let mut args = vec!["eval", "--agent", "frontier", "--rooms", "generated:2@1"];
+        let at = args.iter().position(|a| *a == flag).unwrap() + 1;
+        args[at] = &value;
+        let out = sweep(&args);
+        assert_eq!(out.status.code(), Some(74), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(path_str(&missing)), "{err}");
+    }
 }
 
 #[test]

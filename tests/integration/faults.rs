@@ -706,7 +706,10 @@ fn stop_with_an_outside_actor(transport: &str) {
     };
     int(learner.id());
     let status = wait(&mut learner, Duration::from_secs(30));
-    assert!(status.success(), "{transport}: stopped, saving its state: {status}");
+    assert!(
+        status.success(),
+        "{transport}: stopped, saving its state: {status}"
+    );
     assert!(run.join("checkpoints/resume.state").exists(), "{transport}");
     std::thread::sleep(Duration::from_millis(500));
     assert!(

@@ -169,10 +169,12 @@ fn load_sets(campaign: &Campaign) -> anyhow::Result<Vec<RoomSet>> {
         .rooms
         .iter()
         .map(|r| {
+            // Typed, so that the exit status can tell a misspelt set from an
+            // unreadable or malformed room.
             let rooms = r
                 .parse::<RoomSpec>()
                 .and_then(|spec| spec.load())
-                .map_err(|e| anyhow::anyhow!("rooms: {r:?}: {e}"))?;
+                .map_err(|e| anyhow::Error::new(e).context(format!("rooms: {r:?}")))?;
             let jobs = EpisodeJob::grid(rooms.len(), campaign.episodes_per_room, campaign.seed);
             Ok(RoomSet {
                 spec: r.clone(),

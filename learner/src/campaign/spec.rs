@@ -123,6 +123,13 @@ impl Campaign {
                 "max_steps, episodes_per_room, chunk and curve_every must be at least 1".into(),
             ));
         }
+        if c.episodes_per_room > crate::eval::MAX_EPISODES_PER_ROOM {
+            return Err(bad(format!(
+                "episodes_per_room: {}, at most {}",
+                c.episodes_per_room,
+                crate::eval::MAX_EPISODES_PER_ROOM
+            )));
+        }
         for a in &c.agents {
             // Checked here as well as when expanded: a bad ε on a `trained:`
             // agent must cost no training.
