@@ -20,7 +20,7 @@ pub fn transitions(n: usize) -> Vec<Transition> {
     Replay::synthetic(n, 1).transitions().to_vec()
 }
 
-fn info(run: &str, shm: Option<ShmNames>) -> RunInfo {
+pub(crate) fn info(run: &str, shm: Option<ShmNames>) -> RunInfo {
     RunInfo {
         run_id: run.into(),
         seed: 1,
@@ -37,7 +37,7 @@ fn info(run: &str, shm: Option<ShmNames>) -> RunInfo {
     }
 }
 
-fn first_weights() -> Published {
+pub(crate) fn first_weights() -> Published {
     Published {
         version: 1,
         epsilon: 0.5,

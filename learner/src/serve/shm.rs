@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 #[derive(Debug)]
 pub struct ShmIngest {
     quit: Arc<AtomicBool>,
-    thread: std::thread::JoinHandle<()>,
+    thread: Option<std::thread::JoinHandle<()>>,
     prefix: String,
     root: String,
 }
@@ -209,7 +209,7 @@ impl ShmIngest {
         match ready_rx.recv() {
             Ok(Ok(())) => Ok(ShmIngest {
                 quit,
-                thread,
+                thread: Some(thread),
                 prefix: names.prefix.clone(),
                 root: names.root.clone(),
             }),
@@ -218,13 +218,35 @@ impl ShmIngest {
         }
     }
 
-    /// Stops the thread; then removes the 16-byte management file that
-    /// iceoryx2 leaves in /dev/shm even after a clean exit (one per prefix,
-    /// and every run has its own prefix, so they would pile up), and the
-    /// run's root directory with what is left in it.
-    pub fn stop(self) {
+    /// Stops the thread and waits for it; the drop then removes the run's
+    /// files.
+    pub fn stop(mut self) {
         self.quit.store(true, Ordering::SeqCst);
-        let _ = self.thread.join();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for ShmIngest {
+    /// Removes the 16-byte management file that iceoryx2 leaves in /dev/shm
+    /// even after a clean exit (one per prefix, and every run has its own
+    /// prefix, so they would pile up), and the run's root directory with
+    /// what is left in it; also when training fails before
+    /// [`ShmIngest::stop`]. The thread is then told to quit and given a
+    /// second, not waited for longer: it may wait on a queue that nobody
+    /// reads any more.
+    fn drop(&mut self) {
+        self.quit.store(true, Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            let start = Instant::now();
+            while !t.is_finished() && start.elapsed() < Duration::from_secs(1) {
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            if t.is_finished() {
+                let _ = t.join();
+            }
+        }
         let _ = std::fs::remove_dir_all(&self.root);
         if let Ok(dir) = std::fs::read_dir("/dev/shm") {
             for e in dir.flatten() {
@@ -234,5 +256,23 @@ impl ShmIngest {
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::perf::transport::{first_weights, info, names};
+
+    #[test]
+    fn the_runs_files_go_also_without_a_stop() {
+        let names = names("drop");
+        let (hub, _rx) = Hub::new(info("drop", Some(names.clone())), first_weights());
+        let ingest = ShmIngest::start(hub, &names, 1).unwrap();
+        let root = std::path::Path::new(&names.root);
+        assert!(root.exists());
+        // As when training fails before it stops the ingest.
+        drop(ingest);
+        assert!(!root.exists());
     }
 }
