@@ -630,20 +630,6 @@ fn a_corrupted_checkpoint_or_resume_state_is_refused_by_name() {
     assert_eq!(err.matches("checksum").count(), 1, "said once: {err}");
     let state = run.join("checkpoints/resume.state");
     let before = std::fs::read(run.join("metrics.jsonl")).unwrap();
-    // A config.toml edited to another replay than the state holds.
-    let config = run.join("config.toml");
-    let saved = std::fs::read_to_string(&config).unwrap();
-    std::fs::write(
-        &config,
-        saved.replace("replay_capacity = 500000", "replay_capacity = 400000"),
-    )
-    .unwrap();
-    let err = crate::sweep_fails(&["train", "--resume", "--run-dir", path_str(&run)], 65);
-    assert!(
-        err.contains("replay holds 500000 transitions") && err.contains("replay_capacity = 400000"),
-        "{err}"
-    );
-    std::fs::write(&config, saved).unwrap();
     flip(&state);
     let err = crate::sweep_fails(&["train", "--resume", "--run-dir", path_str(&run)], 65);
     assert!(
@@ -672,26 +658,29 @@ fn stop_with_an_outside_actor(transport: &str) {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let addr = format!("127.0.0.1:{}", crate::free_port());
-    let mut learner = Reaped::new(
-        Command::new(exe())
-            .args(["learner", "--listen", &addr, "--run-dir", path_str(&run)])
-            .args(["--transport", transport, "--episodes", "100000"])
-            .env("RUST_LOG", "warn")
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
-    let mut actor = Reaped::new(
-        Command::new(exe())
-            .args(["actor", "--learner", &format!("http://{addr}")])
-            .args(["--transport", transport, "--retry-for", "120"])
-            .env("RUST_LOG", "warn")
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
+    let quiet = |args: &[&str]| {
+        Reaped::new(
+            Command::new(exe())
+                .args(args)
+                .args(["--transport", transport])
+                .env("RUST_LOG", "warn")
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .unwrap(),
+        )
+    };
+    let mut learner = quiet(&[
+        "learner",
+        "--listen",
+        &addr,
+        "--run-dir",
+        path_str(&run),
+        "--episodes",
+        "100000",
+    ]);
+    let url = format!("http://{addr}");
+    let mut actor = quiet(&["actor", "--learner", &url, "--retry-for", "120"]);
     wait_until("training", Duration::from_secs(60), || {
         episodes_logged(&run) >= 5
     });

@@ -324,26 +324,39 @@ fn a_resume_whose_configuration_no_longer_fits_the_saved_network_is_refused() {
     ]);
     let config = run.join("config.toml");
     let text = std::fs::read_to_string(&config).unwrap();
-    std::fs::write(
-        &config,
-        text.replace("hint = \"planner\"", "hint = \"nearest\""),
-    )
-    .unwrap();
-    let err = crate::sweep_fails(&["train", "--resume", "--run-dir", path_str(&run)], 65);
-    assert!(
-        err.contains("resume.state")
-            && err.contains("hint=planner")
-            && err.contains("hint=nearest"),
-        "{err}"
-    );
-    // So is another kind of network.
-    std::fs::write(&config, text.replace("model = \"mlp\"", "model = \"cnn\"")).unwrap();
-    let err = crate::sweep_fails(&["train", "--resume", "--run-dir", path_str(&run)], 65);
-    assert!(
-        err.contains("an MLP of 64 hidden units")
-            && err.contains("a CNN of 16 filters and 64 hidden units"),
-        "{err}"
-    );
+    // Another observation, another kind of network, another replay: each
+    // refused, saying what the state holds and what the file says.
+    for (from, to, says) in [
+        (
+            "hint = \"planner\"",
+            "hint = \"nearest\"",
+            ["hint=planner", "hint=nearest"],
+        ),
+        (
+            "model = \"mlp\"",
+            "model = \"cnn\"",
+            [
+                "an MLP of 64 hidden units",
+                "a CNN of 16 filters and 64 hidden units",
+            ],
+        ),
+        (
+            "replay_capacity = 500000",
+            "replay_capacity = 400000",
+            [
+                "replay holds 500000 transitions",
+                "replay_capacity = 400000",
+            ],
+        ),
+    ] {
+        assert!(text.contains(from), "{from}");
+        std::fs::write(&config, text.replace(from, to)).unwrap();
+        let err = crate::sweep_fails(&["train", "--resume", "--run-dir", path_str(&run)], 65);
+        assert!(
+            err.contains("resume.state") && says.iter().all(|s| err.contains(s)),
+            "{to}: {err}"
+        );
+    }
     // Nothing of the run was touched: the real configuration resumes.
     std::fs::write(&config, text).unwrap();
     sweep_ok(&["train", "--resume", "--run-dir", path_str(&run)]);
