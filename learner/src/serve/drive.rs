@@ -21,9 +21,27 @@ use tokio::time::Instant;
 use tonic::metadata::MetadataMap;
 use tonic::{Status, Streaming};
 
-/// The longest episode a session may ask for. The belief map grows with the
-/// cells the robot learns, at most one a step, so this bounds its memory.
+/// The longest episode a session may ask for.
 pub const MAX_STEPS: u32 = 1_000_000;
+
+/// The most cells a session's belief map may know: 256 x 256, a room 80 m
+/// a side at a robot's 32 cm. The map grows a cell a step at most, and a
+/// server holds `--max-sessions` of them, so this bounds its memory (about
+/// 2 MB a session) where `MAX_STEPS` alone would allow 50.
+pub const MAX_KNOWN_CELLS: usize = 1 << 16;
+
+/// Refuses a map that has outgrown [`MAX_KNOWN_CELLS`].
+fn map_fits(tracker: &Tracker) -> Result<(), Status> {
+    let known = tracker.known_cells();
+    if known > MAX_KNOWN_CELLS {
+        return Err(Status::resource_exhausted(format!(
+            "step {}: the robot's map knows {known} cells, and a session holds at most \
+             {MAX_KNOWN_CELLS}",
+            tracker.t() + 1
+        )));
+    }
+    Ok(())
+}
 
 /// The widest map, in cells each way, that a search hint plans over: the
 /// planner's breadth-first search over poses (four per cell) counts steps in
@@ -199,6 +217,7 @@ impl Session {
             if let Some(reason) = reason {
                 return Ok(Some(end(&tracker, reason, served.version)));
             }
+            map_fits(&tracker)?;
             if layout.features.hint != Hint::None {
                 let (_, (rows, cols)) = tracker.frame();
                 if rows.max(cols) > HINT_MAP_SIDE {
@@ -292,6 +311,18 @@ mod tests {
         let mut m = MetadataMap::new();
         m.insert("grpc-timeout", v.parse().unwrap());
         m
+    }
+
+    #[test]
+    fn a_map_past_its_bound_ends_the_session() {
+        let mut t = Tracker::new(Heading::E, MAX_STEPS, None);
+        while t.known_cells() <= MAX_KNOWN_CELLS {
+            assert!(map_fits(&t).is_ok());
+            t.apply(Action::Forward, Outcome::Moved).unwrap();
+        }
+        let e = map_fits(&t).unwrap_err();
+        assert_eq!(e.code(), tonic::Code::ResourceExhausted);
+        assert!(e.message().contains("at most 65536"), "{}", e.message());
     }
 
     #[tokio::test]
