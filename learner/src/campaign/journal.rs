@@ -131,6 +131,11 @@ impl Journal {
         let path = dir.join(JOURNAL_FILE);
         let mut done = BTreeMap::new();
         let mut keep = 0u64;
+        let corrupt = |line: usize, message: String| JournalError::Corrupt {
+            path: path.display().to_string(),
+            line,
+            message,
+        };
         if path.exists() {
             let f = File::open(&path).map_err(|e| io(&path, e))?;
             let mut reader = BufReader::new(f);
@@ -147,27 +152,14 @@ impl Journal {
                 // it was cut short, even where what was written parses.
                 let Some(line) = buf.strip_suffix(b"\n") else {
                     if i == 0 && !torn_header(&buf) {
-                        return Err(JournalError::Corrupt {
-                            path: path.display().to_string(),
-                            line: 1,
-                            message: "not a campaign journal".into(),
-                        });
+                        return Err(corrupt(1, "not a campaign journal".into()));
                     }
                     break;
                 };
-                let line = std::str::from_utf8(line).map_err(|e| JournalError::Corrupt {
-                    path: path.display().to_string(),
-                    line: i + 1,
-                    message: e.to_string(),
-                })?;
-                let end = keep + n as u64;
+                let line = std::str::from_utf8(line).map_err(|e| corrupt(i + 1, e.to_string()))?;
                 if i == 0 {
-                    let h: Header =
-                        serde_json::from_str(line).map_err(|e| JournalError::Corrupt {
-                            path: path.display().to_string(),
-                            line: 1,
-                            message: format!("not a campaign journal: {e}"),
-                        })?;
+                    let h: Header = serde_json::from_str(line)
+                        .map_err(|e| corrupt(1, format!("not a campaign journal: {e}")))?;
                     if h.fingerprint != fingerprint.id
                         && reader.fill_buf().map_err(|e| io(&path, e))?.is_empty()
                     {
@@ -185,14 +177,10 @@ impl Journal {
                     }
                 } else {
                     let c: Chunk =
-                        serde_json::from_str(line).map_err(|e| JournalError::Corrupt {
-                            path: path.display().to_string(),
-                            line: i + 1,
-                            message: e.to_string(),
-                        })?;
+                        serde_json::from_str(line).map_err(|e| corrupt(i + 1, e.to_string()))?;
                     done.insert((c.agent.clone(), c.rooms.clone(), c.chunk), c);
                 }
-                keep = end;
+                keep += n as u64;
             }
         }
         let mut file = OpenOptions::new()

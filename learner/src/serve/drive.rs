@@ -103,15 +103,6 @@ fn heading(h: v1::Heading) -> Heading {
     }
 }
 
-/// Resolves once `stopping` turns true (never, if its sender is gone).
-pub async fn stopped(rx: &mut watch::Receiver<bool>) {
-    while !*rx.borrow_and_update() {
-        if rx.changed().await.is_err() {
-            std::future::pending::<()>().await;
-        }
-    }
-}
-
 impl Session {
     /// Runs the session to its end; what goes wrong goes to the client as a
     /// status, and a client that has gone just ends it.
@@ -150,7 +141,7 @@ impl Session {
                 self.idle.as_secs_f64()
             ))),
             () = past_deadline => Err(Status::deadline_exceeded("the call's deadline has passed")),
-            () = stopped(&mut self.stopping) => Err(Status::unavailable("the server is shutting down")),
+            () = super::stopped(&mut self.stopping) => Err(Status::unavailable("the server is shutting down")),
         };
         if let Some(s) = &self.spinner {
             s.poke();

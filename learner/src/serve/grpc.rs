@@ -251,7 +251,7 @@ impl Learner for LearnerService {
         let result = loop {
             let next = tokio::select! {
                 m = stream.message() => m,
-                () = super::drive::stopped(&mut stopping) => {
+                () = super::stopped(&mut stopping) => {
                     break Err(Status::unavailable("the learner is shutting down"));
                 }
             };
@@ -336,7 +336,7 @@ impl Learner for LearnerService {
                             return;
                         }
                     }
-                    () = super::drive::stopped(&mut stopping) => {
+                    () = super::stopped(&mut stopping) => {
                         // The actor reconnects, to a resumed run if one comes.
                         let _ = tx
                             .send(Err(Status::unavailable("the learner is shutting down")))

@@ -11,3 +11,13 @@ pub mod policy;
 pub mod security;
 pub mod shm;
 pub mod spin;
+
+/// Resolves once `stopping` turns true (never, if its sender is gone): what
+/// Drive sessions and actor streams wait on to end when a server shuts down.
+pub async fn stopped(rx: &mut tokio::sync::watch::Receiver<bool>) {
+    while !*rx.borrow_and_update() {
+        if rx.changed().await.is_err() {
+            std::future::pending::<()>().await;
+        }
+    }
+}
