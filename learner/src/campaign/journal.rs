@@ -232,6 +232,11 @@ impl Journal {
 mod tests {
     use super::*;
 
+    /// Why the journal in `dir` is refused to `fingerprint`.
+    fn refusal(dir: &Path, fingerprint: &Fingerprint) -> String {
+        Journal::open(dir, fingerprint).unwrap_err().to_string()
+    }
+
     /// A fingerprint without inputs, as earlier builds wrote them.
     fn fp(id: &str) -> Fingerprint {
         Fingerprint {
@@ -280,9 +285,7 @@ mod tests {
             j.done[&("roomba".into(), "generated:2@1".into(), 1)],
             chunk("roomba", 1)
         );
-        let e = Journal::open(dir.path(), &fp("xyz"))
-            .unwrap_err()
-            .to_string();
+        let e = refusal(dir.path(), &fp("xyz"));
         assert!(
             e.contains("another campaign") && e.contains("or this one on other rooms"),
             "{e}"
@@ -325,9 +328,7 @@ mod tests {
             "a whole header now"
         );
         std::fs::write(&header, "my notes").unwrap();
-        let e = Journal::open(torn.path(), &fp("abc"))
-            .unwrap_err()
-            .to_string();
+        let e = refusal(torn.path(), &fp("abc"));
         assert!(
             e.contains("journal.jsonl:1:") && e.contains("not a campaign journal"),
             "{e}"
@@ -341,9 +342,7 @@ mod tests {
             .collect();
         lines[1] = "garbage".into();
         std::fs::write(&path, lines.join("\n") + "\n").unwrap();
-        let e = Journal::open(dir.path(), &fp("abc"))
-            .unwrap_err()
-            .to_string();
+        let e = refusal(dir.path(), &fp("abc"));
         assert!(e.contains("journal.jsonl:2:"), "{e}");
         assert!(std::fs::read_to_string(&path).unwrap().contains("garbage"));
     }
@@ -374,18 +373,16 @@ mod tests {
             ("dqn:a", "5"),
             ("dqn:c", "6"),
         ]);
-        let e = Journal::open(dir.path(), &now).unwrap_err().to_string();
+        let e = refusal(dir.path(), &now);
         assert!(
             e.contains("dqn:a changed; dqn:c is new; dqn:b is no longer named"),
             "{e}"
         );
         assert!(!e.contains("campaign file differs"), "{e}");
-        let e = Journal::open(
+        let e = refusal(
             dir.path(),
             &of(&[("file", "9"), ("rooms generated:2@1", "7")]),
-        )
-        .unwrap_err()
-        .to_string();
+        );
         assert!(
             e.contains("the campaign file differs; rooms generated:2@1 changed"),
             "{e}"
