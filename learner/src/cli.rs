@@ -73,6 +73,7 @@ fn exit_code(err: &anyhow::Error) -> u8 {
         if cause
             .downcast_ref::<crate::campaign::Interrupted>()
             .is_some()
+            || cause.downcast_ref::<crate::signals::Stopped>().is_some()
         {
             return EXIT_INTERRUPTED;
         }
@@ -140,7 +141,19 @@ fn exit_code(err: &anyhow::Error) -> u8 {
 
 /// Runs `sweep` with the process's arguments.
 pub fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => {
+            let _ = e.print();
+            // Help and version go to stdout and are a success; bad arguments
+            // are EX_USAGE, as bad configuration is (clap's own is 2).
+            return if e.use_stderr() {
+                ExitCode::from(EXIT_USAGE)
+            } else {
+                ExitCode::SUCCESS
+            };
+        }
+    };
     init_logging();
     let result = match &cli.command {
         Command::Train(args) => {

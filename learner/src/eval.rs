@@ -13,11 +13,26 @@ use shared::episode::EpisodeStats;
 use shared::room_set::RoomSpec;
 use shared::stats::Summary;
 use std::path::PathBuf;
-use std::sync::atomic::AtomicBool;
+use std::sync::atomic::Ordering;
 
 /// The most episodes `--episodes-per-room` may ask for: every job of a set
 /// is listed before it runs.
 pub const MAX_EPISODES_PER_ROOM: u32 = 1_000_000;
+/// Most episodes of one evaluation (rooms × episodes per room): each has a
+/// job and a result held in memory.
+pub const MAX_EPISODES: u64 = 10_000_000;
+
+/// Refuses an episode grid larger than [`MAX_EPISODES`].
+pub fn check_grid(rooms: &str, count: usize, episodes_per_room: u32) -> Result<(), ConfigError> {
+    let total = count as u64 * u64::from(episodes_per_room);
+    if total > MAX_EPISODES {
+        return Err(ConfigError::Value(format!(
+            "{rooms}: {count} rooms x {episodes_per_room} episodes per room is {total} episodes, \
+             at most {MAX_EPISODES}"
+        )));
+    }
+    Ok(())
+}
 
 /// Command-line arguments of `sweep eval`, as typed. Every field is optional
 /// here so that a value from `--config` can stand where a flag is absent.
@@ -153,6 +168,8 @@ pub fn default_threads() -> usize {
 
 /// Runs an evaluation and returns each episode's statistics, in room order.
 pub fn evaluate(config: &EvalConfig) -> anyhow::Result<Vec<EpisodeRow>> {
+    // SIGINT or SIGTERM stops the workers; nothing is printed or stored.
+    let cancel = crate::signals::stop_flag();
     let agent = AgentSpec::parse(&config.agent)?;
     if config.epsilon > 0.0 && matches!(agent, AgentSpec::Classical(_)) {
         return Err(ConfigError::Value(format!(
@@ -163,12 +180,12 @@ pub fn evaluate(config: &EvalConfig) -> anyhow::Result<Vec<EpisodeRow>> {
     }
     let spec: RoomSpec = config.rooms.parse()?;
     let named = spec.load()?;
+    check_grid(&config.rooms, named.len(), config.episodes_per_room)?;
     let rooms: Vec<_> = named.iter().map(|n| n.room.clone()).collect();
     let jobs = EpisodeJob::grid(rooms.len(), config.episodes_per_room, config.seed);
     let threads = config.threads.unwrap_or_else(default_threads);
     tracing::info!(agent = %agent.name(), rooms = rooms.len(), episodes = jobs.len(), threads, "evaluating");
     let bar = progress::bar(jobs.len() as u64, &format!("eval {}", agent.name()));
-    let cancel = AtomicBool::new(false);
     let results = run_pool(
         &rooms,
         &jobs,
@@ -179,6 +196,9 @@ pub fn evaluate(config: &EvalConfig) -> anyhow::Result<Vec<EpisodeRow>> {
         &cancel,
     );
     bar.finish_and_clear();
+    if cancel.load(Ordering::SeqCst) {
+        return Err(crate::signals::Stopped("nothing was printed").into());
+    }
     jobs.iter()
         .zip(results)
         .map(|(job, stats)| {
@@ -206,6 +226,17 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_episode_grid_is_bounded() {
+        assert!(check_grid("generated:10@1", 10, MAX_EPISODES_PER_ROOM).is_ok());
+        let e = check_grid("generated:11@1", 11, MAX_EPISODES_PER_ROOM).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("generated:11@1: 11 rooms x 1000000 episodes"),
+            "{e}"
+        );
+    }
 
     #[test]
     fn flags_override_the_file_which_overrides_defaults() {

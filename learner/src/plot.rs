@@ -70,10 +70,10 @@ pub(crate) fn svg_head(w: f64, h: f64, title: &str) -> String {
 fn chart(title: &str, xlabel: &str, ylabel: &str, s: &Series) -> String {
     let (w, h, left, bottom, top, right) = (720.0, 360.0, 70.0, 50.0, 40.0, 20.0);
     let finite = |v: &&f64| v.is_finite();
-    let (x0, x1) = (
-        s.xs.iter().copied().fold(f64::INFINITY, f64::min),
-        s.xs.iter().copied().fold(f64::NEG_INFINITY, f64::max),
-    );
+    let x0 = s.xs.iter().copied().fold(f64::INFINITY, f64::min);
+    let x1 = s.xs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    // A figure with nothing to show yet (no update logged) still gets axes.
+    let x0 = if x0.is_finite() { x0 } else { 0.0 };
     let y0 =
         s.ys.iter()
             .filter(finite)
@@ -147,12 +147,29 @@ pub fn run(args: &PlotArgs) -> anyhow::Result<()> {
         .with_context(|| format!("{}: cannot read the run's metrics", path.display()))?;
     let (mut ep, mut coverage, mut collisions, mut epsilon) = (vec![], vec![], vec![], vec![]);
     let (mut updates, mut loss) = (vec![], vec![]);
-    for (i, line) in text.lines().enumerate() {
+    let lines: Vec<&str> = text.lines().collect();
+    for (i, line) in lines.iter().enumerate() {
         if line.trim().is_empty() {
             continue;
         }
-        let v: serde_json::Value = serde_json::from_str(line)
-            .with_context(|| format!("{}:{}: not a JSON metrics line", path.display(), i + 1))?;
+        let v: serde_json::Value = match serde_json::from_str(line) {
+            Ok(v) => v,
+            // A run still writing, or killed mid-line, ends in a partial
+            // line: the figures are of what was written in full.
+            Err(_) if i + 1 == lines.len() && !text.ends_with('\n') => {
+                tracing::warn!(
+                    line = i + 1,
+                    "{}: skipping the unfinished last line",
+                    path.display()
+                );
+                break;
+            }
+            Err(e) => {
+                return Err(e).with_context(|| {
+                    format!("{}:{}: not a JSON metrics line", path.display(), i + 1)
+                });
+            }
+        };
         let num = |k: &str| v.get(k).and_then(serde_json::Value::as_f64);
         match v.get("kind").and_then(|k| k.as_str()) {
             Some("episode") => {
@@ -264,5 +281,42 @@ mod tests {
             },
         );
         assert!(svg.contains("<polyline") && svg.ends_with("</svg>\n"));
+    }
+
+    fn plot(dir: &std::path::Path) -> anyhow::Result<()> {
+        run(&PlotArgs {
+            run_dir: dir.to_path_buf(),
+            out: None,
+            window: 2,
+        })
+    }
+
+    #[test]
+    fn an_unfinished_last_line_is_left_out_and_a_bad_whole_one_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let ep = |k: u32| {
+            format!(
+                r#"{{"kind":"episode","episode":{k},"coverage":0.5,"collisions":3,"epsilon":0.9}}"#
+            )
+        };
+        let metrics = dir.path().join(METRICS_FILE);
+        std::fs::write(&metrics, format!("{}\n{}\n{{\"kind\":\"epis", ep(1), ep(2))).unwrap();
+        plot(dir.path()).unwrap();
+        let loss = std::fs::read_to_string(dir.path().join("plots/loss.svg")).unwrap();
+        assert!(
+            !loss.contains("NaN"),
+            "no updates yet still gives a sound figure"
+        );
+
+        std::fs::write(
+            &metrics,
+            format!("{}\n{{\"kind\":\"epis\n{}\n", ep(1), ep(3)),
+        )
+        .unwrap();
+        let why = format!("{:#}", plot(dir.path()).unwrap_err());
+        assert!(
+            why.contains("metrics.jsonl:2: not a JSON metrics line"),
+            "{why}"
+        );
     }
 }

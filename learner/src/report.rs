@@ -59,20 +59,21 @@ pub fn write_summary(
         Format::Csv => {
             writeln!(
                 out,
-                "agent,room,episode,free,covered,coverage,collisions,steps,complete"
+                "agent,room,episode,free,covered,coverage_percent,collisions,steps,complete"
             )?;
             for (summary, eps) in summaries.iter().zip(episodes) {
                 for row in eps.iter() {
                     let e = &row.stats;
                     writeln!(
                         out,
-                        "{},{},{},{},{},{:.6},{},{},{}",
+                        "{},{},{},{},{},{:.4},{},{},{}",
                         csv_field(&summary.agent),
                         csv_field(&row.room),
                         row.episode,
                         e.free,
                         e.covered,
-                        e.coverage(),
+                        // In percent, as the table, the JSON and campaigns.
+                        100.0 * e.coverage(),
                         e.collisions,
                         e.steps,
                         e.complete
@@ -205,6 +206,12 @@ mod tests {
         write_summary(&mut buf, Format::Csv, &[s], &[&eps]).unwrap();
         let text = String::from_utf8(buf).unwrap();
         assert_eq!(text.lines().count(), 3);
-        assert!(text.lines().nth(2).unwrap().ends_with(",3,1800,false"));
+        assert!(
+            text.lines()
+                .nth(2)
+                .unwrap()
+                .ends_with(",20,10,50.0000,3,1800,false"),
+            "coverage in percent, as the table and the JSON: {text}"
+        );
     }
 }

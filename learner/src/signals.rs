@@ -5,6 +5,11 @@
 use std::sync::atomic::AtomicBool;
 use std::sync::{Arc, OnceLock};
 
+/// A command that stores nothing, stopped by SIGINT or SIGTERM (exit 130).
+#[derive(Debug, thiserror::Error)]
+#[error("stopped by a signal: {0}")]
+pub struct Stopped(pub &'static str);
+
 /// The process's stop flag, set by SIGINT or SIGTERM; the handler is
 /// installed on the first call.
 pub fn stop_flag() -> Arc<AtomicBool> {

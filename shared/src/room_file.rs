@@ -30,6 +30,8 @@ impl fmt::Display for RoomFileError {
 pub enum RoomFileErrorKind {
     #[error("cannot read the file: {0}")]
     Io(String),
+    #[error("not UTF-8 text: a room file is plain text")]
+    NotUtf8,
     #[error("empty: the file has no grid rows")]
     Empty,
     #[error("unexpected character {0:?}: a cell is '#', '.' or a base marker '^', '>', 'v', '<'")]
@@ -53,10 +55,23 @@ pub enum RoomFileErrorKind {
 /// Reads and parses a `.room` file.
 pub fn read(path: &Path) -> Result<Room, RoomFileError> {
     let name = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|e| RoomFileError {
+    let bytes = std::fs::read(path).map_err(|e| RoomFileError {
         file: name.clone(),
         at: None,
         kind: RoomFileErrorKind::Io(e.to_string()),
+    })?;
+    let text = String::from_utf8(bytes).map_err(|e| {
+        // The position of the first byte that is not UTF-8: bad data, not a
+        // failed read.
+        let good = &e.as_bytes()[..e.utf8_error().valid_up_to()];
+        let line_start = good.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
+        let col = String::from_utf8_lossy(&good[line_start..]).chars().count() + 1;
+        let line = good.iter().filter(|&&b| b == b'\n').count() + 1;
+        RoomFileError {
+            file: name.clone(),
+            at: Some((line, col)),
+            kind: RoomFileErrorKind::NotUtf8,
+        }
     })?;
     parse(&text, &name)
 }
@@ -94,6 +109,14 @@ pub fn parse(text: &str, file: &str) -> Result<Room, RoomFileError> {
         let mut len = 0;
         for (ci, ch) in line.chars().enumerate() {
             let col_no = ci + 1;
+            // A stray character (trailing space, tab) is named as such, in
+            // any row, before it could count towards the row's length.
+            if !matches!(ch, '#' | '.') && Heading::from_marker(ch).is_none() {
+                return Err(fail(
+                    Some((line_no, col_no)),
+                    RoomFileErrorKind::BadCharacter(ch),
+                ));
+            }
             if !row_lines.is_empty() && ci >= cols {
                 return Err(fail(
                     Some((line_no, cols + 1)),
@@ -222,6 +245,26 @@ mod tests {
     fn long_row_is_located_at_the_first_extra_cell() {
         let e = parse("###\n#^##\n###\n", "l.room").unwrap_err();
         assert_eq!(e.at, Some((2, 4)));
+    }
+
+    #[test]
+    fn a_stray_character_is_named_in_any_row() {
+        for (text, at) in [("### \n#^#\n###\n", (1, 4)), ("###\n#^# \n###\n", (2, 4))] {
+            let e = parse(text, "s.room").unwrap_err();
+            assert_eq!(
+                (e.at, &e.kind),
+                (Some(at), &RoomFileErrorKind::BadCharacter(' '))
+            );
+        }
+    }
+
+    #[test]
+    fn text_that_is_not_utf8_is_located() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("n.room");
+        std::fs::write(&path, b"###\n#^\xff\n###\n").unwrap();
+        let e = read(&path).unwrap_err();
+        assert_eq!((e.at, &e.kind), (Some((2, 3)), &RoomFileErrorKind::NotUtf8));
     }
 
     /// Each file of the conformance fixtures' `bad-rooms/` is refused at the line

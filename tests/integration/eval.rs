@@ -1,6 +1,6 @@
 //! `sweep eval` and `sweep room` end to end.
 
-use crate::{path_str, sweep, sweep_ok};
+use crate::{path_str, sweep, sweep_fails, sweep_ok, wait};
 
 #[test]
 fn eval_is_reproducible_and_independent_of_threads() {
@@ -141,4 +141,43 @@ fn frontier_meets_its_targets_on_the_reference_rooms() {
     // And the definition: totals over totals.
     let free = v["free_mean"].as_f64().unwrap();
     assert!((steps - v["steps_mean"].as_f64().unwrap() / free).abs() < 1e-9);
+}
+
+#[test]
+fn bad_arguments_are_ex_usage_and_a_stopped_eval_prints_nothing() {
+    let err = sweep_fails(&["eval", "--bogus"], 64);
+    assert!(err.contains("--bogus"), "{err}");
+    assert!(sweep(&["eval", "--help"]).status.success());
+
+    // Long enough to be stopped mid-way on any machine.
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_sweep-under-test"))
+        .args(["eval", "--agent", "roomba", "--rooms", "generated:1000@1"])
+        .args(["--episodes-per-room", "1000"])
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_secs(2));
+    assert!(
+        child.try_wait().unwrap().is_none(),
+        "finished before the signal"
+    );
+    let kill = std::process::Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    let start = std::time::Instant::now();
+    let status = wait(&mut child, std::time::Duration::from_secs(30));
+    assert!(start.elapsed() < std::time::Duration::from_secs(30));
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(
+        status.code(),
+        Some(130),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(out.stdout.is_empty(), "no partial table");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("stopped by a signal"));
 }

@@ -264,6 +264,28 @@ mod tests {
     }
 
     #[test]
+    fn curve_sums_come_back_bit_for_bit() {
+        // A resumed campaign's results are built from what the journal read
+        // back: a value 1 ulp off would change its summary.
+        let dir = tempfile::tempdir().unwrap();
+        let mut c = chunk("roomba", 0);
+        let mut x = 0x9e37_79b9_7f4a_7c15_u64;
+        c.curve = (0..2000)
+            .map(|_| {
+                x = x.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
+                (x >> 11) as f64 / (1u64 << 53) as f64 * 997.0
+            })
+            .collect();
+        let mut j = Journal::open(dir.path(), &fp("abc")).unwrap();
+        j.record(c.clone()).unwrap();
+        drop(j);
+        let j = Journal::open(dir.path(), &fp("abc")).unwrap();
+        let back = &j.done[&("roomba".into(), "generated:2@1".into(), 0)].curve;
+        let bits = |v: &[f64]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(back), bits(&c.curve));
+    }
+
+    #[test]
     fn resumes_drops_a_torn_line_and_refuses_other_campaigns() {
         let dir = tempfile::tempdir().unwrap();
         let mut j = Journal::open(dir.path(), &fp("abc")).unwrap();

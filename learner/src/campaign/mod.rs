@@ -14,7 +14,7 @@ use crate::config::ConfigError;
 use crate::train::{CONFIG_FILE, RESUME_FILE, TrainArgs, TrainConfig};
 use actor::{EpisodeJob, Pool};
 use clap::Args;
-use journal::{Chunk, Episode, Fingerprint, Journal};
+use journal::{Chunk, Episode, Fingerprint, JOURNAL_FILE, Journal};
 use shared::room_file;
 use shared::room_set::{NamedRoom, RoomSpec};
 use spec::{AgentEntry, Campaign, TrainSpec, check_unique, expand_agent};
@@ -175,6 +175,7 @@ fn load_sets(campaign: &Campaign) -> anyhow::Result<Vec<RoomSet>> {
                 .parse::<RoomSpec>()
                 .and_then(|spec| spec.load())
                 .map_err(|e| anyhow::Error::new(e).context(format!("rooms: {r:?}")))?;
+            crate::eval::check_grid(r, rooms.len(), campaign.episodes_per_room)?;
             let jobs = EpisodeJob::grid(rooms.len(), campaign.episodes_per_room, campaign.seed);
             Ok(RoomSet {
                 spec: r.clone(),
@@ -271,6 +272,19 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
     let mut loaded = std::collections::HashMap::new();
     for a in early.iter().flatten().flatten() {
         read_once(&mut loaded, &a.spec)?;
+    }
+    if let Ok(mut entries) = std::fs::read_dir(out)
+        && entries.next().is_some()
+        && !out.join(JOURNAL_FILE).exists()
+    {
+        // Its results, plots and copy of the campaign would overwrite files
+        // that are not a campaign's.
+        return Err(ConfigError::Value(format!(
+            "--out {}: the directory holds files and no campaign journal; \
+             give a new directory, or the one an earlier run of this campaign wrote",
+            out.display()
+        ))
+        .into());
     }
     std::fs::create_dir_all(out).map_err(|e| {
         anyhow::anyhow!("{}: cannot create the output directory: {e}", out.display())
@@ -398,7 +412,7 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
         return Err(unfinished(
             Interrupted(format!(
                 "after {done} of {total} episodes (saved in {})",
-                out.join(journal::JOURNAL_FILE).display()
+                out.join(JOURNAL_FILE).display()
             ))
             .into(),
         ));
@@ -508,12 +522,25 @@ mod tests {
         std::fs::create_dir_all(out.join("train/checkpoints")).unwrap();
         let saved = toml::to_string(&other).unwrap();
         std::fs::write(out.join("train").join(CONFIG_FILE), &saved).unwrap();
-        let e = run(&CampaignArgs {
+        let args = CampaignArgs {
             file,
             out: out.clone(),
             threads: Some(1),
-        })
-        .unwrap_err();
+        };
+        // Not a campaign's directory at all.
+        let e = run(&args).unwrap_err();
+        assert!(
+            format!("{e:#}").contains("holds files and no campaign journal"),
+            "{e:#}"
+        );
+        assert!(!out.join(JOURNAL_FILE).exists() && !out.join("campaign.toml").exists());
+        // A campaign's, whose training directory holds another run.
+        std::fs::write(
+            out.join(JOURNAL_FILE),
+            "{\"kind\":\"campaign\",\"fingerprint\":\"x\"}\n",
+        )
+        .unwrap();
+        let e = run(&args).unwrap_err();
         assert!(format!("{e:#}").contains("is in the way"), "{e:#}");
         let kept = std::fs::read_to_string(out.join("train").join(CONFIG_FILE)).unwrap();
         assert_eq!(kept, saved, "the other run was touched");

@@ -79,6 +79,9 @@ pub struct Campaign {
     pub train: Option<TrainSpec>,
 }
 
+/// Most points on a coverage-over-time curve.
+pub const MAX_CURVE_POINTS: u32 = 100_000;
+
 fn max_steps() -> u32 {
     DEFAULT_MAX_STEPS
 }
@@ -118,10 +121,26 @@ impl Campaign {
         if c.rooms.is_empty() {
             return Err(bad("rooms: none given".into()));
         }
-        if c.max_steps == 0 || c.episodes_per_room == 0 || c.chunk == 0 || c.curve_every == 0 {
-            return Err(bad(
-                "max_steps, episodes_per_room, chunk and curve_every must be at least 1".into(),
-            ));
+        for (field, value) in [
+            ("max_steps", u64::from(c.max_steps)),
+            ("episodes_per_room", u64::from(c.episodes_per_room)),
+            ("chunk", c.chunk as u64),
+            ("curve_every", u64::from(c.curve_every)),
+        ] {
+            if value == 0 {
+                return Err(bad(format!("{field}: must be at least 1")));
+            }
+        }
+        // Every episode holds its curve, and every journal line a chunk's.
+        let points = c.max_steps / c.curve_every + 1;
+        if points > MAX_CURVE_POINTS {
+            return Err(bad(format!(
+                "curve_every: {} gives {points} points over max_steps {}, at most \
+                 {MAX_CURVE_POINTS}: make it at least {}",
+                c.curve_every,
+                c.max_steps,
+                c.max_steps.div_ceil(MAX_CURVE_POINTS - 1)
+            )));
         }
         if c.episodes_per_room > crate::eval::MAX_EPISODES_PER_ROOM {
             return Err(bad(format!(
@@ -527,5 +546,22 @@ mod tests {
         std::fs::write(&f, "agents = [\"roomba\"]\nroom = [\"generated:3@1\"]\n").unwrap();
         let e = Campaign::load(&f).unwrap_err().to_string();
         assert!(e.contains("c.toml:2:1: unknown field `room`"), "{e}");
+        let head = "agents = [\"roomba\"]\nrooms = [\"generated:3@1\"]\n";
+        std::fs::write(&f, format!("{head}chunk = 0\n")).unwrap();
+        let e = Campaign::load(&f).unwrap_err().to_string();
+        assert!(e.ends_with("chunk: must be at least 1"), "{e}");
+        std::fs::write(
+            &f,
+            format!("{head}max_steps = 4000000000\ncurve_every = 1\n"),
+        )
+        .unwrap();
+        let e = Campaign::load(&f).unwrap_err().to_string();
+        assert!(e.contains("make it at least 40001"), "{e}");
+        std::fs::write(
+            &f,
+            format!("{head}max_steps = 4000000000\ncurve_every = 40001\n"),
+        )
+        .unwrap();
+        Campaign::load(&f).unwrap();
     }
 }

@@ -157,8 +157,26 @@ fn changed_box(a: &Canvas, b: &Canvas) -> Option<(usize, usize, usize, usize)> {
 }
 
 /// The final state as a PNG.
+/// Most pixels a picture may have: every frame is held in memory whole.
+const MAX_PIXELS: usize = 64 << 20;
+
+/// Refuses a room too large to draw in this format at `cell` pixels a cell.
+fn fits(scene: &Scene, cell: usize, format: &str, max_side: usize) -> anyhow::Result<()> {
+    let (rows, cols) = (scene.room.rows(), scene.room.cols());
+    let (w, h) = (cols * cell, rows * cell);
+    if w > max_side || h > max_side || w * h > MAX_PIXELS {
+        anyhow::bail!(
+            "the room ({cols}x{rows} cells) is too large for a {format}: {w}x{h} pixels, \
+             where a {format} may have at most {max_side} a side and {MAX_PIXELS} in all; \
+             an .svg has no such limit"
+        );
+    }
+    Ok(())
+}
+
 pub fn png(scene: &Scene) -> anyhow::Result<Vec<u8>> {
     let cell = cell_size(scene, 640);
+    fits(scene, cell, "PNG", u32::MAX as usize)?;
     let canvas = frame(scene, scene.last_step(), cell, true);
     let mut out = Vec::new();
     {
@@ -175,6 +193,7 @@ pub fn png(scene: &Scene) -> anyhow::Result<Vec<u8>> {
 pub fn gif(scene: &Scene) -> anyhow::Result<Vec<u8>> {
     const FRAMES: u32 = 150;
     let cell = cell_size(scene, 360);
+    fits(scene, cell, "GIF", u16::MAX.into())?;
     let last = scene.last_step();
     let stride = last.div_ceil(FRAMES).max(1);
     let first = frame(scene, 0, cell, false);
