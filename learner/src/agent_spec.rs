@@ -36,6 +36,25 @@ pub enum AgentSpecError {
     Weights { path: String, error: WeightsError },
 }
 
+/// Largest weights file read: far above any network a config can make, and
+/// a bound on what a wrong path (a device, a huge file) can take.
+pub const MAX_WEIGHTS_BYTES: u64 = 1 << 30;
+
+/// Reads a weights file whole, refusing one larger than [`MAX_WEIGHTS_BYTES`].
+pub fn read_weights(file: &Path) -> std::io::Result<Vec<u8>> {
+    use std::io::Read;
+    let mut bytes = Vec::new();
+    std::fs::File::open(file)?
+        .take(MAX_WEIGHTS_BYTES + 1)
+        .read_to_end(&mut bytes)?;
+    if bytes.len() as u64 > MAX_WEIGHTS_BYTES {
+        return Err(std::io::Error::other(format!(
+            "larger than {MAX_WEIGHTS_BYTES} bytes: not a weights file"
+        )));
+    }
+    Ok(bytes)
+}
+
 impl AgentSpec {
     /// Parses `NAME` or `dqn:PATH` (a checkpoint directory or its weights file).
     pub fn parse(s: &str) -> Result<AgentSpec, AgentSpecError> {
@@ -53,7 +72,7 @@ impl AgentSpec {
         } else {
             path.to_path_buf()
         };
-        let bytes = std::fs::read(&file).map_err(|e| AgentSpecError::Read {
+        let bytes = read_weights(&file).map_err(|e| AgentSpecError::Read {
             path: file.display().to_string(),
             reason: e.to_string(),
         })?;

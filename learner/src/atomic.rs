@@ -31,9 +31,72 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     })
 }
 
+/// Replaces the directory `dir` with one holding `files`, so that it is
+/// always one whole set: the files go into a fresh directory beside it,
+/// which then takes its place. A crash between the two renames leaves the
+/// old set as `.NAME.old` beside it and no `dir`, never a mix of the two.
+pub fn write_dir_atomic(dir: &Path, files: &[(&str, &[u8])]) -> std::io::Result<()> {
+    let parent = dir
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let name = dir
+        .file_name()
+        .map_or_else(|| "out".into(), |n| n.to_string_lossy().into_owned());
+    let fresh = parent.join(format!(".{name}.new{}", std::process::id()));
+    let old = parent.join(format!(".{name}.old{}", std::process::id()));
+    let result = (|| {
+        std::fs::create_dir_all(parent)?;
+        let _ = std::fs::remove_dir_all(&fresh);
+        std::fs::create_dir(&fresh)?;
+        for (file, bytes) in files {
+            write_atomic(&fresh.join(file), bytes)?;
+        }
+        let _ = std::fs::remove_dir_all(&old);
+        match std::fs::rename(dir, &old) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(e),
+        }
+        std::fs::rename(&fresh, dir)?;
+        if let Ok(d) = std::fs::File::open(parent) {
+            let _ = d.sync_all();
+        }
+        let _ = std::fs::remove_dir_all(&old);
+        Ok(())
+    })();
+    result.map_err(|e: std::io::Error| {
+        let _ = std::fs::remove_dir_all(&fresh);
+        if !dir.exists() && old.exists() {
+            let _ = std::fs::rename(&old, dir);
+        }
+        std::io::Error::new(e.kind(), format!("{}: cannot write: {e}", dir.display()))
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_directory_is_replaced_whole() {
+        let base = tempfile::tempdir().unwrap();
+        let dir = base.path().join("best");
+        write_dir_atomic(&dir, &[("a", b"1"), ("b", b"1")]).unwrap();
+        write_dir_atomic(&dir, &[("a", b"2")]).unwrap();
+        assert_eq!(std::fs::read(dir.join("a")).unwrap(), b"2");
+        assert!(!dir.join("b").exists(), "nothing of the old set stays");
+        let left: Vec<_> = std::fs::read_dir(base.path()).unwrap().collect();
+        assert_eq!(left.len(), 1, "no temporary directory left behind");
+        let file = base.path().join("best/a");
+        let e = write_dir_atomic(&file.join("x"), &[("a", b"3")]).unwrap_err();
+        assert!(
+            e.to_string()
+                .starts_with(&file.join("x").display().to_string()),
+            "{e}"
+        );
+        assert_eq!(std::fs::read(dir.join("a")).unwrap(), b"2");
+    }
 
     #[test]
     fn replaces_whole_files() {

@@ -361,3 +361,42 @@ fn a_resume_whose_configuration_no_longer_fits_the_saved_network_is_refused() {
     std::fs::write(&config, text).unwrap();
     sweep_ok(&["train", "--resume", "--run-dir", path_str(&run)]);
 }
+
+#[test]
+fn a_diverged_run_stops_and_leaves_only_loadable_checkpoints() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let config = dir.path().join("lr.toml");
+    std::fs::write(
+        &config,
+        "learning_starts = 200\n[dqn]\nlearning_rate = 1e30\n",
+    )
+    .unwrap();
+    let err = crate::sweep_fails(
+        &[
+            "train",
+            "--preset",
+            "paper",
+            "--deterministic",
+            "--episodes",
+            "20",
+            "--config",
+            path_str(&config),
+            "--run-dir",
+            path_str(&run),
+        ],
+        1,
+    );
+    assert!(err.contains("training diverged at update"), "{err}");
+    // What was written before is whole: every checkpoint loads.
+    let checkpoints = run.join("checkpoints");
+    let mut loaded = 0;
+    for entry in std::fs::read_dir(&checkpoints).unwrap() {
+        let path = entry.unwrap().path();
+        if path.is_dir() {
+            eval_json(&format!("dqn:{}", path_str(&path)), "generated:2@1");
+            loaded += 1;
+        }
+    }
+    assert!(loaded >= 1, "the untrained network at least");
+}

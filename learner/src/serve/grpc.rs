@@ -39,7 +39,7 @@ struct Connected<'a> {
 impl Drop for Connected<'_> {
     fn drop(&mut self) {
         if let Some(id) = self.id {
-            self.hub.set_connected(id, false);
+            self.hub.stream_closed(id);
         }
     }
 }
@@ -268,7 +268,10 @@ impl Learner for LearnerService {
                 continue;
             }
             // `received` marked it connected; the guard marks the end.
-            actor.id.get_or_insert(b.actor_id);
+            if actor.id.is_none() {
+                actor.id = Some(b.actor_id);
+                hub.stream_opened(b.actor_id);
+            }
             match unpack(&b) {
                 Ok(ingress) => {
                     // Waits while the trainer is behind: HTTP/2 flow control

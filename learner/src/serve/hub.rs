@@ -65,6 +65,9 @@ pub struct Account {
     pub name: String,
     pub transport: &'static str,
     pub connected: bool,
+    /// Open gRPC transition streams that have named this actor: it is
+    /// disconnected when the last of them ends, not the first.
+    pub streams: u32,
     pub received: u64,
     pub inserted: u64,
     pub dropped: BTreeMap<DropReason, u64>,
@@ -290,6 +293,23 @@ impl Hub {
         }
     }
 
+    /// A gRPC stream has named `actor_id` in its first accepted batch.
+    pub fn stream_opened(&self, actor_id: u32) {
+        if let Some(a) = self.accounts().get_mut(&actor_id).filter(|a| a.registered) {
+            a.streams += 1;
+        }
+    }
+
+    /// A stream [`Hub::stream_opened`] counted has ended.
+    pub fn stream_closed(&self, actor_id: u32) {
+        if let Some(a) = self.accounts().get_mut(&actor_id).filter(|a| a.registered) {
+            a.streams = a.streams.saturating_sub(1);
+            if a.streams == 0 {
+                a.connected = false;
+            }
+        }
+    }
+
     pub fn connected(&self) -> usize {
         self.accounts().values().filter(|a| a.connected).count()
     }
@@ -465,5 +485,21 @@ mod tests {
             hub.register("a", "grpc").unwrap();
         }
         assert_eq!(hub.register("one more", "grpc"), Err(RegisterError::Full));
+    }
+
+    #[test]
+    fn an_actor_stays_connected_while_any_of_its_streams_is_open() {
+        let hub = hub();
+        let id = hub.register("a", "grpc").unwrap();
+        for seq in 0..2 {
+            hub.received(id, seq, 1).unwrap();
+            hub.stream_opened(id);
+        }
+        hub.stream_closed(id);
+        assert_eq!(hub.connected(), 1, "one stream is still open");
+        hub.stream_closed(id);
+        assert_eq!(hub.connected(), 0);
+        hub.stream_closed(id);
+        assert_eq!(hub.snapshot()[&id].streams, 0, "a stray close is ignored");
     }
 }

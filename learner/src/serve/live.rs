@@ -35,7 +35,7 @@ pub fn weights_file(path: &Path) -> PathBuf {
 /// Reads and decodes a checkpoint; the error names the file.
 pub fn load(path: &Path) -> anyhow::Result<Served> {
     let file = weights_file(path);
-    let bytes = std::fs::read(&file)
+    let bytes = crate::agent_spec::read_weights(&file)
         .map_err(|e| anyhow::anyhow!("{}: cannot read the checkpoint: {e}", file.display()))?;
     let (header, net) = decode(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
     Ok(Served {
@@ -76,6 +76,7 @@ pub fn watch_checkpoint(path: &Path, every: Duration) -> anyhow::Result<ServedRx
     let mut seen = stamp(&file);
     let first = load(path)?;
     tracing::info!(path = %file.display(), version = first.version, layout = %first.layout, "serving");
+    let (layout, kind) = (first.layout, first.net.kind());
     let (tx, rx) = watch::channel(Arc::new(first));
     let path = path.to_path_buf();
     tokio::spawn(async move {
@@ -91,7 +92,24 @@ pub fn watch_checkpoint(path: &Path, every: Duration) -> anyhow::Result<ServedRx
             if now.is_none() || now == seen {
                 continue;
             }
-            match load(&path) {
+            // Answers keep their meaning: a network of another layout or
+            // kind would read the same queries otherwise.
+            let loaded = load(&path).and_then(|s| {
+                if (s.layout, s.net.kind()) == (layout, kind) {
+                    Ok(s)
+                } else {
+                    Err(anyhow::anyhow!(
+                        "{}: the new network takes {} ({:?}), the one served {} ({:?}); \
+                         restart sweep serve to serve it",
+                        file.display(),
+                        s.layout,
+                        s.net.kind(),
+                        layout,
+                        kind
+                    ))
+                }
+            });
+            match loaded {
                 Ok(s) => {
                     tracing::info!(path = %file.display(), version = s.version, "reloaded the checkpoint");
                     seen = now;
@@ -162,12 +180,16 @@ mod tests {
     use shared::model::{ObsLayout, PaperMlp, encode};
 
     fn write(path: &Path, seed: u64, version: u64) {
+        write_view(path, seed, version, shared::View::Egocentric);
+    }
+
+    fn write_view(path: &Path, seed: u64, version: u64, view: shared::View) {
         let tmp = path.with_extension("tmp");
         std::fs::write(
             &tmp,
             encode(
                 &PaperMlp::init(seed).into(),
-                ObsLayout::paper(shared::View::Egocentric),
+                ObsLayout::paper(view),
                 version,
             ),
         )
@@ -200,6 +222,13 @@ mod tests {
         // Finished copying: served.
         write(&file, 3, 12);
         version_becomes(&mut rx, 12).await;
+        // A network of another layout would answer the same queries with
+        // another meaning: the current one stays.
+        write_view(&file, 4, 13, shared::View::Allocentric);
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        assert_eq!(rx.borrow().version, 12);
+        write(&file, 5, 14);
+        version_becomes(&mut rx, 14).await;
     }
 
     #[tokio::test]

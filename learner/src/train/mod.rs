@@ -27,7 +27,7 @@ pub use config::{TrainArgs, TrainConfig, Transport, default_actors};
 pub use state::{Best, Counters, RunState, StateError, StateRef, Window};
 
 use crate::agent_spec::WEIGHTS_FILE;
-use crate::atomic::write_atomic;
+use crate::atomic::{write_atomic, write_dir_atomic};
 use crate::config::{ConfigError, load_toml};
 use crate::dqn::Dqn;
 use crate::progress;
@@ -57,10 +57,22 @@ fn write_checkpoint(
     version: u64,
     note: &serde_json::Value,
 ) -> anyhow::Result<()> {
-    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
-    write_atomic(&dir.join(WEIGHTS_FILE), &encode(net, layout, version))?;
-    write_atomic(&dir.join("weights.safetensors"), &to_safetensors(net))?;
-    write_atomic(&dir.join("checkpoint.json"), note.to_string().as_bytes())?;
+    // Such a network would be refused when loaded: better no checkpoint.
+    if let Some(i) = net.to_flat().iter().position(|p| !p.is_finite()) {
+        anyhow::bail!(
+            "{}: not written: parameter {i} of the network is not finite (training diverged)",
+            dir.display()
+        );
+    }
+    // One whole set: a crash must not pair a new network with an old note.
+    write_dir_atomic(
+        dir,
+        &[
+            (WEIGHTS_FILE, &encode(net, layout, version)),
+            ("weights.safetensors", &to_safetensors(net, layout)),
+            ("checkpoint.json", note.to_string().as_bytes()),
+        ],
+    )?;
     Ok(())
 }
 
@@ -268,15 +280,23 @@ impl Run {
 
     /// Appends one line to `metrics.jsonl`, saying where a failed write went.
     fn log(&mut self, line: &dyn std::fmt::Display) -> anyhow::Result<()> {
-        writeln!(self.metrics, "{line}").with_context(|| {
-            format!(
-                "{}: cannot write the metrics",
-                self.dir.join(METRICS_FILE).display()
-            )
-        })
+        // One write a line, so that a crash leaves at most the last line
+        // unfinished, never two lines run together.
+        self.metrics
+            .write_all(format!("{line}\n").as_bytes())
+            .with_context(|| {
+                format!(
+                    "{}: cannot write the metrics",
+                    self.dir.join(METRICS_FILE).display()
+                )
+            })
     }
 
     fn save_state(&mut self) -> anyhow::Result<()> {
+        // A state that could not be resumed must not replace one that can.
+        if self.dqn.params().to_flat().iter().any(|p| !p.is_finite()) {
+            return Err(diverged(self, "a weight"));
+        }
         let metrics = self.dir.join(METRICS_FILE);
         let cannot = || format!("{}: cannot write the metrics", metrics.display());
         self.metrics.flush().with_context(cannot)?;
@@ -389,6 +409,8 @@ fn best_from_dir(dir: &Path) -> Option<Best> {
     let coverage =
         serde_json::from_str::<serde_json::Value>(&note).ok()?["validation_coverage"].as_f64()?;
     let weights = std::fs::read(best.join(WEIGHTS_FILE)).ok()?;
+    // A damaged one would go into the next resume state, and refuse it.
+    decode(&weights).ok()?;
     Some(Best {
         coverage,
         weights,
@@ -446,6 +468,45 @@ pub fn run_learner(args: &LearnerArgs) -> anyhow::Result<()> {
     run(&train)
 }
 
+/// The error that ends a run whose network has diverged: nothing of it is
+/// saved, so the checkpoints and the resume state are of before.
+fn diverged(run: &Run, what: &str) -> anyhow::Error {
+    anyhow::anyhow!(
+        "training diverged at update {}: {what} is not finite; nothing after the last \
+         checkpoint is kept (try a lower [dqn] learning_rate than {})",
+        run.dqn.updates(),
+        run.config.dqn.learning_rate
+    )
+}
+
+/// The command that continues a stopped run as it was served: a learner's
+/// actors elsewhere rejoin it only at the same address, with the same keys.
+fn resume_hint(args: &TrainArgs, dir: &Path) -> String {
+    let command = if args.learner_defaults {
+        "learner"
+    } else {
+        "train"
+    };
+    let mut hint = format!("sweep {command} --resume --run-dir {}", dir.display());
+    if let Some(listen) = &args.listen {
+        hint.push_str(&format!(" --listen {listen}"));
+    }
+    let s = &args.security;
+    for (flag, path) in [
+        ("--tls-cert", &s.tls_cert),
+        ("--tls-key", &s.tls_key),
+        ("--token-file", &s.token_file),
+    ] {
+        if let Some(p) = path {
+            hint.push_str(&format!(" {flag} {}", p.display()));
+        }
+    }
+    if s.insecure {
+        hint.push_str(" --insecure");
+    }
+    hint
+}
+
 /// `sweep train`.
 pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     let listen = args
@@ -495,9 +556,9 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     run.save_state()?;
     if stopped {
         eprintln!(
-            "stopped after {} episodes; continue with: sweep train --resume --run-dir {}",
+            "stopped after {} episodes; continue with: {}",
             run.counters.episodes,
-            run.dir.display()
+            resume_hint(args, &run.dir)
         );
     } else {
         run.checkpoint_validated("final")?;
@@ -566,6 +627,9 @@ impl Loop {
             run.replay
                 .sample(c.batch_size, &run.layout, &mut run.sampler, &mut self.batch);
             let s = run.dqn.update(&self.batch);
+            if !(s.loss.is_finite() && s.mean_q.is_finite()) {
+                return Err(diverged(run, "the loss"));
+            }
             run.replay
                 .update_priorities(&self.batch.slots, run.dqn.td_errors());
             run.window.loss += f64::from(s.loss);
@@ -574,6 +638,10 @@ impl Loop {
             let updates = run.dqn.updates();
             if updates.is_multiple_of(c.publish_every.max(1)) {
                 run.published = run.dqn.params();
+                // A ReLU can hide a non-finite weight from the loss.
+                if run.published.to_flat().iter().any(|p| !p.is_finite()) {
+                    return Err(diverged(run, "a weight"));
+                }
                 run.published_version = updates;
             }
             if updates.is_multiple_of(c.log_every.max(1)) {
@@ -857,5 +925,31 @@ mod run_dir_tests {
         // An empty directory (no run in it) is used as it is.
         std::fs::create_dir_all(b.join("paper-3")).unwrap();
         assert_eq!(fresh_run_dir(b, "paper"), b.join("paper-3"));
+    }
+}
+
+#[cfg(test)]
+mod resume_hint_tests {
+    use super::*;
+
+    #[test]
+    fn a_stopped_learner_is_told_to_resume_as_it_was_served() {
+        let dir = Path::new("runs/a");
+        assert_eq!(
+            resume_hint(&TrainArgs::default(), dir),
+            "sweep train --resume --run-dir runs/a"
+        );
+        let mut learner = TrainArgs {
+            learner_defaults: true,
+            listen: Some("0.0.0.0:50051".into()),
+            ..TrainArgs::default()
+        };
+        learner.security.tls_cert = Some("certs/server.pem".into());
+        learner.security.token_file = Some("certs/token".into());
+        assert_eq!(
+            resume_hint(&learner, dir),
+            "sweep learner --resume --run-dir runs/a --listen 0.0.0.0:50051 \
+             --tls-cert certs/server.pem --token-file certs/token"
+        );
     }
 }

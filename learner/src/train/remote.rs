@@ -129,6 +129,9 @@ pub(super) fn with_actor_processes(
     } else {
         None
     };
+    // From the start, so that `sweep status` shows the target before the
+    // first batch arrives.
+    hub.set_progress(progress(run));
     let mut last_accounting = Instant::now();
     let mut stopped = false;
     let outcome: anyhow::Result<()> = (|| {

@@ -3,6 +3,7 @@
 use super::cnn::SmallCnn;
 use super::mlp::{ACTIONS, PaperMlp};
 use super::network::Network;
+use crate::observation::ObsLayout;
 
 /// The safetensors bytes of `net`, named and shaped as PyTorch stores them.
 ///
@@ -17,18 +18,24 @@ use super::network::Network;
 /// `y = relu(conv2(relu(conv1(x[:, :81 * P].view(-1, P, 9, 9)))))`, then
 /// `fc2(relu(fc1(cat([y.flatten(1), x[:, 81 * P:]], 1))))`; P, F and H are
 /// in the metadata.
-pub fn to_safetensors(net: &Network) -> Vec<u8> {
+///
+/// `observation` in the metadata names the layout the input must follow
+/// (`egocentric`, `allocentric`, …: the same network shape takes either).
+pub fn to_safetensors(net: &Network, layout: ObsLayout) -> Vec<u8> {
     let tensors = match net {
         Network::Mlp(n) => mlp_tensors(n),
         Network::Cnn(n) => cnn_tensors(n),
     };
-    let metadata = match net {
-        Network::Mlp(_) => String::new(),
-        Network::Cnn(n) => format!(
-            ",\"planes\":\"{}\",\"filters\":\"{}\",\"hidden\":\"{}\"",
-            n.planes, n.filters, n.hidden
-        ),
-    };
+    // Layout names are letters, digits and `+=`: nothing to escape.
+    let observation = format!(",\"observation\":\"{layout}\"");
+    let metadata = observation
+        + &match net {
+            Network::Mlp(_) => String::new(),
+            Network::Cnn(n) => format!(
+                ",\"planes\":\"{}\",\"filters\":\"{}\",\"hidden\":\"{}\"",
+                n.planes, n.filters, n.hidden
+            ),
+        };
     write(&tensors, &metadata)
 }
 
@@ -120,10 +127,12 @@ mod tests {
     #[test]
     fn layout_is_pytorchs() {
         let net = PaperMlp::init(5);
-        let bytes = to_safetensors(&net.clone().into());
+        let layout = ObsLayout::paper(crate::env::View::Allocentric);
+        let bytes = to_safetensors(&net.clone().into(), layout);
         let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
         let header = std::str::from_utf8(&bytes[8..8 + n]).unwrap();
         let v: serde_json::Value = serde_json::from_str(header.trim_end()).unwrap();
+        assert_eq!(v["__metadata__"]["observation"], layout.to_string());
         let w = &v["0.weight"];
         assert_eq!(w["shape"], serde_json::json!([64, 82]));
         let off = w["data_offsets"][0].as_u64().unwrap() as usize;
@@ -138,9 +147,9 @@ mod tests {
 
     #[test]
     fn a_cnn_is_stored_as_pytorchs_conv_layers() {
-        let layout: crate::observation::ObsLayout = "egocentric+split+coarse=1".parse().unwrap();
+        let layout: ObsLayout = "egocentric+split+coarse=1".parse().unwrap();
         let net = SmallCnn::init(&layout, 16, 32, 2);
-        let bytes = to_safetensors(&net.clone().into());
+        let bytes = to_safetensors(&net.clone().into(), layout);
         let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
         let v: serde_json::Value =
             serde_json::from_str(std::str::from_utf8(&bytes[8..8 + n]).unwrap().trim_end())
