@@ -24,6 +24,9 @@ spec:
       containers:
         - name: actor
           image: sweep
+          # A locally built image (`docker build … -t sweep`) is used as it is;
+          # on a cluster, push it and set `images` in kustomization.yaml.
+          imagePullPolicy: IfNotPresent
           args:
             - actor
             - --learner=https://sweep-learner:50051

@@ -25,6 +25,8 @@ secretGenerator:
       - tls.crt=secrets/server.pem
       - tls.key=secrets/server.key
       - ca.crt=secrets/ca.pem
+# The image the manifests run: point newName at your registry's copy
+# (docker build -f deploy/docker/Dockerfile -t REGISTRY/sweep . && docker push …).
 images:
   - name: sweep
     newName: sweep

@@ -25,6 +25,9 @@ spec:
       containers:
         - name: learner
           image: sweep
+          # A locally built image (`docker build … -t sweep`) is used as it is;
+          # on a cluster, push it and set `images` in kustomization.yaml.
+          imagePullPolicy: IfNotPresent
           command: ["/usr/local/bin/sweep-learner-entrypoint"]
           args:
             - /data/run

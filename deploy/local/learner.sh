@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Runs a learner for actors on other hosts: listening on ADDR with TLS and a
 # shared token from CERT_DIR (made once by make-certs.sh). If RUN_DIR holds a
-# run with a resume state, it continues it (the extra flags are then ignored:
+# finished run, it says so and stops; if it holds a run with a resume state,
+# it continues it (the extra flags are then ignored:
 # a resumed run keeps its configuration); a run that left no resume state is
 # moved aside and started again; otherwise a new run starts with the flags.
 #
@@ -20,6 +21,12 @@ here=$(cd "$(dirname "$0")/../.." && pwd)
 sweep=${SWEEP:-$(command -v sweep || echo "$here/target/release/sweep")}
 [ -x "$sweep" ] || { echo "$0: no sweep binary at $sweep (cargo build --release first)" >&2; exit 69; }
 tls=(--listen "$addr" --tls-cert "$certs/server.pem" --tls-key "$certs/server.key" --token-file "$certs/token")
+if [ -d "$run_dir/checkpoints/final" ]; then
+    # A finished run keeps its resume state too: resuming it would only
+    # finish it again.
+    echo "$0: $run_dir is finished; serve its policy with: $sweep serve --checkpoint $run_dir/checkpoints/final" >&2
+    exit 0
+fi
 if [ -f "$run_dir/checkpoints/resume.state" ]; then
     [ $# -eq 0 ] || echo "$0: resuming $run_dir with its saved configuration; ignoring: $*" >&2
     exec "$sweep" learner --resume --run-dir "$run_dir" "${tls[@]}"
