@@ -26,7 +26,10 @@ secretGenerator:
       - tls.key=secrets/server.key
       - ca.crt=secrets/ca.pem
 # The image the manifests run: point newName at your registry's copy
-# (docker build -f deploy/docker/Dockerfile -t REGISTRY/sweep . && docker push …).
+# (docker build -f deploy/docker/Dockerfile -t REGISTRY/sweep:TAG . && docker
+# push …), with a new newTag for each push: the pods pull only an image their
+# node does not have (imagePullPolicy: IfNotPresent, so that a locally built
+# `sweep:latest` runs as it is).
 images:
   - name: sweep
     newName: sweep

@@ -26,9 +26,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
         f.sync_all()?;
         std::fs::rename(&tmp, path)?;
         // The rename itself is durable once the directory is synced.
-        if let Ok(d) = std::fs::File::open(dir) {
-            let _ = d.sync_all();
-        }
+        sync_dir(dir);
         Ok(())
     })();
     result.map_err(|e: std::io::Error| {
@@ -39,30 +37,48 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
 }
 
 /// Replaces the directory `dir` with one holding `files`, so that it is
-/// always one whole set: the files go into a fresh directory beside it,
-/// which then takes its place. A crash between the two renames leaves the
-/// old set as `.NAME.old` beside it and no `dir`, never a mix of the two.
+/// always one whole set: the files go into a fresh directory beside it
+/// (`.NAME.new<pid>`), which then takes its place. On Linux the two swap in
+/// one step (`renameat2(RENAME_EXCHANGE)`): a reader or a crash sees the old
+/// set or the new one. Where that is not supported, the old set is renamed
+/// aside (`.NAME.old<pid>`) first, and a crash between the two renames leaves
+/// it there and no `dir`, still never a mix of the two. A `dir` that is a
+/// file is refused.
 pub fn write_dir_atomic(dir: &Path, files: &[(&str, &[u8])]) -> std::io::Result<()> {
     let (parent, name) = beside(dir);
     let fresh = parent.join(format!(".{name}.new{}", std::process::id()));
     let old = parent.join(format!(".{name}.old{}", std::process::id()));
     let result = (|| {
+        let exists = match std::fs::symlink_metadata(dir) {
+            Ok(m) if m.is_dir() => true,
+            Ok(_) => {
+                return Err(std::io::Error::new(
+                    std::io::ErrorKind::AlreadyExists,
+                    "a file of that name is in the way",
+                ));
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => false,
+            Err(e) => return Err(e),
+        };
         std::fs::create_dir_all(parent)?;
         let _ = std::fs::remove_dir_all(&fresh);
         std::fs::create_dir(&fresh)?;
         for (file, bytes) in files {
             write_atomic(&fresh.join(file), bytes)?;
         }
-        let _ = std::fs::remove_dir_all(&old);
-        match std::fs::rename(dir, &old) {
-            Ok(()) => {}
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-            Err(e) => return Err(e),
+        if !exists {
+            std::fs::rename(&fresh, dir)?;
+        } else if exchange(&fresh, dir)? {
+            // `fresh` now holds the old set.
+            sync_dir(parent);
+            let _ = std::fs::remove_dir_all(&fresh);
+            return Ok(());
+        } else {
+            let _ = std::fs::remove_dir_all(&old);
+            std::fs::rename(dir, &old)?;
+            std::fs::rename(&fresh, dir)?;
         }
-        std::fs::rename(&fresh, dir)?;
-        if let Ok(d) = std::fs::File::open(parent) {
-            let _ = d.sync_all();
-        }
+        sync_dir(parent);
         let _ = std::fs::remove_dir_all(&old);
         Ok(())
     })();
@@ -73,6 +89,47 @@ pub fn write_dir_atomic(dir: &Path, files: &[(&str, &[u8])]) -> std::io::Result<
         }
         std::io::Error::new(e.kind(), format!("{}: cannot write: {e}", dir.display()))
     })
+}
+
+/// Makes the renames in `dir` durable.
+fn sync_dir(dir: &Path) {
+    if let Ok(d) = std::fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
+}
+
+/// Swaps the two paths in one step; `false` where the system or the file
+/// system cannot.
+#[cfg(target_os = "linux")]
+#[allow(unsafe_code)]
+fn exchange(a: &Path, b: &Path) -> std::io::Result<bool> {
+    use std::os::unix::ffi::OsStrExt;
+    let a = std::ffi::CString::new(a.as_os_str().as_bytes())?;
+    let b = std::ffi::CString::new(b.as_os_str().as_bytes())?;
+    // SAFETY: both are NUL-terminated strings that live across the call,
+    // which only reads them.
+    let rc = unsafe {
+        libc::renameat2(
+            libc::AT_FDCWD,
+            a.as_ptr(),
+            libc::AT_FDCWD,
+            b.as_ptr(),
+            libc::RENAME_EXCHANGE,
+        )
+    };
+    if rc == 0 {
+        return Ok(true);
+    }
+    let e = std::io::Error::last_os_error();
+    match e.raw_os_error() {
+        Some(libc::EINVAL | libc::ENOSYS | libc::EOPNOTSUPP) => Ok(false),
+        _ => Err(e),
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn exchange(_: &Path, _: &Path) -> std::io::Result<bool> {
+    Ok(false)
 }
 
 #[cfg(test)]

@@ -149,10 +149,10 @@ fn bad_arguments_are_ex_usage_and_a_stopped_eval_prints_nothing() {
     assert!(err.contains("--bogus"), "{err}");
     assert!(sweep(&["eval", "--help"]).status.success());
 
-    // Long enough to be stopped mid-way on any machine.
+    // Long enough to be stopped mid-way on any machine: about 15 s here.
     let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_sweep-under-test"))
         .args(["eval", "--agent", "roomba", "--rooms", "generated:1000@1"])
-        .args(["--episodes-per-room", "1000"])
+        .args(["--episodes-per-room", "1000", "--threads", "1"])
         .env("RUST_LOG", "warn")
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())

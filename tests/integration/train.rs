@@ -363,7 +363,7 @@ fn a_resume_whose_configuration_no_longer_fits_the_saved_network_is_refused() {
 }
 
 #[test]
-fn a_diverged_run_stops_and_leaves_only_loadable_checkpoints() {
+fn a_diverged_run_stops_with_an_error_and_keeps_what_it_had() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let config = dir.path().join("lr.toml");
@@ -388,7 +388,8 @@ fn a_diverged_run_stops_and_leaves_only_loadable_checkpoints() {
         1,
     );
     assert!(err.contains("training diverged at update"), "{err}");
-    // What was written before is whole: every checkpoint loads.
+    // What was written before it diverged still loads (a network that is not
+    // finite is refused before it is written: the unit tests of `train`).
     let checkpoints = run.join("checkpoints");
     let mut loaded = 0;
     for entry in std::fs::read_dir(&checkpoints).unwrap() {

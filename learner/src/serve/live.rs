@@ -93,21 +93,22 @@ pub fn watch_checkpoint(path: &Path, every: Duration) -> anyhow::Result<ServedRx
                 continue;
             }
             // Answers keep their meaning: a network of another layout or
-            // kind would read the same queries otherwise.
+            // kind would read the same queries otherwise. Such a file is
+            // whole, so it is read again only once it is replaced.
             let loaded = load(&path).and_then(|s| {
                 if (s.layout, s.net.kind()) == (layout, kind) {
-                    Ok(s)
-                } else {
-                    Err(anyhow::anyhow!(
-                        "{}: the new network takes {} ({:?}), the one served {} ({:?}); \
-                         restart sweep serve to serve it",
-                        file.display(),
-                        s.layout,
-                        s.net.kind(),
-                        layout,
-                        kind
-                    ))
+                    return Ok(s);
                 }
+                seen.clone_from(&now);
+                Err(anyhow::anyhow!(
+                    "{}: the new network takes {} ({:?}), the one served {} ({:?}); \
+                     restart sweep serve to serve it",
+                    file.display(),
+                    s.layout,
+                    s.net.kind(),
+                    layout,
+                    kind
+                ))
             });
             match loaded {
                 Ok(s) => {

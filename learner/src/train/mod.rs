@@ -933,6 +933,22 @@ mod resume_hint_tests {
     use super::*;
 
     #[test]
+    fn a_network_that_is_not_finite_is_not_written() {
+        let base = tempfile::tempdir().unwrap();
+        let dir = base.path().join("e1");
+        let mut mlp = shared::model::PaperMlp::init(1);
+        mlp.w1[7] = f32::NAN;
+        let layout = ObsLayout::paper(shared::View::Egocentric);
+        let e = write_checkpoint(&dir, &mlp.into(), layout, 1, &json!({})).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("parameter 7 of the network is not finite"),
+            "{e}"
+        );
+        assert!(!dir.exists());
+    }
+
+    #[test]
     fn a_stopped_learner_is_told_to_resume_as_it_was_served() {
         let dir = Path::new("runs/a");
         assert_eq!(
