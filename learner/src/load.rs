@@ -69,6 +69,9 @@ pub struct LoadReport {
     pub seconds: f64,
     pub requests: u64,
     pub errors: u64,
+    /// The status code and message of the first call that failed.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub first_error: Option<String>,
     pub requests_per_s: f64,
     pub observations_per_s: f64,
     pub p50_us: f64,
@@ -113,47 +116,71 @@ async fn client(
     obs: Vec<v1::Observation>,
     from: Instant,
     until: Instant,
-) -> (Vec<u32>, u64) {
-    let mut lat = Vec::with_capacity(1 << 16);
-    let mut errors = 0;
+) -> Calls {
+    let mut calls = Calls {
+        latencies: Vec::with_capacity(1 << 16),
+        errors: 0,
+        first_error: None,
+    };
     let mut i = 0;
     loop {
         let t0 = Instant::now();
         if t0 >= until {
-            return (lat, errors);
+            return calls;
         }
-        let ok = match rpc {
+        let failed = match rpc {
             Rpc::Act => {
                 i = (i + 1) % obs.len();
                 let r = v1::ActRequest {
                     observation: Some(obs[i].clone()),
                 };
-                c.act(actor::credentials::request(r)).await.is_ok()
+                c.act(actor::credentials::request(r)).await.err()
             }
             Rpc::ActBatch if packed => {
                 let r = v1::ActBatchRequest {
                     observations: Vec::new(),
                     packed: Some(pack(&obs)),
                 };
-                c.act_batch(actor::credentials::request(r)).await.is_ok()
+                c.act_batch(actor::credentials::request(r)).await.err()
             }
             Rpc::ActBatch => {
                 let r = v1::ActBatchRequest {
                     observations: obs.clone(),
                     packed: None,
                 };
-                c.act_batch(actor::credentials::request(r)).await.is_ok()
+                c.act_batch(actor::credentials::request(r)).await.err()
             }
         };
-        if t0 >= from {
-            if ok {
-                lat.push(t0.elapsed().as_nanos().min(u128::from(u32::MAX)) as u32);
-            } else {
-                errors += 1;
+        match failed {
+            None if t0 >= from => calls
+                .latencies
+                .push(t0.elapsed().as_nanos().min(u128::from(u32::MAX)) as u32),
+            None => {}
+            Some(status) => {
+                if t0 >= from {
+                    calls.errors += 1;
+                }
+                calls
+                    .first_error
+                    .get_or_insert_with(|| format!("{:?}: {}", status.code(), status.message()));
+                // A server that is gone fails at once: no spinning on it.
+                tokio::time::sleep(Duration::from_millis(10)).await;
             }
         }
     }
 }
+
+/// What one client's calls came to.
+struct Calls {
+    /// Of the calls that succeeded, in nanoseconds.
+    latencies: Vec<u32>,
+    errors: u64,
+    /// The status of the first call that failed, warm-up included.
+    first_error: Option<String>,
+}
+
+/// Longest `--seconds` taken: a day.
+const MAX_SECONDS: f64 = 86_400.0;
 
 fn percentile(sorted: &[u32], p: f64) -> f64 {
     if sorted.is_empty() {
@@ -168,8 +195,8 @@ pub async fn measure(args: &LoadArgs) -> anyhow::Result<LoadReport> {
     anyhow::ensure!(args.clients > 0, "--clients: at least 1");
     anyhow::ensure!(args.batch > 0, "--batch: at least 1");
     anyhow::ensure!(
-        args.seconds.is_finite() && args.seconds > 0.0,
-        "--seconds: a positive number"
+        args.seconds > 0.0 && args.seconds <= MAX_SECONDS,
+        "--seconds: a positive number of at most {MAX_SECONDS}"
     );
     let connections = args
         .connections
@@ -207,11 +234,12 @@ pub async fn measure(args: &LoadArgs) -> anyhow::Result<LoadReport> {
         })
         .collect();
     let mut all = Vec::new();
-    let mut errors = 0;
+    let (mut errors, mut first_error) = (0, None);
     for t in tasks {
-        let (lat, e) = t.await?;
-        all.extend(lat);
-        errors += e;
+        let calls = t.await?;
+        all.extend(calls.latencies);
+        errors += calls.errors;
+        first_error = first_error.or(calls.first_error);
     }
     drop(spinner);
     all.sort_unstable();
@@ -231,6 +259,7 @@ pub async fn measure(args: &LoadArgs) -> anyhow::Result<LoadReport> {
         seconds: args.seconds,
         requests,
         errors,
+        first_error,
         requests_per_s: requests as f64 / args.seconds,
         observations_per_s: (requests * obs_per_call as u64) as f64 / args.seconds,
         p50_us: percentile(&all, 0.5),
@@ -275,7 +304,20 @@ pub fn run(args: &LoadArgs) -> anyhow::Result<()> {
             r.p50_us, r.p90_us, r.p99_us, r.p999_us, r.max_us
         );
     }
-    anyhow::ensure!(r.errors == 0, "{} calls failed", r.errors);
+    if let Some(e) = &r.first_error {
+        anyhow::bail!(
+            "calls to {} failed: {} after the warm-up, against {} that succeeded; the first: {e}",
+            args.server,
+            r.errors,
+            r.requests
+        );
+    }
+    anyhow::ensure!(
+        r.requests > 0,
+        "no call finished in {} s against {}: give a longer --seconds",
+        r.seconds,
+        args.server
+    );
     Ok(())
 }
 

@@ -1,5 +1,6 @@
 //! `sweep status ADDR`: a learner's counters, per actor and transport, live.
 
+use anyhow::Context;
 use clap::Args;
 use proto::v1;
 use proto::v1::learner_client::LearnerClient;
@@ -59,12 +60,35 @@ fn table(s: &v1::StatsResponse) -> String {
         for (why, n) in &a.dropped {
             out.push_str(&format!("{:>7}dropped {n} ({why})\n", ""));
         }
+        if a.lost_batches > 0 {
+            out.push_str(&format!(
+                "{:>7}lost {} batches (sequence numbers that never arrived)\n",
+                "", a.lost_batches
+            ));
+        }
     }
     out
 }
 
+/// The accounting line `metrics.jsonl` keeps, with the run's header: what
+/// the table shows.
+fn json(s: &v1::StatsResponse) -> serde_json::Value {
+    let mut v = crate::serve::hub::accounting_json(s);
+    v["kind"] = "status".into();
+    v["run_id"] = s.run_id.clone().into();
+    v["target_episodes"] = s.target_episodes.into();
+    v["env_steps"] = s.env_steps.into();
+    v["epsilon"] = s.epsilon.into();
+    v["replay_len"] = s.replay_len.into();
+    v
+}
+
 pub fn run(args: &StatusArgs) -> anyhow::Result<()> {
     args.credentials.apply()?;
+    anyhow::ensure!(
+        (0.05..=3600.0).contains(&args.every),
+        "--every: seconds between 0.05 and 3600"
+    );
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
@@ -72,26 +96,71 @@ pub fn run(args: &StatusArgs) -> anyhow::Result<()> {
         let channel = actor::link::endpoint(&args.learner)?
             .connect()
             .await
-            .map_err(|e| anyhow::anyhow!("cannot reach the learner at {}: {e}", args.learner))?;
+            .with_context(|| format!("cannot reach the learner at {}", args.learner))?;
         let mut client = LearnerClient::new(channel);
         loop {
             let s = client
                 .stats(actor::credentials::request(v1::StatsRequest {}))
                 .await
-                .map_err(|s| anyhow::anyhow!("Stats: {:?}: {}", s.code(), s.message()))?
+                .map_err(|s| {
+                    anyhow::anyhow!("{}: Stats: {:?}: {}", args.learner, s.code(), s.message())
+                })?
                 .into_inner();
             if args.json {
-                println!("{}", crate::serve::hub::accounting_json(&s));
+                println!("{}", json(&s));
             } else {
                 print!("{}", table(&s));
             }
             if args.once {
                 return Ok(());
             }
-            tokio::time::sleep(Duration::from_secs_f64(args.every.max(0.05))).await;
+            tokio::time::sleep(Duration::from_secs_f64(args.every)).await;
             if !args.json {
                 println!();
             }
         }
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_table_and_the_json_show_the_same_counters() {
+        let s = v1::StatsResponse {
+            run_id: "paper-1".into(),
+            episodes: 3,
+            target_episodes: 50,
+            env_steps: 5400,
+            replay_len: 5400,
+            actors: vec![v1::ActorStats {
+                actor_id: 1,
+                lost_batches: 2,
+                ..Default::default()
+            }],
+            ..Default::default()
+        };
+        let t = table(&s);
+        assert!(
+            t.starts_with("run paper-1: episode 3/50, 0 updates, 5400 env steps"),
+            "{t}"
+        );
+        assert!(t.contains("lost 2 batches"), "{t}");
+        let j = json(&s);
+        for (k, v) in [
+            ("target_episodes", 50),
+            ("env_steps", 5400),
+            ("replay_len", 5400),
+        ] {
+            assert_eq!(j[k], v, "{k}");
+        }
+        assert_eq!(
+            (
+                j["run_id"].as_str(),
+                j["actors"][0]["lost_batches"].as_u64()
+            ),
+            (Some("paper-1"), Some(2))
+        );
+    }
 }

@@ -37,7 +37,11 @@ def main():
     for s in args.set:
         i, _, v = s.partition("=")
         try:
-            cells[int(i)] = int(v)
+            index = int(i)
+            if index < 0:
+                # Python would count it from the end: refuse it instead.
+                raise IndexError(index)
+            cells[index] = int(v)
         except (ValueError, IndexError):
             sys.exit(f"error: --set {s}: expected I=V with I in 0..{args.cells - 1}")
     pb, rpc = load_stubs(args.proto)

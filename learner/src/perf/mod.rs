@@ -50,7 +50,7 @@ fn median_time(seconds: f64, mut f: impl FnMut()) -> f64 {
     }
     let mut times = Vec::new();
     let start = Instant::now();
-    while start.elapsed().as_secs_f64() < seconds {
+    while times.is_empty() || start.elapsed().as_secs_f64() < seconds {
         let t = Instant::now();
         f();
         times.push(t.elapsed().as_secs_f64());
@@ -171,10 +171,19 @@ fn load(
         json: false,
         credentials: Default::default(),
     };
-    tokio::runtime::Builder::new_current_thread()
+    let r = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?
-        .block_on(crate::load::measure(&args))
+        .block_on(crate::load::measure(&args))?;
+    // A figure from no calls, or from failing ones, is no figure.
+    if let Some(e) = &r.first_error {
+        anyhow::bail!("{rpc:?} against the suite's own server failed: {e}");
+    }
+    anyhow::ensure!(
+        r.requests > 0,
+        "no {rpc:?} call finished in {seconds} s: give a longer --seconds"
+    );
+    Ok(r)
 }
 
 /// Measures every figure.
@@ -286,9 +295,10 @@ fn markdown(figures: &[Figure]) -> String {
 
 /// `sweep bench-suite`.
 pub fn run(args: &SuiteArgs) -> anyhow::Result<()> {
+    // Each figure runs this long; a load test takes at most a day.
     anyhow::ensure!(
-        args.seconds.is_finite() && args.seconds > 0.0,
-        "--seconds: a positive number"
+        args.seconds > 0.0 && args.seconds <= 3600.0,
+        "--seconds: a positive number of at most 3600"
     );
     let figures = measure(args.seconds)?;
     let md = markdown(&figures);

@@ -3,7 +3,7 @@
 //! publications.
 
 use super::hub::Published;
-use crate::agent_spec::WEIGHTS_FILE;
+use crate::agent_spec::{AgentSpecError, WEIGHTS_FILE, read_weights};
 use shared::model::{Network, ObsLayout, PaperMlp, decode};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -35,9 +35,15 @@ pub fn weights_file(path: &Path) -> PathBuf {
 /// Reads and decodes a checkpoint; the error names the file.
 pub fn load(path: &Path) -> anyhow::Result<Served> {
     let file = weights_file(path);
-    let bytes = crate::agent_spec::read_weights(&file)
-        .map_err(|e| anyhow::anyhow!("{}: cannot read the checkpoint: {e}", file.display()))?;
-    let (header, net) = decode(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+    // Typed, for the exit status: unreadable (74) or not weights (65).
+    let bytes = read_weights(&file).map_err(|e| AgentSpecError::Read {
+        path: file.display().to_string(),
+        reason: e.to_string(),
+    })?;
+    let (header, net) = decode(&bytes).map_err(|error| AgentSpecError::Weights {
+        path: file.display().to_string(),
+        error,
+    })?;
     Ok(Served {
         net,
         layout: header.layout,

@@ -133,6 +133,7 @@ pub(super) fn with_actor_processes(
     // first batch arrives.
     hub.set_progress(progress(run));
     let mut last_accounting = Instant::now();
+    let mut last_progress = Instant::now();
     let mut stopped = false;
     let outcome: anyhow::Result<()> = (|| {
         while run.counters.episodes < run.config.episodes {
@@ -161,8 +162,13 @@ pub(super) fn with_actor_processes(
             if last.version != run.published_version || (eps - last.epsilon).abs() > 1e-4 {
                 hub.publish(published(run, Some(&last)));
             }
-            if last_accounting.elapsed() > Duration::from_secs(2) {
+            // `sweep status` reads the progress live, next to the actors'
+            // counters; metrics.jsonl gets the accounting less often.
+            if last_progress.elapsed() > Duration::from_millis(100) {
                 hub.set_progress(progress(run));
+                last_progress = Instant::now();
+            }
+            if last_accounting.elapsed() > Duration::from_secs(2) {
                 write_accounting(run, &hub)?;
                 last_accounting = Instant::now();
             }
