@@ -96,8 +96,11 @@ pub enum ActorError {
     Mismatch(String),
 }
 
-/// What one registration session sent: printed as a JSON line on stdout when
-/// it ends, so that a supervisor (and tests) can check the learner's counts.
+/// What one registration session handed to its transport: printed as a JSON
+/// line on stdout when it ends, so that a supervisor (and tests) can check
+/// the learner's counts. They match for a session that ends with the run; a
+/// session cut off mid-way may count batches that were queued (gRPC) or
+/// published in part (shared memory) but never arrived whole.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct SessionSummary {
     pub actor_id: u32,
