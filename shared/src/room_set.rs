@@ -131,11 +131,18 @@ fn load_path(path: &Path) -> Result<Vec<NamedRoom>, RoomSetError> {
         path: path.display().to_string(),
         reason: e.to_string(),
     })?;
-    let mut files: Vec<PathBuf> = entries
-        .filter_map(Result::ok)
-        .map(|e| e.path())
-        .filter(|p| p.extension().is_some_and(|x| x == "room") && p.is_file())
-        .collect();
+    // An entry that cannot be read is an error, not a room quietly left out.
+    let mut files = Vec::new();
+    for entry in entries {
+        let entry = entry.map_err(|e| RoomSetError::Path {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })?;
+        let p = entry.path();
+        if p.extension().is_some_and(|x| x == "room") && p.is_file() {
+            files.push(p);
+        }
+    }
     files.sort();
     if files.is_empty() {
         return Err(RoomSetError::NoRooms {

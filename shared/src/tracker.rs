@@ -167,8 +167,14 @@ impl Tracker {
                     belief: Belief::Free,
                     visited: false,
                 });
+                // A bump there earlier was a moving obstacle, not a wall; the
+                // base stays the base.
                 if cell.belief == Belief::Obstacle {
-                    cell.belief = Belief::Free;
+                    cell.belief = if ahead == (0, 0) {
+                        Belief::Base
+                    } else {
+                        Belief::Free
+                    };
                 }
                 if !cell.visited {
                     cell.visited = true;
@@ -401,5 +407,18 @@ mod tests {
         tr.apply(Action::Left, Outcome::Turned).unwrap();
         assert!(!tr.apply(Action::Forward, Outcome::Moved).unwrap().new_cell);
         assert_eq!((tr.covered(), tr.known_cells()), (2, 2));
+        // Something stood on the base while the robot was away: it bumps,
+        // then drives onto it once it has gone. It is still the base.
+        tr.apply(Action::Forward, Outcome::Moved).unwrap();
+        tr.apply(Action::Left, Outcome::Turned).unwrap();
+        tr.apply(Action::Left, Outcome::Turned).unwrap();
+        tr.apply(Action::Forward, Outcome::Bumped).unwrap();
+        tr.apply(Action::Forward, Outcome::Moved).unwrap();
+        tr.window(View::Allocentric, &mut w);
+        assert_eq!(
+            w[4 * WINDOW + 4],
+            Belief::Base as i8,
+            "standing on the base"
+        );
     }
 }
