@@ -30,15 +30,25 @@ struct Pending<'a> {
     n: u64,
 }
 
-/// The actor a transition stream belongs to, once its first batch named it.
+/// The actors a transition stream carries batches of (the shipped actor's:
+/// one), each counted once its first batch is accepted.
 struct Connected<'a> {
     hub: &'a Hub,
-    id: Option<u32>,
+    ids: Vec<u32>,
+}
+
+impl Connected<'_> {
+    fn named(&mut self, id: u32) {
+        if !self.ids.contains(&id) {
+            self.ids.push(id);
+            self.hub.stream_opened(id);
+        }
+    }
 }
 
 impl Drop for Connected<'_> {
     fn drop(&mut self) {
-        if let Some(id) = self.id {
+        for &id in &self.ids {
             self.hub.stream_closed(id);
         }
     }
@@ -246,7 +256,10 @@ impl Learner for LearnerService {
         let mut summary = v1::StreamSummary::default();
         // Marks the actor disconnected however the stream ends, also when
         // its connection dies and this future is dropped mid-wait.
-        let mut actor = Connected { hub, id: None };
+        let mut actor = Connected {
+            hub,
+            ids: Vec::new(),
+        };
         let mut stopping = self.stopping.clone();
         let result = loop {
             let next = tokio::select! {
@@ -268,10 +281,7 @@ impl Learner for LearnerService {
                 continue;
             }
             // `received` marked it connected; the guard marks the end.
-            if actor.id.is_none() {
-                actor.id = Some(b.actor_id);
-                hub.stream_opened(b.actor_id);
-            }
+            actor.named(b.actor_id);
             match unpack(&b) {
                 Ok(ingress) => {
                     // Waits while the trainer is behind: HTTP/2 flow control

@@ -479,6 +479,17 @@ fn diverged(run: &Run, what: &str) -> anyhow::Error {
     )
 }
 
+/// `word` as a shell reads it back: quoted where it holds anything but
+/// the characters of plain paths and addresses.
+fn shell_word(word: &str) -> String {
+    let plain = |c: char| c.is_ascii_alphanumeric() || "/._-:@=+,".contains(c);
+    if !word.is_empty() && word.chars().all(plain) {
+        word.to_string()
+    } else {
+        format!("'{}'", word.replace('\'', r"'\''"))
+    }
+}
+
 /// The command that continues a stopped run as it was served: a learner's
 /// actors elsewhere rejoin it only at the same address, with the same keys.
 fn resume_hint(args: &TrainArgs, dir: &Path) -> String {
@@ -487,9 +498,12 @@ fn resume_hint(args: &TrainArgs, dir: &Path) -> String {
     } else {
         "train"
     };
-    let mut hint = format!("sweep {command} --resume --run-dir {}", dir.display());
+    let mut hint = format!(
+        "sweep {command} --resume --run-dir {}",
+        shell_word(&dir.display().to_string())
+    );
     if let Some(listen) = &args.listen {
-        hint.push_str(&format!(" --listen {listen}"));
+        hint.push_str(&format!(" --listen {}", shell_word(listen)));
     }
     let s = &args.security;
     for (flag, path) in [
@@ -498,7 +512,7 @@ fn resume_hint(args: &TrainArgs, dir: &Path) -> String {
         ("--token-file", &s.token_file),
     ] {
         if let Some(p) = path {
-            hint.push_str(&format!(" {flag} {}", p.display()));
+            hint.push_str(&format!(" {flag} {}", shell_word(&p.display().to_string())));
         }
     }
     if s.insecure {
@@ -966,6 +980,10 @@ mod resume_hint_tests {
             resume_hint(&learner, dir),
             "sweep learner --resume --run-dir runs/a --listen 0.0.0.0:50051 \
              --tls-cert certs/server.pem --token-file certs/token"
+        );
+        assert_eq!(
+            resume_hint(&TrainArgs::default(), Path::new("my runs/it's")),
+            r"sweep train --resume --run-dir 'my runs/it'\''s'"
         );
     }
 }
