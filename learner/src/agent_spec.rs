@@ -1,7 +1,7 @@
 //! Agents named on the command line: a classical one, or `dqn:PATH` for a checkpoint.
 
 use shared::agents::{Agent, ClassicalAgent, DqnAgent};
-use shared::model::{Network, WeightsError, decode};
+use shared::model::{Header, Network, WeightsError, decode};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use thiserror::Error;
@@ -55,6 +55,26 @@ pub fn read_weights(file: &Path) -> std::io::Result<Vec<u8>> {
     Ok(bytes)
 }
 
+/// Reads and decodes the network of a checkpoint directory or weights file:
+/// its bytes, header and network. Typed, for the exit status: unreadable
+/// (74) or not weights (65).
+pub fn load_weights(path: &Path) -> Result<(Vec<u8>, Header, Network), AgentSpecError> {
+    let file = if path.is_dir() {
+        path.join(WEIGHTS_FILE)
+    } else {
+        path.to_path_buf()
+    };
+    let bytes = read_weights(&file).map_err(|e| AgentSpecError::Read {
+        path: file.display().to_string(),
+        reason: e.to_string(),
+    })?;
+    let (header, net) = decode(&bytes).map_err(|error| AgentSpecError::Weights {
+        path: file.display().to_string(),
+        error,
+    })?;
+    Ok((bytes, header, net))
+}
+
 impl AgentSpec {
     /// Parses `NAME` or `dqn:PATH` (a checkpoint directory or its weights file).
     pub fn parse(s: &str) -> Result<AgentSpec, AgentSpecError> {
@@ -67,19 +87,7 @@ impl AgentSpec {
     }
 
     fn load_dqn(path: &Path) -> Result<AgentSpec, AgentSpecError> {
-        let file = if path.is_dir() {
-            path.join(WEIGHTS_FILE)
-        } else {
-            path.to_path_buf()
-        };
-        let bytes = read_weights(&file).map_err(|e| AgentSpecError::Read {
-            path: file.display().to_string(),
-            reason: e.to_string(),
-        })?;
-        let (header, net) = decode(&bytes).map_err(|error| AgentSpecError::Weights {
-            path: file.display().to_string(),
-            error,
-        })?;
+        let (bytes, header, net) = load_weights(path)?;
         Ok(AgentSpec::Dqn {
             path: path.to_path_buf(),
             net: Arc::new(net),

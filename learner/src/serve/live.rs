@@ -3,7 +3,7 @@
 //! publications.
 
 use super::hub::Published;
-use crate::agent_spec::{AgentSpecError, WEIGHTS_FILE, read_weights};
+use crate::agent_spec::{WEIGHTS_FILE, load_weights};
 use shared::model::{Network, ObsLayout, PaperMlp, decode};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -34,16 +34,7 @@ pub fn weights_file(path: &Path) -> PathBuf {
 
 /// Reads and decodes a checkpoint; the error names the file.
 pub fn load(path: &Path) -> anyhow::Result<Served> {
-    let file = weights_file(path);
-    // Typed, for the exit status: unreadable (74) or not weights (65).
-    let bytes = read_weights(&file).map_err(|e| AgentSpecError::Read {
-        path: file.display().to_string(),
-        reason: e.to_string(),
-    })?;
-    let (header, net) = decode(&bytes).map_err(|error| AgentSpecError::Weights {
-        path: file.display().to_string(),
-        error,
-    })?;
+    let (_, header, net) = load_weights(path)?;
     Ok(Served {
         net,
         layout: header.layout,
