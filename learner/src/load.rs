@@ -69,7 +69,8 @@ pub struct LoadReport {
     pub seconds: f64,
     pub requests: u64,
     pub errors: u64,
-    /// The status code and message of the first call that failed.
+    /// The status code and message of a call that failed after the warm-up
+    /// (the first of the lowest-numbered client with one).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub first_error: Option<String>,
     pub requests_per_s: f64,
@@ -157,12 +158,13 @@ async fn client(
                 .push(t0.elapsed().as_nanos().min(u128::from(u32::MAX)) as u32),
             None => {}
             Some(status) => {
+                // As the latencies: the warm-up does not count.
                 if t0 >= from {
                     calls.errors += 1;
+                    calls.first_error.get_or_insert_with(|| {
+                        format!("{:?}: {}", status.code(), status.message())
+                    });
                 }
-                calls
-                    .first_error
-                    .get_or_insert_with(|| format!("{:?}: {}", status.code(), status.message()));
                 // A server that is gone fails at once: no spinning on it.
                 tokio::time::sleep(Duration::from_millis(10)).await;
             }
@@ -175,7 +177,7 @@ struct Calls {
     /// Of the calls that succeeded, in nanoseconds.
     latencies: Vec<u32>,
     errors: u64,
-    /// The status of the first call that failed, warm-up included.
+    /// The status of the client's first call that failed after the warm-up.
     first_error: Option<String>,
 }
 
@@ -192,12 +194,19 @@ fn percentile(sorted: &[u32], p: f64) -> f64 {
 
 /// Runs the load test.
 pub async fn measure(args: &LoadArgs) -> anyhow::Result<LoadReport> {
-    anyhow::ensure!(args.clients > 0, "--clients: at least 1");
-    anyhow::ensure!(args.batch > 0, "--batch: at least 1");
-    anyhow::ensure!(
-        args.seconds > 0.0 && args.seconds <= MAX_SECONDS,
-        "--seconds: a positive number of at most {MAX_SECONDS}"
-    );
+    // Bad arguments: EX_USAGE, as clap's own.
+    let usage = |m: String| anyhow::Error::new(crate::config::ConfigError::Value(m));
+    if args.clients == 0 {
+        return Err(usage("--clients: at least 1".into()));
+    }
+    if args.batch == 0 {
+        return Err(usage("--batch: at least 1".into()));
+    }
+    if !(args.seconds > 0.0 && args.seconds <= MAX_SECONDS) {
+        return Err(usage(format!(
+            "--seconds: a positive number of at most {MAX_SECONDS}"
+        )));
+    }
     let connections = args
         .connections
         .unwrap_or(args.clients)
@@ -306,9 +315,9 @@ pub fn run(args: &LoadArgs) -> anyhow::Result<()> {
     }
     if let Some(e) = &r.first_error {
         anyhow::bail!(
-            "calls to {} failed: {} after the warm-up, against {} that succeeded; the first: {e}",
-            args.server,
+            "{} calls to {} failed after the warm-up ({} succeeded); one of them: {e}",
             r.errors,
+            args.server,
             r.requests
         );
     }

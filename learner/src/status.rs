@@ -70,11 +70,10 @@ fn table(s: &v1::StatsResponse) -> String {
     out
 }
 
-/// The accounting line `metrics.jsonl` keeps, with the run's header: what
-/// the table shows.
+/// The accounting line `metrics.jsonl` keeps (`"kind":"actors"`), with the
+/// run's header: what the table shows.
 fn json(s: &v1::StatsResponse) -> serde_json::Value {
     let mut v = crate::serve::hub::accounting_json(s);
-    v["kind"] = "status".into();
     v["run_id"] = s.run_id.clone().into();
     v["target_episodes"] = s.target_episodes.into();
     v["env_steps"] = s.env_steps.into();
@@ -85,10 +84,12 @@ fn json(s: &v1::StatsResponse) -> serde_json::Value {
 
 pub fn run(args: &StatusArgs) -> anyhow::Result<()> {
     args.credentials.apply()?;
-    anyhow::ensure!(
-        (0.05..=3600.0).contains(&args.every),
-        "--every: seconds between 0.05 and 3600"
-    );
+    if !(0.05..=3600.0).contains(&args.every) {
+        return Err(crate::config::ConfigError::Value(
+            "--every: seconds between 0.05 and 3600".into(),
+        )
+        .into());
+    }
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;

@@ -296,10 +296,12 @@ fn markdown(figures: &[Figure]) -> String {
 /// `sweep bench-suite`.
 pub fn run(args: &SuiteArgs) -> anyhow::Result<()> {
     // Each figure runs this long; a load test takes at most a day.
-    anyhow::ensure!(
-        args.seconds > 0.0 && args.seconds <= 3600.0,
-        "--seconds: a positive number of at most 3600"
-    );
+    if !(args.seconds > 0.0 && args.seconds <= 3600.0) {
+        return Err(crate::config::ConfigError::Value(
+            "--seconds: a positive number of at most 3600".into(),
+        )
+        .into());
+    }
     let figures = measure(args.seconds)?;
     let md = markdown(&figures);
     print!("{md}");
