@@ -55,15 +55,20 @@ pub fn read_weights(file: &Path) -> std::io::Result<Vec<u8>> {
     Ok(bytes)
 }
 
+/// The weights file of a checkpoint directory, or the file itself.
+pub fn weights_file(path: &Path) -> PathBuf {
+    if path.is_dir() {
+        path.join(WEIGHTS_FILE)
+    } else {
+        path.to_path_buf()
+    }
+}
+
 /// Reads and decodes the network of a checkpoint directory or weights file:
 /// its bytes, header and network. Typed, for the exit status: unreadable
 /// (74) or not weights (65).
 pub fn load_weights(path: &Path) -> Result<(Vec<u8>, Header, Network), AgentSpecError> {
-    let file = if path.is_dir() {
-        path.join(WEIGHTS_FILE)
-    } else {
-        path.to_path_buf()
-    };
+    let file = weights_file(path);
     let bytes = read_weights(&file).map_err(|e| AgentSpecError::Read {
         path: file.display().to_string(),
         reason: e.to_string(),

@@ -192,6 +192,26 @@ fn percentile(sorted: &[u32], p: f64) -> f64 {
     f64::from(sorted[i]) / 1e3
 }
 
+impl LoadReport {
+    /// Refuses a report that measured nothing sound: calls to `server`
+    /// failed, or none finished.
+    pub fn check(&self, server: &str) -> anyhow::Result<()> {
+        if let Some(e) = &self.first_error {
+            anyhow::bail!(
+                "{} calls to {server} failed after the warm-up ({} succeeded); one of them: {e}",
+                self.errors,
+                self.requests
+            );
+        }
+        anyhow::ensure!(
+            self.requests > 0,
+            "no call finished in {} s against {server}: give a longer --seconds",
+            self.seconds
+        );
+        Ok(())
+    }
+}
+
 /// Runs the load test.
 pub async fn measure(args: &LoadArgs) -> anyhow::Result<LoadReport> {
     // Bad arguments: EX_USAGE, as clap's own.
@@ -313,21 +333,7 @@ pub fn run(args: &LoadArgs) -> anyhow::Result<()> {
             r.p50_us, r.p90_us, r.p99_us, r.p999_us, r.max_us
         );
     }
-    if let Some(e) = &r.first_error {
-        anyhow::bail!(
-            "{} calls to {} failed after the warm-up ({} succeeded); one of them: {e}",
-            r.errors,
-            args.server,
-            r.requests
-        );
-    }
-    anyhow::ensure!(
-        r.requests > 0,
-        "no call finished in {} s against {}: give a longer --seconds",
-        r.seconds,
-        args.server
-    );
-    Ok(())
+    r.check(&args.server)
 }
 
 #[cfg(test)]

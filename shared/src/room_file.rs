@@ -111,12 +111,19 @@ pub fn parse(text: &str, file: &str) -> Result<Room, RoomFileError> {
             let col_no = ci + 1;
             // A stray character (trailing space, tab) is named as such, in
             // any row, before it could count towards the row's length.
-            if !matches!(ch, '#' | '.') && Heading::from_marker(ch).is_none() {
-                return Err(fail(
-                    Some((line_no, col_no)),
-                    RoomFileErrorKind::BadCharacter(ch),
-                ));
-            }
+            let (obstacle, marker) = match ch {
+                '#' => (true, None),
+                '.' => (false, None),
+                _ => match Heading::from_marker(ch) {
+                    Some(h) => (false, Some(h)),
+                    None => {
+                        return Err(fail(
+                            Some((line_no, col_no)),
+                            RoomFileErrorKind::BadCharacter(ch),
+                        ));
+                    }
+                },
+            };
             if !row_lines.is_empty() && ci >= cols {
                 return Err(fail(
                     Some((line_no, cols + 1)),
@@ -126,28 +133,15 @@ pub fn parse(text: &str, file: &str) -> Result<Room, RoomFileError> {
                     },
                 ));
             }
-            let obstacle = match ch {
-                '#' => true,
-                '.' => false,
-                _ => match Heading::from_marker(ch) {
-                    Some(h) => {
-                        if let Some((_, _, l, c)) = base {
-                            return Err(fail(
-                                Some((line_no, col_no)),
-                                RoomFileErrorKind::SecondBase { line: l, col: c },
-                            ));
-                        }
-                        base = Some((Pos::new(row, ci), h, line_no, col_no));
-                        false
-                    }
-                    None => {
-                        return Err(fail(
-                            Some((line_no, col_no)),
-                            RoomFileErrorKind::BadCharacter(ch),
-                        ));
-                    }
-                },
-            };
+            if let Some(h) = marker {
+                if let Some((_, _, l, c)) = base {
+                    return Err(fail(
+                        Some((line_no, col_no)),
+                        RoomFileErrorKind::SecondBase { line: l, col: c },
+                    ));
+                }
+                base = Some((Pos::new(row, ci), h, line_no, col_no));
+            }
             cells.push(obstacle);
             len += 1;
         }

@@ -114,10 +114,11 @@ impl RoomSpec {
 }
 
 fn load_path(path: &Path) -> Result<Vec<NamedRoom>, RoomSetError> {
-    let meta = std::fs::metadata(path).map_err(|e| RoomSetError::Path {
+    let unreadable = |e: std::io::Error| RoomSetError::Path {
         path: path.display().to_string(),
         reason: e.to_string(),
-    })?;
+    };
+    let meta = std::fs::metadata(path).map_err(unreadable)?;
     let named = |p: &Path| -> Result<NamedRoom, RoomSetError> {
         Ok(NamedRoom {
             name: p.display().to_string(),
@@ -127,17 +128,11 @@ fn load_path(path: &Path) -> Result<Vec<NamedRoom>, RoomSetError> {
     if !meta.is_dir() {
         return Ok(vec![named(path)?]);
     }
-    let entries = std::fs::read_dir(path).map_err(|e| RoomSetError::Path {
-        path: path.display().to_string(),
-        reason: e.to_string(),
-    })?;
+    let entries = std::fs::read_dir(path).map_err(unreadable)?;
     // An entry that cannot be read is an error, not a room quietly left out.
     let mut files = Vec::new();
     for entry in entries {
-        let entry = entry.map_err(|e| RoomSetError::Path {
-            path: path.display().to_string(),
-            reason: e.to_string(),
-        })?;
+        let entry = entry.map_err(unreadable)?;
         let p = entry.path();
         if p.extension().is_some_and(|x| x == "room") && p.is_file() {
             files.push(p);

@@ -546,22 +546,19 @@ mod tests {
         std::fs::write(&f, "agents = [\"roomba\"]\nroom = [\"generated:3@1\"]\n").unwrap();
         let e = Campaign::load(&f).unwrap_err().to_string();
         assert!(e.contains("c.toml:2:1: unknown field `room`"), "{e}");
-        let head = "agents = [\"roomba\"]\nrooms = [\"generated:3@1\"]\n";
-        std::fs::write(&f, format!("{head}chunk = 0\n")).unwrap();
-        let e = Campaign::load(&f).unwrap_err().to_string();
+        // The same agents and rooms with `extra`.
+        let with = |extra: &str| {
+            std::fs::write(
+                &f,
+                format!("agents = [\"roomba\"]\nrooms = [\"generated:3@1\"]\n{extra}"),
+            )
+            .unwrap();
+            Campaign::load(&f).map_err(|e| e.to_string())
+        };
+        let e = with("chunk = 0\n").unwrap_err();
         assert!(e.ends_with("chunk: must be at least 1"), "{e}");
-        std::fs::write(
-            &f,
-            format!("{head}max_steps = 4000000000\ncurve_every = 1\n"),
-        )
-        .unwrap();
-        let e = Campaign::load(&f).unwrap_err().to_string();
+        let e = with("max_steps = 4000000000\ncurve_every = 1\n").unwrap_err();
         assert!(e.contains("make it at least 40001"), "{e}");
-        std::fs::write(
-            &f,
-            format!("{head}max_steps = 4000000000\ncurve_every = 40001\n"),
-        )
-        .unwrap();
-        Campaign::load(&f).unwrap();
+        with("max_steps = 4000000000\ncurve_every = 40001\n").unwrap();
     }
 }

@@ -176,13 +176,7 @@ fn load(
         .build()?
         .block_on(crate::load::measure(&args))?;
     // A figure from no calls, or from failing ones, is no figure.
-    if let Some(e) = &r.first_error {
-        anyhow::bail!("{rpc:?} against the suite's own server failed: {e}");
-    }
-    anyhow::ensure!(
-        r.requests > 0,
-        "no {rpc:?} call finished in {seconds} s: give a longer --seconds"
-    );
+    r.check(&format!("{rpc:?} at the suite's own server {addr}"))?;
     Ok(r)
 }
 

@@ -287,27 +287,30 @@ impl Hub {
         a.staleness_max = a.staleness_max.max(stale);
     }
 
-    pub fn set_connected(&self, actor_id: u32, connected: bool) {
+    /// Changes the account of `actor_id` if it is a registered actor's.
+    fn update_registered(&self, actor_id: u32, f: impl FnOnce(&mut Account)) {
         if let Some(a) = self.accounts().get_mut(&actor_id).filter(|a| a.registered) {
-            a.connected = connected;
+            f(a);
         }
+    }
+
+    pub fn set_connected(&self, actor_id: u32, connected: bool) {
+        self.update_registered(actor_id, |a| a.connected = connected);
     }
 
     /// A gRPC stream has named `actor_id` in its first accepted batch.
     pub fn stream_opened(&self, actor_id: u32) {
-        if let Some(a) = self.accounts().get_mut(&actor_id).filter(|a| a.registered) {
-            a.streams += 1;
-        }
+        self.update_registered(actor_id, |a| a.streams += 1);
     }
 
     /// A stream [`Hub::stream_opened`] counted has ended.
     pub fn stream_closed(&self, actor_id: u32) {
-        if let Some(a) = self.accounts().get_mut(&actor_id).filter(|a| a.registered) {
+        self.update_registered(actor_id, |a| {
             a.streams = a.streams.saturating_sub(1);
             if a.streams == 0 {
                 a.connected = false;
             }
-        }
+        });
     }
 
     pub fn connected(&self) -> usize {

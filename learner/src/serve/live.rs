@@ -3,9 +3,9 @@
 //! publications.
 
 use super::hub::Published;
-use crate::agent_spec::{WEIGHTS_FILE, load_weights};
+use crate::agent_spec::{load_weights, weights_file};
 use shared::model::{Network, ObsLayout, PaperMlp, decode};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 use std::time::{Duration, SystemTime};
 use tokio::sync::watch;
@@ -22,15 +22,6 @@ pub struct Served {
 
 /// The current network; every call reads it once, at its start.
 pub type ServedRx = watch::Receiver<Arc<Served>>;
-
-/// The weights file of a checkpoint directory, or the file itself.
-pub fn weights_file(path: &Path) -> PathBuf {
-    if path.is_dir() {
-        path.join(WEIGHTS_FILE)
-    } else {
-        path.to_path_buf()
-    }
-}
 
 /// Reads and decodes a checkpoint; the error names the file.
 pub fn load(path: &Path) -> anyhow::Result<Served> {
@@ -175,6 +166,7 @@ fn to_served(p: &Published) -> Option<Served> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::agent_spec::WEIGHTS_FILE;
     use shared::model::{ObsLayout, PaperMlp, encode};
 
     fn write(path: &Path, seed: u64, version: u64) {

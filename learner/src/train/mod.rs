@@ -49,31 +49,33 @@ pub const CONFIG_FILE: &str = "config.toml";
 pub const METRICS_FILE: &str = "metrics.jsonl";
 pub const RESUME_FILE: &str = "resume.state";
 
-/// Writes a checkpoint directory: the network, its safetensors export, and a note.
+/// Writes a checkpoint directory: the network, its safetensors export, and a
+/// note. Returns the network's encoded weights, as written.
 fn write_checkpoint(
     dir: &Path,
     net: &Network,
     layout: ObsLayout,
     version: u64,
     note: &serde_json::Value,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<Vec<u8>> {
     // Such a network would be refused when loaded: better no checkpoint.
-    if let Some(i) = net.to_flat().iter().position(|p| !p.is_finite()) {
+    if let Some(i) = net.first_non_finite() {
         anyhow::bail!(
             "{}: not written: parameter {i} of the network is not finite (training diverged)",
             dir.display()
         );
     }
+    let weights = encode(net, layout, version);
     // One whole set: a crash must not pair a new network with an old note.
     write_dir_atomic(
         dir,
         &[
-            (WEIGHTS_FILE, &encode(net, layout, version)),
+            (WEIGHTS_FILE, &weights),
             ("weights.safetensors", &to_safetensors(net, layout)),
             ("checkpoint.json", note.to_string().as_bytes()),
         ],
     )?;
-    Ok(())
+    Ok(weights)
 }
 
 /// The training knobs one ingest step reads.
@@ -294,7 +296,7 @@ impl Run {
 
     fn save_state(&mut self) -> anyhow::Result<()> {
         // A state that could not be resumed must not replace one that can.
-        if self.dqn.params().to_flat().iter().any(|p| !p.is_finite()) {
+        if self.dqn.params().first_non_finite().is_some() {
             return Err(diverged(self, "a weight"));
         }
         let metrics = self.dir.join(METRICS_FILE);
@@ -367,7 +369,7 @@ impl Run {
                     self.validation.rooms_seed()
                 ),
             });
-            write_checkpoint(
+            let weights = write_checkpoint(
                 &self.dir.join("checkpoints").join("best"),
                 &net,
                 self.layout,
@@ -376,7 +378,7 @@ impl Run {
             )?;
             self.best = Some(Best {
                 coverage: score.coverage,
-                weights: encode(&net, self.layout, self.dqn.updates()),
+                weights,
                 note: note.to_string(),
             });
         }
@@ -398,6 +400,7 @@ impl Run {
             self.dqn.updates(),
             &note,
         )
+        .map(drop)
     }
 }
 
@@ -434,6 +437,7 @@ fn restore_best(dir: &Path, best: &Best, state: &Path) -> anyhow::Result<()> {
         header.version,
         &note,
     )
+    .map(drop)
 }
 
 /// `BASE/PRESET`, or the first of `BASE/PRESET-2`, `-3`, … that holds no run:
@@ -653,7 +657,7 @@ impl Loop {
             if updates.is_multiple_of(c.publish_every.max(1)) {
                 run.published = run.dqn.params();
                 // A ReLU can hide a non-finite weight from the loss.
-                if run.published.to_flat().iter().any(|p| !p.is_finite()) {
+                if run.published.first_non_finite().is_some() {
                     return Err(diverged(run, "a weight"));
                 }
                 run.published_version = updates;
@@ -943,7 +947,7 @@ mod run_dir_tests {
 }
 
 #[cfg(test)]
-mod resume_hint_tests {
+mod checkpoint_and_hint_tests {
     use super::*;
 
     #[test]

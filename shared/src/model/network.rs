@@ -71,6 +71,12 @@ impl Network {
         }
     }
 
+    /// The index of the first parameter that is not finite, if one is: such
+    /// a network is refused when its weights are decoded.
+    pub fn first_non_finite(&self) -> Option<usize> {
+        self.to_flat().iter().position(|p| !p.is_finite())
+    }
+
     /// Q-values of `obs.len() / inputs` observations into `out` (3 per row);
     /// a batch gives the bits of one observation at a time on every machine.
     pub fn q_batch(&self, obs: &[f32], out: &mut [f32]) {
