@@ -313,6 +313,11 @@ impl Hub {
         });
     }
 
+    /// gRPC transition streams open now, over every actor.
+    pub fn open_streams(&self) -> u64 {
+        self.accounts().values().map(|a| u64::from(a.streams)).sum()
+    }
+
     pub fn connected(&self) -> usize {
         self.accounts().values().filter(|a| a.connected).count()
     }
@@ -500,6 +505,7 @@ mod tests {
         }
         hub.stream_closed(id);
         assert_eq!(hub.connected(), 1, "one stream is still open");
+        assert_eq!(hub.open_streams(), 1);
         hub.stream_closed(id);
         assert_eq!(hub.connected(), 0);
         hub.stream_closed(id);

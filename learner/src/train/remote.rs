@@ -196,9 +196,11 @@ pub(super) fn with_actor_processes(
     loop {
         // Our own actors are done when their processes are (one killed
         // mid-run never said goodbye); actors from elsewhere when they
-        // have all disconnected.
+        // have all disconnected: beside our own, when their gRPC streams
+        // have ended, or the servers' shutdown would cut them off before
+        // they read that the run is over, and they would wait to rejoin it.
         let done = match supervisor.as_mut() {
-            Some(s) => s.running() == 0,
+            Some(s) => s.running() == 0 && hub.open_streams() == 0,
             None => hub.connected() == 0,
         };
         if done || Instant::now() >= deadline {
