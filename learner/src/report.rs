@@ -100,8 +100,8 @@ pub fn write_summary(
                     [
                         s.agent.clone(),
                         s.episodes.to_string(),
-                        format!("{:.2} ± {:.2}", s.coverage_mean, s.coverage_std),
-                        format!("{:.1} ± {:.1}", s.collisions_mean, s.collisions_std),
+                        mean_pm(s.coverage_mean, s.coverage_std, s.episodes, 2),
+                        mean_pm(s.collisions_mean, s.collisions_std, s.episodes, 1),
                         format!("{:.1}", s.steps_mean),
                         format!("{:.1} %", 100.0 * s.complete_fraction),
                         opt(s.steps_per_free_mean, 3),
@@ -133,6 +133,16 @@ pub fn write_summary(
             }
             Ok(())
         }
+    }
+}
+
+/// `mean ± spread`, or the mean alone where `n` is under 2: one sample has no
+/// spread, and `± 0.00` would claim it is exact.
+pub fn mean_pm(mean: f64, spread: f64, n: usize, digits: usize) -> String {
+    if n < 2 {
+        format!("{mean:.digits$}")
+    } else {
+        format!("{mean:.digits$} ± {spread:.digits$}")
     }
 }
 
@@ -213,5 +223,17 @@ mod tests {
                 .ends_with(",20,10,50.0000,3,1800,false"),
             "coverage in percent, as the table and the JSON: {text}"
         );
+    }
+
+    #[test]
+    fn one_episode_shows_no_spread() {
+        assert_eq!(mean_pm(75.0, 0.0, 1, 2), "75.00");
+        assert_eq!(mean_pm(75.0, 3.5, 2, 1), "75.0 ± 3.5");
+        let (mut s, eps) = summary();
+        s.episodes = 1;
+        let mut buf = Vec::new();
+        write_summary(&mut buf, Format::Table, &[s], &[&eps[..1]]).unwrap();
+        let text = String::from_utf8(buf).unwrap();
+        assert!(!text.contains('±'), "{text}");
     }
 }

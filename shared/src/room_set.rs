@@ -60,9 +60,9 @@ impl FromStr for RoomSpec {
         let (count, seed) = rest
             .split_once('@')
             .ok_or_else(|| bad(format!("expected {kind}:N@SEED, e.g. {kind}:1000@1")))?;
-        let count: usize = count
-            .parse()
-            .map_err(|_| bad("N must be a whole number of rooms".into()))?;
+        let count: usize = plain_digits(count)
+            .and_then(|c| c.parse().ok())
+            .ok_or_else(|| bad("N must be a whole number of rooms".into()))?;
         if count == 0 {
             return Err(bad("N must be at least 1".into()));
         }
@@ -70,15 +70,21 @@ impl FromStr for RoomSpec {
         if count > MAX_ROOMS {
             return Err(bad(format!("N must be at most {MAX_ROOMS}")));
         }
-        let seed: u64 = seed
-            .parse()
-            .map_err(|_| bad("SEED must be a whole number (0 to 2^64 - 1)".into()))?;
+        let seed: u64 = plain_digits(seed)
+            .and_then(|c| c.parse().ok())
+            .ok_or_else(|| bad("SEED must be a whole number (0 to 2^64 - 1)".into()))?;
         Ok(if kind == "ood" {
             RoomSpec::Ood { count, seed }
         } else {
             RoomSpec::Generated { count, seed }
         })
     }
+}
+
+/// `s` if it is written in decimal digits only: Rust's integer parser also
+/// takes a leading `+`, which would give one set two names.
+fn plain_digits(s: &str) -> Option<&str> {
+    (!s.is_empty() && s.bytes().all(|b| b.is_ascii_digit())).then_some(s)
 }
 
 impl fmt::Display for RoomSpec {
@@ -170,6 +176,10 @@ mod tests {
             "generated:0@1",
             "generated:10000001@1",
             "generated:5@-1",
+            "generated:+3@1",
+            "generated:3@+1",
+            "ood:+3@1",
+            "generated: 3@1",
             "ood:7",
         ] {
             let e = bad.parse::<RoomSpec>().unwrap_err().to_string();

@@ -119,7 +119,7 @@ fn paired(base: &Cell<'_>, c: &Cell<'_>) -> serde_json::Value {
 }
 
 fn pm(m: &Mean, digits: usize) -> String {
-    format!("{:.digits$} ± {:.digits$}", m.mean, m.ci95)
+    crate::report::mean_pm(m.mean, m.ci95, m.n, digits)
 }
 
 fn markdown(f: &Finished<'_>, cells: &[Cell<'_>], paired_rows: &[serde_json::Value]) -> String {
@@ -210,11 +210,13 @@ fn markdown(f: &Finished<'_>, cells: &[Cell<'_>], paired_rows: &[serde_json::Val
             for p in rows {
                 let d = |k: &str| -> String {
                     let v = &p[k]["diff"];
-                    format!(
-                        "{:+.2} ± {:.2}",
-                        v["mean"].as_f64().unwrap_or(f64::NAN),
-                        v["ci95"].as_f64().unwrap_or(f64::NAN)
-                    )
+                    let mean = v["mean"].as_f64().unwrap_or(f64::NAN);
+                    let n = v["n"].as_u64().unwrap_or(0) as usize;
+                    if n < 2 {
+                        format!("{mean:+.2}")
+                    } else {
+                        format!("{mean:+.2} ± {:.2}", v["ci95"].as_f64().unwrap_or(f64::NAN))
+                    }
                 };
                 let c = &p["coverage_pp"];
                 let _ = writeln!(
