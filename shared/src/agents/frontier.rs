@@ -13,9 +13,10 @@
 //! over what the robot knows around the probe, fitted on generated rooms. It is
 //! what lifts nearest-frontier search towards a planner that knew the room: a
 //! cell beside a line of bumps is wall, a cell flanked by visited ones is a gap,
-//! a cell past 20 visited rows is outside. Measured on 300 generated rooms
-//! (mean steps over mean free cells): with a perfect `P(free)` this planner
-//! needs 1.34; with all probes equal (naive nearest frontier) 2.40.
+//! a cell past 20 visited rows is outside (dropped in a room already known to
+//! be larger than any generated one). Measured on 300 generated rooms (mean
+//! steps over mean free cells): with a perfect `P(free)` this planner needs
+//! 1.34; with all probes equal (naive nearest frontier) 2.40.
 //!
 //! Completeness: the score only orders probes, it never drops one, and every
 //! unknown cell next to a known-free cell is a reachable probe. The planner stops
@@ -325,5 +326,17 @@ mod tests {
         let (steps, bumps) = (steps as f64 / free as f64, bumps as f64 / free as f64);
         assert!(steps <= 1.6, "steps/free {steps}");
         assert!(bumps <= 0.2, "collisions/free {bumps}");
+    }
+
+    #[test]
+    fn drives_down_a_corridor_longer_than_any_generated_room() {
+        // Interior 1 x 298, the base at the west end facing the side wall.
+        let wall = "#".repeat(300);
+        let room = open(&format!("{wall}\n#^{}#\n{wall}\n", ".".repeat(297)));
+        let env = run(&room);
+        assert_eq!(env.status(), crate::Status::Complete);
+        // Bumping both side walls at every cell would take over 3 steps a cell.
+        assert!(env.t() < 600, "{} steps", env.t());
+        assert!(env.collisions() < 60, "{} collisions", env.collisions());
     }
 }

@@ -30,9 +30,17 @@ pub const REGION_AT: usize = STRIP_AT + STRIP_MAX + 1;
 pub const REGION_MAX: usize = 16;
 /// Whether the probe reaches past every visited cell along its direction, by
 /// how far the visited cells already extend on that axis (generated rooms are
-/// 10 to 20 cells inside: past an extent of 20, there is only wall).
+/// 10 to 20 cells inside: past an extent of 20, there is only wall; a room
+/// whose visited cells already span more is not one of them).
 pub const EXTENT_AT: usize = REGION_AT + REGION_MAX + 1;
 const EXTENT_BUCKETS: usize = 13;
+/// The largest interior side of a generated room (the spec's 10..=20).
+const GENERATED_SIDE_MAX: usize = 20;
+/// The extent bucket of a probe in a room larger than any generated one: an
+/// extent of 14, mid-way through the generator's range (measured: buckets 0
+/// to 8 all cover a 298-cell corridor; 5 takes the fewest steps on
+/// `ood:1000@777`).
+const OVERSIZE_BUCKET: usize = 5;
 /// Number of features.
 pub const FEATURES: usize = EXTENT_AT + 2 * EXTENT_BUCKETS;
 /// How far along the line across the probe the model looks.
@@ -124,8 +132,21 @@ pub fn active_features(map: &impl BeliefMap, q: Pos, h: Heading, mirror: bool, o
         Heading::W => (q.col < c0, c1.saturating_sub(q.col) + 1),
         Heading::E => (q.col > c1, q.col.saturating_sub(c0) + 1),
     };
-    // Extent counted with the probed cell: 11 means 10 visited rows plus it.
-    let bucket = extent.saturating_sub(9).min(EXTENT_BUCKETS - 1);
+    let span = match h {
+        Heading::N | Heading::S => (r1 + 1).saturating_sub(r0),
+        Heading::E | Heading::W => (c1 + 1).saturating_sub(c0),
+    };
+    // The extent says "past 20 there is only wall" because no generated room
+    // is larger. Once the visited cells span more than that, the room is not
+    // one of them and the prior is refuted: score the probe as in a room of
+    // middling size, or the planner bumps both side walls of every cell of a
+    // long corridor (BENCHMARKS.md, "The frontier planner in large rooms").
+    let bucket = if span > GENERATED_SIDE_MAX {
+        OVERSIZE_BUCKET
+    } else {
+        // Counted with the probed cell: 11 means 10 visited rows plus it.
+        extent.saturating_sub(9).min(EXTENT_BUCKETS - 1)
+    };
     out.push((EXTENT_AT + usize::from(beyond) * EXTENT_BUCKETS + bucket) as u16);
 }
 
@@ -297,5 +318,30 @@ mod tests {
         f.sort_unstable();
         s.sort_unstable();
         assert_eq!(f, s);
+    }
+
+    #[test]
+    fn a_room_larger_than_any_generated_one_drops_the_size_prior() {
+        assert_eq!(
+            GENERATED_SIDE_MAX,
+            crate::generator::GeneratorConfig::default().max_side
+        );
+        let extent_bucket = |visited: usize| {
+            // A corridor of `visited` known-free cells, probed eastwards.
+            let row = format!("{}?", ".".repeat(visited));
+            let g = grid(&[&"?".repeat(visited + 1), &row, &"?".repeat(visited + 1)]);
+            let mut f = Vec::new();
+            active_features(&g, Pos::new(1, visited), Heading::E, false, &mut f);
+            let beyond = (EXTENT_AT + EXTENT_BUCKETS) as u16;
+            f.iter()
+                .find(|&&i| i >= beyond && i < beyond + EXTENT_BUCKETS as u16)
+                .map(|&i| usize::from(i - beyond))
+        };
+        // Inside the generator's range the extent is the prior it learnt.
+        assert_eq!(extent_bucket(12), Some(4));
+        assert_eq!(extent_bucket(20), Some(EXTENT_BUCKETS - 1));
+        // Past it, the room is not a generated one.
+        assert_eq!(extent_bucket(21), Some(OVERSIZE_BUCKET));
+        assert_eq!(extent_bucket(200), Some(OVERSIZE_BUCKET));
     }
 }
