@@ -69,9 +69,20 @@ pub fn weights_file(path: &Path) -> PathBuf {
 /// (74) or not weights (65).
 pub fn load_weights(path: &Path) -> Result<(Vec<u8>, Header, Network), AgentSpecError> {
     let file = weights_file(path);
-    let bytes = read_weights(&file).map_err(|e| AgentSpecError::Read {
-        path: file.display().to_string(),
-        reason: e.to_string(),
+    let bytes = read_weights(&file).map_err(|e| {
+        let mut reason = e.to_string();
+        let aside = crate::atomic::set_aside(path);
+        if e.kind() == std::io::ErrorKind::NotFound && aside.is_dir() {
+            reason += &format!(
+                "; a write that was cut short left the previous checkpoint at {} \
+                 (rename it back to use it)",
+                aside.display()
+            );
+        }
+        AgentSpecError::Read {
+            path: file.display().to_string(),
+            reason,
+        }
     })?;
     let (header, net) = decode(&bytes).map_err(|error| AgentSpecError::Weights {
         path: file.display().to_string(),
@@ -166,6 +177,20 @@ mod tests {
                 .unwrap_err()
                 .to_string()
                 .contains("dqn:PATH")
+        );
+    }
+
+    #[test]
+    fn a_checkpoint_left_aside_by_a_cut_write_is_named() {
+        let base = tempfile::tempdir().unwrap();
+        let best = base.path().join("best");
+        std::fs::create_dir(crate::atomic::set_aside(&best)).unwrap();
+        let e = AgentSpec::parse(&format!("dqn:{}", best.display()))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains(".best.old") && e.contains("rename it back"),
+            "{e}"
         );
     }
 }

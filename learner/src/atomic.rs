@@ -41,14 +41,17 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
 /// (`.NAME.new<pid>`), which then takes its place. On Linux the two swap in
 /// one step (`renameat2(RENAME_EXCHANGE)`): a reader or a crash sees the old
 /// set or the new one. Where that is not supported, the old set is renamed
-/// aside (`.NAME.old<pid>`) first, and a crash between the two renames leaves
-/// it there and no `dir`, still never a mix of the two. A `dir` that is a
-/// file is refused.
+/// aside ([`set_aside`]) first, and a crash between the two renames leaves
+/// it there and no `dir`, still never a mix of the two; the next write puts
+/// it back before it starts. A `dir` that is a file is refused.
 pub fn write_dir_atomic(dir: &Path, files: &[(&str, &[u8])]) -> std::io::Result<()> {
     let (parent, name) = beside(dir);
     let fresh = parent.join(format!(".{name}.new{}", std::process::id()));
-    let old = parent.join(format!(".{name}.old{}", std::process::id()));
+    let old = set_aside(dir);
     let result = (|| {
+        if std::fs::symlink_metadata(dir).is_err() && old.is_dir() {
+            std::fs::rename(&old, dir)?;
+        }
         let exists = match std::fs::symlink_metadata(dir) {
             Ok(m) if m.is_dir() => true,
             Ok(_) => {
@@ -89,6 +92,14 @@ pub fn write_dir_atomic(dir: &Path, files: &[(&str, &[u8])]) -> std::io::Result<
         }
         std::io::Error::new(e.kind(), format!("{}: cannot write: {e}", dir.display()))
     })
+}
+
+/// Where [`write_dir_atomic`] keeps the old set of `dir` between its two
+/// renames, where the system cannot swap them in one step: a crash there
+/// leaves it at this path and no `dir`.
+pub fn set_aside(dir: &Path) -> std::path::PathBuf {
+    let (parent, name) = beside(dir);
+    parent.join(format!(".{name}.old"))
 }
 
 /// Makes the renames in `dir` durable.
@@ -154,6 +165,19 @@ mod tests {
             "{e}"
         );
         assert_eq!(std::fs::read(dir.join("a")).unwrap(), b"2");
+    }
+
+    #[test]
+    fn a_set_left_aside_by_a_crash_is_put_back_then_replaced() {
+        let base = tempfile::tempdir().unwrap();
+        let dir = base.path().join("best");
+        // What the fallback leaves when it dies between its two renames.
+        std::fs::create_dir(set_aside(&dir)).unwrap();
+        std::fs::write(set_aside(&dir).join("a"), b"1").unwrap();
+        write_dir_atomic(&dir, &[("a", b"2")]).unwrap();
+        assert_eq!(std::fs::read(dir.join("a")).unwrap(), b"2");
+        let left: Vec<_> = std::fs::read_dir(base.path()).unwrap().collect();
+        assert_eq!(left.len(), 1, "the old set is gone once replaced");
     }
 
     #[test]
