@@ -306,6 +306,65 @@ fn a_killed_learner_resumes_from_its_last_checkpoint_and_the_actor_rejoins() {
     assert!(run.join("checkpoints/final/weights.sweepnet").exists());
 }
 
+#[test]
+fn a_killed_run_with_its_actor_thread_resumes_from_its_last_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let config = dir.path().join("train.toml");
+    // Eight environments on the thread; short episodes, so that the test is
+    // quick, and far more of them than it waits for.
+    std::fs::write(
+        &config,
+        "episodes = 100000\nseed = 7\nenvs = 8\nmax_steps = 60\ncheckpoint_every = 16\n\
+         replay_capacity = 20000\nvalidation_rooms = 0\n",
+    )
+    .unwrap();
+    let mut first = Reaped::new(
+        Command::new(exe())
+            .args(["train", "--transport", "thread", "--actors", "1"])
+            .args(["--config", path_str(&config), "--run-dir", path_str(&run)])
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let state = run.join("checkpoints/resume.state");
+    wait_until(
+        "the first periodic checkpoint",
+        Duration::from_secs(120),
+        || state.exists(),
+    );
+    kill9(first.id());
+    let _ = first.wait();
+    let saved = std::fs::read(&state).unwrap();
+    // The periodic state held a stand-in for the thread's environments, so
+    // the resume was refused ("does not fit the configuration").
+    let out = crate::sweep(&[
+        "train",
+        "--resume",
+        "--run-dir",
+        path_str(&run),
+        "--stop-after",
+        "200",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_ne!(
+        std::fs::read(&state).unwrap(),
+        saved,
+        "saved again at the stop"
+    );
+    let lines = metrics(&run);
+    let n = of_kind(&lines, "episode").len() as u64;
+    assert!(n >= 200, "{n} episodes");
+    // Episodes logged after the checkpoint were dropped, then run again.
+    episodes_once(&lines, n);
+}
+
 /// A network namespace joined to this one by a veth pair; removed on drop.
 struct Netns {
     name: String,

@@ -104,6 +104,11 @@ struct Run {
     window: Window,
     /// What `checkpoints/best` holds, kept for the resume state.
     best: Option<Best>,
+    /// With the actor thread: the rollout's saved state as of the last
+    /// message taken in. That is what a resume state must hold: `rollout` is
+    /// a stand-in while the thread runs, and ahead of what was taken in
+    /// once it is back.
+    rollout_away: Option<(Vec<u8>, Vec<u64>)>,
 }
 
 impl Run {
@@ -159,6 +164,7 @@ impl Run {
             ),
             window: Window::default(),
             best: None,
+            rollout_away: None,
             config,
             dir,
         })
@@ -275,6 +281,7 @@ impl Run {
             },
             window: s.window,
             best,
+            rollout_away: None,
             config,
             dir,
         })
@@ -304,7 +311,10 @@ impl Run {
         self.metrics.flush().with_context(cannot)?;
         self.metrics.sync_all().with_context(cannot)?;
         self.counters.metrics_len = self.metrics.metadata().with_context(cannot)?.len();
-        let (rollout_rng, rollout_episodes) = self.rollout.save();
+        let (rollout_rng, rollout_episodes) = self
+            .rollout_away
+            .clone()
+            .unwrap_or_else(|| self.rollout.save());
         let state = StateRef {
             counters: self.counters,
             sampler_rng: self.sampler.state(),
@@ -596,7 +606,9 @@ struct Loop {
     bar: indicatif::ProgressBar,
     recent: VecDeque<(f64, u32)>,
     batch: Batch,
-    window_start: (Instant, u64),
+    /// When the speed window began, with the env steps and updates then: a
+    /// resumed window's own counts include updates made before the stop.
+    window_start: (Instant, u64, u64),
 }
 
 impl Loop {
@@ -608,7 +620,7 @@ impl Loop {
             bar,
             recent: VecDeque::with_capacity(100),
             batch: Batch::default(),
-            window_start: (Instant::now(), run.counters.env_steps),
+            window_start: (Instant::now(), run.counters.env_steps, run.dqn.updates()),
         }
     }
 
@@ -637,6 +649,8 @@ impl Loop {
         }
         run.window.inserted += transitions.len() as u64;
         if run.replay.len() < c.learning_starts {
+            // The first window's speeds start with training, not before it.
+            self.window_start = (Instant::now(), run.counters.env_steps, run.dqn.updates());
             return Ok(());
         }
         run.counters.credit += transitions.len() as f64 * c.samples_per_insert;
@@ -672,7 +686,7 @@ impl Loop {
                     "episode": run.counters.episodes,
                     "loss": w.loss / n,
                     "mean_q": w.mean_q / n,
-                    "updates_per_s": n / secs,
+                    "updates_per_s": (updates - self.window_start.2) as f64 / secs,
                     "env_steps_per_s": (run.counters.env_steps - self.window_start.1) as f64 / secs,
                 });
                 if run.config.prioritized.is_some() {
@@ -685,7 +699,7 @@ impl Loop {
                 }
                 run.log(&line)?;
                 run.window = Window::default();
-                self.window_start = (Instant::now(), run.counters.env_steps);
+                self.window_start = (Instant::now(), run.counters.env_steps, updates);
             }
         }
         Ok(())
@@ -793,7 +807,11 @@ fn with_actor_thread(
     stop: &AtomicBool,
     stop_after: Option<u64>,
 ) -> anyhow::Result<bool> {
-    type Message = (Vec<shared::transition::Transition>, Vec<EpisodeReport>);
+    type Message = (
+        Vec<shared::transition::Transition>,
+        Vec<EpisodeReport>,
+        (Vec<u8>, Vec<u64>),
+    );
     let published = Arc::new(std::sync::Mutex::new(Published {
         net: Arc::new(run.published.clone()),
         version: run.published_version,
@@ -823,7 +841,7 @@ fn with_actor_thread(
                     for _ in 0..STEPS_PER_MESSAGE {
                         rollout.step(&net, version, epsilon, &mut ts, &mut done);
                     }
-                    if tx.send((ts, done)).is_err() {
+                    if tx.send((ts, done, rollout.save())).is_err() {
                         break;
                     }
                 }
@@ -837,10 +855,11 @@ fn with_actor_thread(
             stopped = true;
             break;
         }
-        let Ok((ts, done)) = rx.recv() else {
+        let Ok((ts, done, saved)) = rx.recv() else {
             outcome = Err(anyhow::anyhow!("the actor thread ended unexpectedly"));
             break;
         };
+        run.rollout_away = Some(saved);
         if let Err(e) = lp.ingest(run, &ts).and_then(|()| lp.finish(run, &done)) {
             outcome = Err(e);
             break;
@@ -886,7 +905,8 @@ fn episode_done(
     recent.push_back((report.coverage(), report.collisions));
     run.counters.episodes += 1;
     let done = run.counters.episodes;
-    if let Some(k) = troughs.iter().position(|&t| t + 1 == done) {
+    // In a short run two troughs may fall on one episode: each gets its epoch.
+    for (k, _) in troughs.iter().enumerate().filter(|&(_, &t)| t + 1 == done) {
         run.checkpoint_validated(&format!("e{}", k + 1))?;
     }
     let every = run.config.checkpoint_every;
