@@ -32,6 +32,9 @@ impl Default for Sinusoidal {
     }
 }
 
+/// The most periods a schedule may have.
+pub const MAX_PERIODS: u32 = 1000;
+
 impl Sinusoidal {
     /// ε for the episode with global index `x` (0-based).
     pub fn epsilon(&self, x: u64) -> f64 {
@@ -40,14 +43,17 @@ impl Sinusoidal {
         (self.start * self.decay.powf(x) * 0.5 * (1.0 + phase.cos())).clamp(0.0, 1.0)
     }
 
-    /// The episodes at which the cosine reaches a trough: the end of each
-    /// period, `X (k - ½) / n` for k = 1 … n, rounded to an episode.
+    /// The episodes at which the cosine reaches a trough: the middle of each
+    /// period, `X (k - ½) / n` for k = 1 … n, rounded to an episode. In a
+    /// run of fewer than `2n` episodes two troughs may round to the same
+    /// episode, and the last is kept inside the run, so that every epoch
+    /// `e1` … `en` is an episode of it.
     pub fn troughs(&self) -> Vec<u64> {
         (1..=u64::from(self.periods))
             .map(|k| {
                 let at =
                     (2 * k - 1) as f64 * self.episodes as f64 / (2.0 * f64::from(self.periods));
-                at.round() as u64
+                (at.round() as u64).min(self.episodes.saturating_sub(1))
             })
             .collect()
     }
@@ -67,6 +73,13 @@ impl Sinusoidal {
         }
         if self.periods == 0 || self.episodes == 0 {
             return Err("epsilon periods and episodes must be at least 1".into());
+        }
+        // Each trough is a checkpoint, validated on its own rooms.
+        if self.periods > MAX_PERIODS {
+            return Err(format!(
+                "epsilon periods: {}, at most {MAX_PERIODS} (each trough is a checkpoint)",
+                self.periods
+            ));
         }
         Ok(())
     }
@@ -102,6 +115,23 @@ mod tests {
         assert_eq!(s.epoch_at(5001), None);
         let short = Sinusoidal { episodes: 300, ..s };
         assert_eq!(short.troughs(), vec![30, 90, 150, 210, 270]);
+        // Fewer episodes than troughs need: shared, and all inside the run.
+        assert_eq!(
+            Sinusoidal { episodes: 3, ..s }.troughs(),
+            vec![0, 1, 2, 2, 2]
+        );
+        assert_eq!(
+            Sinusoidal { episodes: 4, ..s }.troughs(),
+            vec![0, 1, 2, 3, 3]
+        );
+        assert!(
+            Sinusoidal {
+                periods: MAX_PERIODS + 1,
+                ..s
+            }
+            .validate()
+            .is_err()
+        );
         assert!(Sinusoidal { decay: 0.0, ..s }.validate().is_err());
     }
 }

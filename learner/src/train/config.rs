@@ -176,6 +176,9 @@ pub struct TrainConfig {
     pub dqn: DqnConfig,
 }
 
+/// The largest replay buffer (17.6 GB of transitions when full).
+pub const MAX_REPLAY_CAPACITY: usize = 100_000_000;
+
 impl TrainConfig {
     /// The paper's setup: 82 → 64 → 3, Adam 2e-4, the sinusoidal ε over
     /// 10000 episodes. The paper is silent on the rest; these were measured
@@ -285,8 +288,28 @@ impl TrainConfig {
         if self.transport == Transport::Thread && self.actors != 1 {
             return bad("the thread transport runs exactly one actor: --actors 1".into());
         }
+        // What resolving a lock-step configuration sets; checked here too,
+        // for a hand-edited config.toml that --resume reads as it is.
+        if self.deterministic
+            && (self.envs != 1 || self.actors != 1 || self.transport != Transport::Thread)
+        {
+            return bad(format!(
+                "deterministic = true is one environment in lock-step: it needs envs = 1, \
+                 actors = 1 and transport = \"thread\" (this has {}, {} and {:?})",
+                self.envs,
+                self.actors,
+                self.transport.name()
+            ));
+        }
         if self.batch_size == 0 || self.replay_capacity < self.batch_size {
             return bad("the replay buffer must hold at least one batch".into());
+        }
+        if self.replay_capacity > MAX_REPLAY_CAPACITY {
+            return bad(format!(
+                "replay_capacity: {}, at most {MAX_REPLAY_CAPACITY} ({} bytes a transition)",
+                self.replay_capacity,
+                shared::transition::PACKED_SIZE
+            ));
         }
         if !(self.samples_per_insert > 0.0 && self.samples_per_insert.is_finite()) {
             return bad("samples_per_insert must be positive".into());
@@ -696,6 +719,34 @@ mod tests {
         let paper = shipped("paper", None);
         assert_eq!(c.n_steps, 3);
         assert_eq!(TrainConfig { n_steps: 1, ..c }, paper);
+    }
+
+    /// What `--resume` reads is checked as a start would be: a lock-step
+    /// configuration edited to eight environments, or a replay too large to
+    /// hold, is refused rather than run.
+    #[test]
+    fn validation_refuses_what_resolving_would_not_give() {
+        let lock_step = shipped("hybrid", None);
+        assert!(lock_step.validate().is_ok());
+        let e = TrainConfig {
+            envs: 8,
+            ..lock_step.clone()
+        }
+        .validate()
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("envs = 1") && e.contains("this has 8"), "{e}");
+        let e = TrainConfig {
+            replay_capacity: 1_000_000_000_000,
+            ..shipped("paper", None)
+        }
+        .validate()
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("replay_capacity") && e.contains("at most"),
+            "{e}"
+        );
     }
 
     #[test]
