@@ -201,6 +201,9 @@ pub struct PolicyCell {
     inner: Mutex<Option<Policy>>,
     /// Set when the weights stream broke: the learner is gone.
     lost: Mutex<Option<String>>,
+    /// Set when the learner sent weights this actor cannot use (another
+    /// format or model): registering again would only get the same.
+    refused: Mutex<Option<String>>,
     run_over: AtomicBool,
     generation: AtomicU64,
 }
@@ -221,6 +224,18 @@ impl PolicyCell {
 
     pub fn lost(&self) -> Option<String> {
         self.lost.lock().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+
+    pub fn refused(&self) -> Option<String> {
+        self.refused
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
+    }
+
+    pub fn set_refused(&self, why: String) {
+        *self.refused.lock().unwrap_or_else(|e| e.into_inner()) = Some(why);
+        self.changed();
     }
 
     pub fn run_over(&self) -> bool {
@@ -291,7 +306,8 @@ pub async fn follow_weights(
                 match stream.message().await {
                     Ok(Some(w)) => {
                         if let Err(e) = cell.apply(&w) {
-                            break e.to_string();
+                            cell.set_refused(e.to_string());
+                            return;
                         }
                         if w.run_over {
                             return;

@@ -127,6 +127,7 @@ impl SessionSummary {
     }
 }
 
+#[derive(Debug)]
 enum Ended {
     RunOver,
     Stopped,
@@ -154,7 +155,17 @@ pub fn run(args: &ActorArgs, stop: &Arc<AtomicBool>) -> Result<(), ActorError> {
         max_steps: None,
     };
     let stopped = || stop.load(Ordering::SeqCst);
+    // After a session lost soon after it began (a learner that accepts and
+    // then fails), a pause before registering again, or that is a loop.
+    let mut pause = Duration::ZERO;
     loop {
+        let resume_at = Instant::now() + pause;
+        while Instant::now() < resume_at {
+            if stopped() {
+                return Ok(());
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
         let retry = Duration::from_secs(args.retry_for);
         let (client, r) = match rt.block_on(link::register(&args.learner, &reg, retry, &stopped)) {
             Ok(ok) => ok,
@@ -185,6 +196,7 @@ pub fn run(args: &ActorArgs, stop: &Arc<AtomicBool>) -> Result<(), ActorError> {
             transport: args.transport.name(),
             ..SessionSummary::default()
         };
+        let began = Instant::now();
         let ended = session(&r, &cell, sink, stop, &mut summary);
         // Its stream would stay open as long as the learner lives.
         follow.abort();
@@ -198,8 +210,14 @@ pub fn run(args: &ActorArgs, stop: &Arc<AtomicBool>) -> Result<(), ActorError> {
         match ended {
             Ended::RunOver | Ended::Stopped => return Ok(()),
             Ended::Mismatch(why) => return Err(ActorError::Mismatch(why)),
+            Ended::Lost(_) if stopped() => return Ok(()),
             Ended::Lost(why) => {
-                tracing::warn!(%why, "lost the learner; reconnecting");
+                pause = if began.elapsed() < SHORT_SESSION {
+                    (pause * 2).clamp(Duration::from_millis(100), Duration::from_secs(2))
+                } else {
+                    Duration::ZERO
+                };
+                tracing::warn!(%why, ?pause, "lost the learner; reconnecting");
             }
         }
     }
@@ -211,6 +229,9 @@ fn default_name() -> String {
         .unwrap_or_else(|_| "actor".into());
     format!("{host}:{}", std::process::id())
 }
+
+/// A session lost sooner than this is followed by a pause before the next.
+const SHORT_SESSION: Duration = Duration::from_secs(5);
 
 /// The most environments and transitions per batch a learner may ask of an
 /// actor: far above any run's, and below what would exhaust its memory.
@@ -241,6 +262,9 @@ fn session(
             r.step_penalty, r.hint_bonus, r.n_steps, r.gamma
         ));
     }
+    if r.max_steps == 0 {
+        return Ended::Mismatch("the learner's episodes have max_steps = 0".into());
+    }
     if r.envs > MAX_ENVS || r.batch_size > MAX_BATCH {
         return Ended::Mismatch(format!(
             "{} environments and batches of {} (at most {MAX_ENVS} and {MAX_BATCH})",
@@ -268,11 +292,17 @@ fn session(
             }
             break p;
         }
+        if stop.load(Ordering::SeqCst) {
+            return finish(sink, Ended::Stopped, stop);
+        }
+        if let Some(why) = cell.refused() {
+            return refused(why);
+        }
+        if cell.run_over() {
+            return finish(sink, Ended::RunOver, stop);
+        }
         if let Some(why) = cell.lost() {
             return Ended::Lost(why);
-        }
-        if stop.load(Ordering::SeqCst) {
-            return finish(sink, Ended::Stopped);
         }
         if start.elapsed() > Duration::from_secs(30) {
             return Ended::Lost("no weights within 30 s".into());
@@ -297,17 +327,20 @@ fn session(
     let mut seen = None;
     loop {
         if stop.load(Ordering::SeqCst) {
-            return finish(sink, Ended::Stopped);
+            return finish(sink, Ended::Stopped, stop);
         }
         // The locks only when something changed (most steps skip them).
         let generation = cell.generation();
         if seen != Some(generation) {
             seen = Some(generation);
+            if let Some(why) = cell.refused() {
+                return refused(why);
+            }
             if let Some(why) = cell.lost() {
                 return Ended::Lost(why);
             }
             if cell.run_over() {
-                return finish(sink, Ended::RunOver);
+                return finish(sink, Ended::RunOver, stop);
             }
             if let Some(p) = cell.get() {
                 if let Err(e) = fits(&p) {
@@ -348,9 +381,157 @@ fn session(
     }
 }
 
-fn finish(sink: Box<dyn Sink>, ended: Ended) -> Ended {
+/// Ends the stream with its last batch. An actor asked to stop has stopped
+/// even where that last batch found no room (a full shared-memory queue).
+fn finish(sink: Box<dyn Sink>, ended: Ended, stop: &AtomicBool) -> Ended {
     match sink.finish() {
         Ok(()) => ended,
+        Err(_) if stop.load(Ordering::SeqCst) => Ended::Stopped,
         Err(SinkError::Gone(why)) => Ended::Lost(why),
+    }
+}
+
+/// Weights this actor cannot read: another build's format or model.
+fn refused(why: String) -> Ended {
+    Ended::Mismatch(format!(
+        "the learner's weights cannot be used by this actor ({why}); \
+         run an actor of the learner's version"
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proto::v1::{self as v1, learner_server::Learner};
+    use std::sync::atomic::AtomicU32;
+    use tonic::{Request, Response, Status, Streaming};
+
+    /// A learner of another build: it registers actors, then sends weights
+    /// in a format they cannot read.
+    struct Skewed {
+        registrations: Arc<AtomicU32>,
+    }
+
+    type Weights =
+        std::pin::Pin<Box<dyn tokio_stream::Stream<Item = Result<v1::Weights, Status>> + Send>>;
+
+    #[tonic::async_trait]
+    impl Learner for Skewed {
+        async fn register(
+            &self,
+            _: Request<v1::RegisterRequest>,
+        ) -> Result<Response<v1::RegisterResponse>, Status> {
+            let id = self.registrations.fetch_add(1, Ordering::SeqCst) + 1;
+            Ok(Response::new(v1::RegisterResponse {
+                run_id: "skewed".into(),
+                actor_id: id,
+                envs: 1,
+                max_steps: 100,
+                view: "egocentric".into(),
+                batch_size: 64,
+                n_steps: 1,
+                gamma: 0.99,
+                ..Default::default()
+            }))
+        }
+
+        async fn stream_transitions(
+            &self,
+            request: Request<Streaming<v1::TransitionBatch>>,
+        ) -> Result<Response<v1::StreamSummary>, Status> {
+            let mut s = request.into_inner();
+            while s.message().await?.is_some() {}
+            Ok(Response::new(v1::StreamSummary::default()))
+        }
+
+        type StreamWeightsStream = Weights;
+
+        async fn stream_weights(
+            &self,
+            _: Request<v1::WeightsRequest>,
+        ) -> Result<Response<Weights>, Status> {
+            use tokio_stream::StreamExt;
+            let w = v1::Weights {
+                version: 1,
+                epsilon: 0.5,
+                weights: b"SWEEPNET from a later format".to_vec().into(),
+                run_over: false,
+            };
+            let stream = tokio_stream::once(Ok(w)).chain(tokio_stream::pending());
+            Ok(Response::new(Box::pin(stream)))
+        }
+
+        async fn stats(
+            &self,
+            _: Request<v1::StatsRequest>,
+        ) -> Result<Response<v1::StatsResponse>, Status> {
+            Err(Status::unimplemented("stats"))
+        }
+    }
+
+    #[derive(clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        actor: ActorArgs,
+    }
+
+    #[test]
+    fn weights_it_cannot_read_end_the_actor_after_one_registration() {
+        use clap::Parser;
+        let rt = tokio::runtime::Runtime::new().unwrap();
+        let listener = rt
+            .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
+            .unwrap();
+        let addr = listener.local_addr().unwrap();
+        let registrations = Arc::new(AtomicU32::new(0));
+        let learner = Skewed {
+            registrations: registrations.clone(),
+        };
+        rt.spawn(
+            tonic::transport::Server::builder()
+                .add_service(v1::learner_server::LearnerServer::new(learner))
+                .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
+        );
+        let args = Cli::parse_from(["sweep-actor", "--learner", &format!("http://{addr}")]).actor;
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let _ = tx.send(run(&args, &Arc::new(AtomicBool::new(false))));
+        });
+        // Before, the actor registered again at once, for ever.
+        let ended = rx
+            .recv_timeout(Duration::from_secs(20))
+            .expect("the actor gives up");
+        match ended {
+            Err(ActorError::Mismatch(why)) => assert!(why.contains("cannot be used"), "{why}"),
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(registrations.load(Ordering::SeqCst), 1);
+    }
+
+    /// A sink whose last batch finds no room: a full shared-memory queue.
+    struct Full;
+
+    impl Sink for Full {
+        fn send(&mut self, _: &OutBatch<'_>) -> Result<(), SinkError> {
+            Err(SinkError::Gone("no room".into()))
+        }
+        fn finish(self: Box<Self>) -> Result<(), SinkError> {
+            Err(SinkError::Gone("no room".into()))
+        }
+    }
+
+    #[test]
+    fn a_stop_is_a_stop_even_when_the_last_batch_finds_no_room() {
+        let stop = AtomicBool::new(true);
+        assert!(matches!(
+            finish(Box::new(Full), Ended::Stopped, &stop),
+            Ended::Stopped
+        ));
+        // Not asked to stop: the learner is gone.
+        let stop = AtomicBool::new(false);
+        assert!(matches!(
+            finish(Box::new(Full), Ended::RunOver, &stop),
+            Ended::Lost(_)
+        ));
     }
 }

@@ -333,12 +333,20 @@ pub fn weights_payload(epsilon: f64, run_over: bool, weights: &[u8]) -> Vec<u8> 
 }
 
 /// The weights message in a slice-service payload.
-pub fn weights_from_payload(p: &[u8]) -> Option<proto::v1::Weights> {
-    let eps = f64::from_le_bytes(p.get(..8)?.try_into().ok()?);
-    let run_over = *p.get(8)? != 0;
-    let weights = p.get(9..)?;
-    let version = shared::model::decode(weights).ok()?.0.version;
-    Some(proto::v1::Weights {
+pub fn weights_from_payload(p: &[u8]) -> Result<proto::v1::Weights, String> {
+    let short = || format!("a weights sample of {} bytes: too short", p.len());
+    let eps = p
+        .get(..8)
+        .and_then(|b| b.try_into().ok())
+        .map(f64::from_le_bytes)
+        .ok_or_else(short)?;
+    let run_over = *p.get(8).ok_or_else(short)? != 0;
+    let weights = &p[9..];
+    let version = shared::model::decode(weights)
+        .map_err(|e| format!("weights over shared memory: {e}"))?
+        .0
+        .version;
+    Ok(proto::v1::Weights {
         version,
         epsilon: eps,
         weights: weights.to_vec().into(),
@@ -446,10 +454,14 @@ impl ShmSink {
     fn poll_weights(&mut self) {
         let mut newest = None;
         while let Ok(Some(sample)) = self.weights.receive() {
-            newest = weights_from_payload(sample.payload());
+            newest = Some(weights_from_payload(sample.payload()));
         }
-        if let Some(w) = newest {
-            let _ = self.policy.apply(&w);
+        // Weights this actor cannot read are final: say so, rather than wait
+        // for weights that will never come.
+        if let Some(Err(why)) =
+            newest.map(|w| w.and_then(|w| self.policy.apply(&w).map_err(|e| e.to_string())))
+        {
+            self.policy.set_refused(why);
         }
     }
 
@@ -583,6 +595,10 @@ mod tests {
         );
         let w = weights_from_payload(&weights_payload(0.25, true, &bytes)).unwrap();
         assert_eq!((w.version, w.epsilon, w.run_over), (42, 0.25, true));
-        assert!(weights_from_payload(&[1, 2, 3]).is_none());
+        assert!(
+            weights_from_payload(&[1, 2, 3])
+                .unwrap_err()
+                .contains("too short")
+        );
     }
 }

@@ -330,6 +330,7 @@ impl Learner for LearnerService {
         let mut rx = self.hub.weights.subscribe();
         let (have, control_only) = (r.have_version, r.control_only);
         let mut stopping = self.stopping.clone();
+        let (hub, actor_id) = (self.hub.clone(), r.actor_id);
         let stream = async_stream(move |tx| async move {
             let mut first = true;
             loop {
@@ -339,8 +340,19 @@ impl Learner for LearnerService {
                 if control_only {
                     msg.weights = bytes::Bytes::new();
                 }
-                if wanted && (tx.send(Ok(msg)).await.is_err() || p.run_over) {
-                    return;
+                if wanted {
+                    if tx.send(Ok(msg)).await.is_err() {
+                        // A shared-memory actor says goodbye with its last
+                        // record; one that died never will, and this stream
+                        // is how the learner sees it gone.
+                        if control_only {
+                            hub.set_connected(actor_id, false);
+                        }
+                        return;
+                    }
+                    if p.run_over {
+                        return;
+                    }
                 }
                 first = false;
                 tokio::select! {

@@ -65,7 +65,12 @@ pub(super) fn with_actor_processes(
     });
     let info = RunInfo {
         run_id: run_id.clone(),
-        seed: run.config.seed,
+        // Actor ids start at 1 in every learner process: a resumed run must
+        // not hand its actors the rooms and exploration of its start again.
+        seed: match run.counters.episodes {
+            0 => run.config.seed,
+            done => shared::rng::derive_seed(run.config.seed, &[0x7265_7375, done]),
+        },
         layout: run.config.layout(),
         step_penalty: run.config.step_penalty,
         hint_bonus: run.config.hint_bonus,
@@ -176,7 +181,8 @@ pub(super) fn with_actor_processes(
         Ok(())
     })();
     // Tell the actors (they stop at once), then count what is still coming.
-    if !stopped {
+    // A run that failed (a full disk) is not over: it can be resumed.
+    if !stopped && outcome.is_ok() {
         let last = hub.weights.borrow().clone();
         hub.publish(Published {
             run_over: true,
@@ -187,7 +193,8 @@ pub(super) fn with_actor_processes(
             s.ask_to_stop();
         }
         // Actors from elsewhere are not told that the run is over: they wait
-        // to rejoin it when it resumes. Their streams end with the servers,
+        // to rejoin it when it resumes (or, after a failure, is fixed and
+        // resumed). Their streams end with the servers,
         // now, or they would hold the servers' shutdown open.
         let _ = quit_tx.send(true);
     }
