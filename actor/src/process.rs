@@ -394,8 +394,8 @@ fn finish(sink: Box<dyn Sink>, ended: Ended, stop: &AtomicBool) -> Ended {
 /// Weights this actor cannot read: another build's format or model.
 fn refused(why: String) -> Ended {
     Ended::Mismatch(format!(
-        "the learner's weights cannot be used by this actor ({why}); \
-         run an actor of the learner's version"
+        "the learner's weights cannot be used by this actor ({why}): is the learner \
+         another version of sweep?"
     ))
 }
 

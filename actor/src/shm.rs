@@ -444,7 +444,9 @@ impl ShmSink {
                 transitions: [EMPTY; RECORD_TRANSITIONS],
             }),
             alive: Box::new(move || {
-                lost.lost().is_none() && !stop.load(std::sync::atomic::Ordering::SeqCst)
+                lost.lost().is_none()
+                    && lost.refused().is_none()
+                    && !stop.load(std::sync::atomic::Ordering::SeqCst)
             }),
             policy,
         })

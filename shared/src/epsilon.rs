@@ -58,11 +58,6 @@ impl Sinusoidal {
             .collect()
     }
 
-    /// Which trough (1-based epoch) episode `x` is, if any.
-    pub fn epoch_at(&self, x: u64) -> Option<usize> {
-        self.troughs().iter().position(|&t| t == x).map(|i| i + 1)
-    }
-
     /// Checks that the schedule can be used.
     pub fn validate(&self) -> Result<(), String> {
         if !(0.0..=1.0).contains(&self.start) {
@@ -111,8 +106,6 @@ mod tests {
         for t in s.troughs() {
             assert!(s.epsilon(t) <= s.epsilon(t - 1) && s.epsilon(t) <= s.epsilon(t + 1));
         }
-        assert_eq!(s.epoch_at(5000), Some(3));
-        assert_eq!(s.epoch_at(5001), None);
         let short = Sinusoidal { episodes: 300, ..s };
         assert_eq!(short.troughs(), vec![30, 90, 150, 210, 270]);
         // Fewer episodes than troughs need: shared, and all inside the run.

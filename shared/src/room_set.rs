@@ -81,10 +81,12 @@ impl FromStr for RoomSpec {
     }
 }
 
-/// `s` if it is written in decimal digits only: Rust's integer parser also
-/// takes a leading `+`, which would give one set two names.
+/// `s` if it is a number written the one way [`RoomSpec`]'s `Display` writes
+/// it: decimal digits, no leading zero. Rust's integer parser also takes a
+/// `+` and leading zeros, which would give one set several names.
 fn plain_digits(s: &str) -> Option<&str> {
-    (!s.is_empty() && s.bytes().all(|b| b.is_ascii_digit())).then_some(s)
+    let digits = !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit());
+    (digits && (s == "0" || !s.starts_with('0'))).then_some(s)
 }
 
 impl fmt::Display for RoomSpec {
@@ -180,6 +182,8 @@ mod tests {
             "generated:3@+1",
             "ood:+3@1",
             "generated: 3@1",
+            "generated:03@1",
+            "generated:3@01",
             "ood:7",
         ] {
             let e = bad.parse::<RoomSpec>().unwrap_err().to_string();
@@ -188,6 +192,7 @@ mod tests {
         let rooms = "generated:3@9".parse::<RoomSpec>().unwrap().load().unwrap();
         assert_eq!(rooms.len(), 3);
         assert_eq!(rooms[2].room, generate(9, 2).room);
+        assert!("generated:3@0".parse::<RoomSpec>().is_ok());
         let ood: RoomSpec = "ood:6@2".parse().unwrap();
         assert_eq!(ood, RoomSpec::Ood { count: 6, seed: 2 });
         assert_eq!(ood.to_string(), "ood:6@2");

@@ -346,7 +346,7 @@ impl Learner for LearnerService {
                         // record; one that died never will, and this stream
                         // is how the learner sees it gone.
                         if control_only {
-                            hub.set_connected(actor_id, false);
+                            hub.session_ended(actor_id);
                         }
                         return;
                     }

@@ -68,6 +68,9 @@ pub struct Account {
     /// Open gRPC transition streams that have named this actor: it is
     /// disconnected when the last of them ends, not the first.
     pub streams: u32,
+    /// Its shared-memory session has ended (its last record came, or its
+    /// control stream died): records still queued do not bring it back.
+    pub ended: bool,
     pub received: u64,
     pub inserted: u64,
     pub dropped: BTreeMap<DropReason, u64>,
@@ -253,7 +256,7 @@ impl Hub {
             tracing::warn!(actor_id, seq, expected = a.next_seq, "batches went missing");
         }
         a.next_seq = seq + 1;
-        a.connected = true;
+        a.connected = !a.ended;
         Ok(())
     }
 
@@ -294,8 +297,12 @@ impl Hub {
         }
     }
 
-    pub fn set_connected(&self, actor_id: u32, connected: bool) {
-        self.update_registered(actor_id, |a| a.connected = connected);
+    /// A shared-memory actor's session is over: disconnected for good.
+    pub fn session_ended(&self, actor_id: u32) {
+        self.update_registered(actor_id, |a| {
+            a.connected = false;
+            a.ended = true;
+        });
     }
 
     /// A gRPC stream has named `actor_id` in its first accepted batch.
@@ -510,5 +517,18 @@ mod tests {
         assert_eq!(hub.connected(), 0);
         hub.stream_closed(id);
         assert_eq!(hub.snapshot()[&id].streams, 0, "a stray close is ignored");
+    }
+
+    #[test]
+    fn a_shared_memory_actor_whose_session_ended_stays_disconnected() {
+        let hub = hub();
+        let id = hub.register("a", "shm").unwrap();
+        hub.received(id, 0, 1).unwrap();
+        assert_eq!(hub.connected(), 1);
+        hub.session_ended(id);
+        // A record it published before it died, taken from the queue late.
+        hub.received(id, 1, 1).unwrap();
+        assert_eq!(hub.connected(), 0);
+        assert_eq!(hub.snapshot()[&id].received, 2, "still counted");
     }
 }

@@ -61,7 +61,7 @@ fn take_record(hub: &Hub, r: &ShmRecord) -> Option<Ingress> {
         return None;
     }
     if r.flags & ShmRecord::LAST != 0 {
-        hub.set_connected(id, false);
+        hub.session_ended(id);
     }
     match unpack(r) {
         Ok(i) if i.transitions.is_empty() && i.episodes.is_empty() => None,

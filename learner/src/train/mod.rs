@@ -824,6 +824,8 @@ fn with_actor_thread(
         envs: 1,
         ..*run.rollout.config()
     });
+    // Until the first message, the state is the rollout's as it leaves.
+    run.rollout_away = Some(run.rollout.save());
     let mut rollout = std::mem::replace(&mut run.rollout, placeholder);
     let actor = {
         let (published, quit) = (published.clone(), quit.clone());

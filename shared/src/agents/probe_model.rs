@@ -140,7 +140,8 @@ pub fn active_features(map: &impl BeliefMap, q: Pos, h: Heading, mirror: bool, o
     // is larger. Once the visited cells span more than that, the room is not
     // one of them and the prior is refuted: score the probe as in a room of
     // middling size, or the planner bumps both side walls of every cell of a
-    // long corridor (BENCHMARKS.md, "The frontier planner in large rooms").
+    // long corridor (BENCHMARKS.md, "The frontier planner in rooms larger than
+    // any generated one").
     let bucket = if span > GENERATED_SIDE_MAX {
         OVERSIZE_BUCKET
     } else {
