@@ -193,6 +193,10 @@ fn actor_killed_mid_stream(transport: &str) {
     episodes_once(&lines, 120);
     let accounts = accounts_add_up(&lines);
     assert_eq!(accounts.len(), 3, "two actors and the restarted one");
+    // The killed one too: over shared memory it never sent its last record.
+    for a in &accounts {
+        assert_eq!(a["connected"], false, "{a}");
+    }
     let sessions = of_kind(&lines, "actor_session");
     assert_eq!(
         sessions.len(),
