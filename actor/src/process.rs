@@ -236,7 +236,7 @@ const SHORT_SESSION: Duration = Duration::from_secs(5);
 
 /// The most environments and transitions per batch a learner may ask of an
 /// actor: far above any run's, and below what would exhaust its memory.
-const MAX_ENVS: u32 = 1 << 16;
+pub const MAX_ENVS: u32 = 1 << 16;
 const MAX_BATCH: u32 = 1 << 20;
 
 /// One registration: steps and streams until the run ends, the actor is

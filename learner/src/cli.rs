@@ -86,8 +86,12 @@ fn exit_code(err: &anyhow::Error) -> u8 {
         if cause.downcast_ref::<crate::train::StateError>().is_some() {
             return EXIT_DATA;
         }
-        if cause.downcast_ref::<ConfigError>().is_some() {
-            return EXIT_USAGE;
+        match cause.downcast_ref::<ConfigError>() {
+            // A configuration file that cannot be read is EX_IOERR, like
+            // any other file; one that reads but says the wrong thing, usage.
+            Some(ConfigError::Read { .. }) => return EXIT_IO,
+            Some(_) => return EXIT_USAGE,
+            None => {}
         }
         // A room file or checkpoint that cannot be read is EX_IOERR; one
         // that reads but is not what it should be, EX_DATAERR.
@@ -120,6 +124,7 @@ fn exit_code(err: &anyhow::Error) -> u8 {
         matches!(
             k,
             K::StorageFull
+                | K::NotFound
                 | K::QuotaExceeded
                 | K::ReadOnlyFilesystem
                 | K::NotADirectory

@@ -25,7 +25,9 @@ struct Slot {
     child: Option<Child>,
     /// Reads the child's stdout; ends when the child does.
     reader: Option<std::thread::JoinHandle<()>>,
+    /// Restarts since the slot last ran for [`STEADY`].
     restarts: u32,
+    started: Instant,
 }
 
 impl Slot {
@@ -54,8 +56,11 @@ impl std::fmt::Debug for Supervisor {
     }
 }
 
-/// Restarts allowed per actor before the run gives up on it.
+/// Restarts allowed per actor in a row before the run gives up on it.
 const MAX_RESTARTS: u32 = 20;
+/// An actor that ran this long before it exited was not crash-looping: its
+/// count of restarts starts again (a days-long run may lose one now and then).
+const STEADY: Duration = Duration::from_secs(60);
 
 impl Supervisor {
     pub fn start(command: ActorCommand, n: usize) -> anyhow::Result<Supervisor> {
@@ -71,6 +76,7 @@ impl Supervisor {
                 child: Some(child),
                 reader: Some(reader),
                 restarts: 0,
+                started: Instant::now(),
             });
         }
         Ok(s)
@@ -150,6 +156,9 @@ impl Supervisor {
             };
             let Some(status) = exited else { continue };
             let slot = &mut self.slots[i];
+            if slot.started.elapsed() >= STEADY {
+                slot.restarts = 0;
+            }
             if slot.restarts >= MAX_RESTARTS {
                 anyhow::bail!("actor process {i} keeps failing ({status}); giving up");
             }
@@ -164,6 +173,7 @@ impl Supervisor {
             let (child, reader) = self.spawn(i)?;
             self.slots[i].child = Some(child);
             self.slots[i].reader = Some(reader);
+            self.slots[i].started = Instant::now();
         }
         Ok(())
     }

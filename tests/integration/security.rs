@@ -65,30 +65,32 @@ fn a_learner_beyond_loopback_needs_tls_and_a_token_or_insecure() {
     );
     assert!(!run.exists(), "a refused learner writes nothing");
 
-    let mut learner = Command::new(exe())
-        .args([
-            "learner",
-            "--listen",
-            &listen,
-            "--episodes",
-            "8",
-            "--insecure",
-        ])
-        .args(["--run-dir", path_str(&run)])
-        .env_remove("SWEEP_TOKEN")
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    // Reaped: killed when the test lets go of it, even if an assertion fails
+    // (with no actors it would wait for them for ever).
+    let mut learner = Reaped::new(
+        Command::new(exe())
+            .args([
+                "learner",
+                "--listen",
+                &listen,
+                "--episodes",
+                "8",
+                "--insecure",
+            ])
+            .args(["--run-dir", path_str(&run)])
+            .env_remove("SWEEP_TOKEN")
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
     let seen = stderr_shows(
         &mut learner,
         &["warning: serving", "learner listening on"],
         Duration::from_secs(30),
     );
     assert!(seen.contains("--insecure"), "{seen}");
-    let _ = learner.kill();
-    let _ = learner.wait();
 }
 
 /// TLS material from the project's own script (a CA and a server
@@ -251,6 +253,16 @@ fn tls_and_the_token_guard_serve_and_training() {
     tls_args(&mut cmd);
     let mut learner = Reaped::new(cmd.spawn().unwrap());
     let url = format!("https://127.0.0.1:{port}");
+    // Started first, beside the learner's own actor: were it to wait for the
+    // refused one, the run could be over before it joined.
+    let joined = Command::new(exe())
+        .args(["actor", "--learner", &url, "--tls-ca", path_str(&ca)])
+        .args(["--token-file", path_str(&token_file), "--retry-for", "30"])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
     let refused = Command::new(exe())
         .args(["actor", "--learner", &url, "--tls-ca", path_str(&ca)])
         .args(["--retry-for", "30"])
@@ -262,12 +274,7 @@ fn tls_and_the_token_guard_serve_and_training() {
         !refused.status.success() && err.contains("Unauthenticated"),
         "{err}"
     );
-    let joined = Command::new(exe())
-        .args(["actor", "--learner", &url, "--tls-ca", path_str(&ca)])
-        .args(["--token-file", path_str(&token_file), "--retry-for", "30"])
-        .env("RUST_LOG", "warn")
-        .output()
-        .unwrap();
+    let joined = Reaped::new(joined).output();
     assert!(
         joined.status.success(),
         "{}",

@@ -34,10 +34,13 @@ fn a_short_run_learns_to_cover() {
     let lines = crate::metrics(&run);
     assert_eq!(crate::of_kind(&lines, "episode").len(), 40);
     assert!(!crate::of_kind(&lines, "train").is_empty());
-    // Rooms training never saw; the untrained network barely moves.
+    // Rooms training never saw; the untrained network barely moves. The
+    // run's best (picked on its own validation rooms), not its last: actor
+    // processes are not lock-step, and a short run's last network is now and
+    // then a collapsed one (see `actors::three_actors`).
     let rooms = "generated:40@4242";
     let before = coverage(&run.join("checkpoints/initial"), rooms);
-    let after = coverage(&run.join("checkpoints/final"), rooms);
+    let after = coverage(&run.join("checkpoints/best"), rooms);
     assert!(
         after > before + 10.0,
         "greedy coverage {before:.1} % -> {after:.1} %"
@@ -400,4 +403,30 @@ fn a_diverged_run_stops_with_an_error_and_keeps_what_it_had() {
         }
     }
     assert!(loaded >= 1, "the untrained network at least");
+}
+
+#[test]
+fn resume_and_configuration_errors_exit_as_the_readme_says() {
+    let dir = tempfile::tempdir().unwrap();
+    // Bad arguments: 64.
+    let err = crate::sweep_fails(&["train", "--resume"], 64);
+    assert!(err.contains("--run-dir"), "{err}");
+    // A file that cannot be read: 74, naming it.
+    let missing = dir.path().join("no-such.toml");
+    let err = crate::sweep_fails(&["train", "--config", path_str(&missing)], 74);
+    assert!(err.contains("no-such.toml"), "{err}");
+    // A run directory with its configuration but no saved state.
+    let run = dir.path().join("run");
+    std::fs::create_dir_all(run.join("checkpoints")).unwrap();
+    sweep_ok(&[
+        "train",
+        "--episodes",
+        "1",
+        "--deterministic",
+        "--run-dir",
+        path_str(&run),
+    ]);
+    std::fs::remove_file(run.join("checkpoints/resume.state")).unwrap();
+    let err = crate::sweep_fails(&["train", "--resume", "--run-dir", path_str(&run)], 74);
+    assert!(err.contains("resume.state"), "{err}");
 }

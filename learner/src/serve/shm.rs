@@ -205,6 +205,9 @@ impl ShmIngest {
                         hub.dropped(ingress.actor_id, DropReason::RunOver, n);
                     }
                 }
+                // An actor killed at the end (one that outlived its grace)
+                // left its segments; a dead node's are removed only here.
+                node.try_cleanup_dead_nodes();
             })?;
         match ready_rx.recv() {
             Ok(Ok(())) => Ok(ShmIngest {

@@ -34,7 +34,8 @@ impl Transport {
 
 /// Actor processes by default: one per core but the learner's, at least one.
 pub fn default_actors() -> usize {
-    std::thread::available_parallelism().map_or(1, |n| n.get().saturating_sub(1).max(1))
+    std::thread::available_parallelism()
+        .map_or(1, |n| n.get().saturating_sub(1).clamp(1, MAX_ACTORS))
 }
 
 /// `sweep train` flags, as typed; unset ones come from `--config`, then the preset.
@@ -176,6 +177,9 @@ pub struct TrainConfig {
     pub dqn: DqnConfig,
 }
 
+/// The most actor processes a run starts.
+pub const MAX_ACTORS: usize = 1024;
+
 /// The largest replay buffer (17.6 GB of transitions when full).
 pub const MAX_REPLAY_CAPACITY: usize = 100_000_000;
 
@@ -275,6 +279,17 @@ impl TrainConfig {
         }
         if self.envs == 0 {
             return bad("envs must be at least 1".into());
+        }
+        // What an actor takes (it refuses more), and a bound on processes.
+        let max_envs = actor::process::MAX_ENVS as usize;
+        if self.envs > max_envs {
+            return bad(format!("envs: {}, at most {max_envs}", self.envs));
+        }
+        if self.actors > MAX_ACTORS {
+            return bad(format!(
+                "actors: {}, at most {MAX_ACTORS} processes",
+                self.actors
+            ));
         }
         if self.max_steps == 0 {
             return bad("max_steps must be at least 1".into());
@@ -499,6 +514,50 @@ struct TrainFile {
     dqn: Option<DqnPatch>,
 }
 
+/// What a `--config` file says of lock-step, by the flags' rule: asking for
+/// actors (or a transport other than the thread) means actors, even where
+/// the preset is lock-step; with `deterministic = true` in the same file it
+/// is a contradiction, refused, as are environments for a lock-step run.
+/// Without this, resolving set them back to one and dropped them unsaid.
+/// `(flag_lock_step, flag_actors)`: whether `--deterministic`, and whether
+/// `--actors` or a `--transport` other than the thread, were given; they
+/// decide over the file.
+fn lock_step_from_file(
+    c: &mut TrainConfig,
+    path: &std::path::Path,
+    f: &TrainFile,
+    (flag_lock_step, flag_actors): (bool, bool),
+) -> Result<(), ConfigError> {
+    let wants_actors =
+        f.actors.is_some_and(|a| a != 1) || f.transport.is_some_and(|t| t != Transport::Thread);
+    let envs = f.envs.filter(|&e| e != 1);
+    let lock_step = flag_lock_step
+        || !flag_actors && f.deterministic.unwrap_or(c.deterministic && !wants_actors);
+    if f.deterministic == Some(false) || wants_actors && f.deterministic.is_none() {
+        c.deterministic = false;
+    }
+    if lock_step && (wants_actors || envs.is_some()) {
+        let mut said = Vec::new();
+        if let Some(a) = f.actors.filter(|&a| a != 1) {
+            said.push(format!("actors = {a}"));
+        }
+        if let Some(t) = f.transport.filter(|&t| t != Transport::Thread) {
+            said.push(format!("transport = {:?}", t.name()));
+        }
+        if let Some(e) = envs {
+            said.push(format!("envs = {e}"));
+        }
+        return Err(ConfigError::Value(format!(
+            "{}: {} on a lock-step run (one environment, in the learner): set \
+             deterministic = false (or give --actors) to train with actors, or drop {}",
+            path.display(),
+            said.join(" and "),
+            if said.len() == 1 { "it" } else { "them" }
+        )));
+    }
+    Ok(())
+}
+
 impl TrainArgs {
     /// The preset the run starts from: the flag's, else the file's, else
     /// paper's.
@@ -528,7 +587,13 @@ impl TrainArgs {
             c.transport = Transport::Grpc;
             c.deterministic = false;
         }
+        let mut schedule_x = None;
         if let Some((path, f)) = file {
+            let flags = (
+                self.deterministic,
+                self.actors.is_some() || self.transport.is_some_and(|t| t != Transport::Thread),
+            );
+            lock_step_from_file(&mut c, path, &f, flags)?;
             macro_rules! take {
                 ($($field:ident),*) => { $( if let Some(v) = f.$field { c.$field = v; } )* };
             }
@@ -560,15 +625,7 @@ impl TrainArgs {
                 p.apply(&mut c.observation);
             }
             if let Some(p) = f.epsilon {
-                // X of the schedule is the run's episode count, by definition.
-                if let Some(x) = p.episodes.filter(|x| *x != c.episodes) {
-                    return Err(ConfigError::Value(format!(
-                        "{}: epsilon.episodes = {x} but episodes = {}: the schedule spans the \
-                         run, so set episodes alone",
-                        path.display(),
-                        c.episodes
-                    )));
-                }
+                schedule_x = p.episodes.map(|x| (x, path.display().to_string()));
                 p.apply(&mut c.epsilon);
             }
             if let Some(p) = f.dqn {
@@ -583,6 +640,14 @@ impl TrainArgs {
         }
         if let Some(v) = self.episodes {
             c.episodes = v;
+        }
+        // X of the schedule is the run's episode count, by definition.
+        if let Some((x, path)) = schedule_x.filter(|(x, _)| *x != c.episodes) {
+            return Err(ConfigError::Value(format!(
+                "{path}: epsilon.episodes = {x} but the run has {} episodes: the schedule \
+                 spans the run, so set episodes alone",
+                c.episodes
+            )));
         }
         if let Some(v) = self.actors {
             c.actors = v;
@@ -747,6 +812,17 @@ mod tests {
             e.contains("replay_capacity") && e.contains("at most"),
             "{e}"
         );
+        for (envs, actors, what) in [(100_000, 2, "envs"), (8, 5000, "actors")] {
+            let e = TrainConfig {
+                envs,
+                actors,
+                ..shipped("paper", None)
+            }
+            .validate()
+            .unwrap_err()
+            .to_string();
+            assert!(e.starts_with(what) && e.contains("at most"), "{e}");
+        }
     }
 
     #[test]
@@ -825,6 +901,64 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("t.toml:3:1") && e.contains("gama"), "{e}");
+    }
+
+    #[test]
+    fn a_file_asking_for_actors_on_a_lock_step_preset_gets_them_or_is_refused() {
+        let hybrid = || TrainArgs {
+            preset: Some("hybrid".into()),
+            ..TrainArgs::default()
+        };
+        // Asking for actors means actors, in a file as on the command line.
+        let c = with_file("actors = 3\ntransport = \"shm\"\n", hybrid()).unwrap();
+        assert!(!c.deterministic);
+        assert_eq!((c.actors, c.transport), (3, Transport::Shm));
+        // With deterministic = true beside them, or --deterministic: refused,
+        // where they used to be set back to one actor without a word.
+        let e = with_file("deterministic = true\nactors = 3\n", hybrid())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("t.toml") && e.contains("actors = 3"), "{e}");
+        let e = with_file(
+            "actors = 3\n",
+            TrainArgs {
+                deterministic: true,
+                ..hybrid()
+            },
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("actors = 3"), "{e}");
+        // Environments alone keep the preset lock-step: refused, unless the
+        // command line asks for actors.
+        let e = with_file("envs = 8\n", hybrid()).unwrap_err().to_string();
+        assert!(e.contains("envs = 8"), "{e}");
+        let c = with_file(
+            "envs = 8\n",
+            TrainArgs {
+                actors: Some(2),
+                ..hybrid()
+            },
+        )
+        .unwrap();
+        assert_eq!((c.envs, c.actors, c.deterministic), (8, 2, false));
+    }
+
+    #[test]
+    fn the_schedule_length_is_checked_against_the_episodes_flag() {
+        let args = |episodes| TrainArgs {
+            episodes,
+            ..TrainArgs::default()
+        };
+        let c = with_file("[epsilon]\nepisodes = 300\n", args(Some(300))).unwrap();
+        assert_eq!((c.episodes, c.epsilon.episodes), (300, 300));
+        let e = with_file("[epsilon]\nepisodes = 300\n", args(None))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("epsilon.episodes = 300") && e.contains("10000"),
+            "{e}"
+        );
     }
 
     /// Resolves `text` as a `--config` file under `args`.

@@ -241,10 +241,15 @@ impl Run {
             .into());
         }
         // Metrics written after the saved state would be written again: drop them.
+        let metrics_path = dir.join(METRICS_FILE);
+        let cannot = || format!("{}: cannot continue the metrics", metrics_path.display());
         let metrics = std::fs::OpenOptions::new()
             .write(true)
-            .open(dir.join(METRICS_FILE))?;
-        metrics.set_len(s.counters.metrics_len)?;
+            .open(&metrics_path)
+            .with_context(cannot)?;
+        metrics
+            .set_len(s.counters.metrics_len)
+            .with_context(cannot)?;
         let mut metrics = metrics;
         std::io::Seek::seek(&mut metrics, std::io::SeekFrom::End(0))?;
         let best = match s.best {
@@ -484,13 +489,25 @@ pub fn run_learner(args: &LearnerArgs) -> anyhow::Result<()> {
 
 /// The error that ends a run whose network has diverged: nothing of it is
 /// saved, so the checkpoints and the resume state are of before.
+/// Training went non-finite: nothing after the last checkpoint is sound.
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "training diverged at update {update}: {what} is not finite; nothing after the last \
+     checkpoint is kept (try a lower [dqn] learning_rate than {learning_rate})"
+)]
+struct Diverged {
+    update: u64,
+    what: String,
+    learning_rate: f64,
+}
+
 fn diverged(run: &Run, what: &str) -> anyhow::Error {
-    anyhow::anyhow!(
-        "training diverged at update {}: {what} is not finite; nothing after the last \
-         checkpoint is kept (try a lower [dqn] learning_rate than {})",
-        run.dqn.updates(),
-        run.config.dqn.learning_rate
-    )
+    Diverged {
+        update: run.dqn.updates(),
+        what: what.into(),
+        learning_rate: run.config.dqn.learning_rate,
+    }
+    .into()
 }
 
 /// `word` as a shell reads it back: quoted where it holds anything but
@@ -559,6 +576,9 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
             d
         }
     };
+    // Before anything is written: a Ctrl-C during the first validation must
+    // stop the run where it can be resumed, not kill it half-made.
+    let stop = crate::signals::stop_flag();
     let mut run = if let Some(config) = fresh {
         if dir.join(CONFIG_FILE).exists() {
             return Err(ConfigError::Value(format!(
@@ -574,13 +594,25 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     } else {
         Run::resume(dir)?
     };
-    let stop = crate::signals::stop_flag();
     let remote = remote::Remote {
         listen,
         spawn: run.config.actors,
         security,
     };
-    let stopped = train(&mut run, &stop, args.stop_after, &remote)?;
+    let stopped = match train(&mut run, &stop, args.stop_after, &remote) {
+        Ok(stopped) => stopped,
+        Err(e) => {
+            // Keep what was trained since the last periodic state where it is
+            // sound (an actor that kept crashing, a lost thread); a diverged
+            // run keeps its last sound state, and a full disk fails again.
+            if e.downcast_ref::<Diverged>().is_none()
+                && let Err(why) = run.save_state()
+            {
+                tracing::warn!(%why, "the state at the failure was not saved");
+            }
+            return Err(e);
+        }
+    };
     run.save_state()?;
     if stopped {
         eprintln!(
@@ -944,7 +976,10 @@ pub fn check_resume_args(args: &TrainArgs) -> anyhow::Result<()> {
         }
     }
     if args.resume && args.run_dir.is_none() {
-        bail!("--resume needs the --run-dir of the run to continue");
+        return Err(ConfigError::Value(
+            "--resume needs the --run-dir of the run to continue".into(),
+        )
+        .into());
     }
     Ok(())
 }
