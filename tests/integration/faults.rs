@@ -222,6 +222,20 @@ fn an_actor_killed_over_grpc_is_restarted_and_nothing_is_counted_twice() {
     actor_killed_mid_stream("grpc");
 }
 
+/// Waits for the run's first periodic resume state, then kills the learner
+/// with SIGKILL; returns the state's path.
+fn kill_at_the_first_periodic_state(run: &Path, learner: &mut Reaped) -> PathBuf {
+    let state = run.join("checkpoints/resume.state");
+    wait_until(
+        "the first periodic checkpoint",
+        Duration::from_secs(120),
+        || state.exists(),
+    );
+    kill9(learner.id());
+    let _ = learner.wait();
+    state
+}
+
 fn actor_sessions(out: &Output) -> Vec<Value> {
     String::from_utf8_lossy(&out.stdout)
         .lines()
@@ -260,14 +274,7 @@ fn a_killed_learner_resumes_from_its_last_checkpoint_and_the_actor_rejoins() {
             .spawn()
             .unwrap(),
     );
-    let state = run.join("checkpoints/resume.state");
-    wait_until(
-        "the first periodic checkpoint",
-        Duration::from_secs(120),
-        || state.exists(),
-    );
-    kill9(first.id());
-    let _ = first.wait();
+    kill_at_the_first_periodic_state(&run, &mut first);
     assert!(episodes_logged(&run) >= 15);
 
     // Without a learner the actor waits, backing off: alive, and not spinning.
@@ -333,14 +340,7 @@ fn a_killed_run_with_its_actor_thread_resumes_from_its_last_checkpoint() {
             .spawn()
             .unwrap(),
     );
-    let state = run.join("checkpoints/resume.state");
-    wait_until(
-        "the first periodic checkpoint",
-        Duration::from_secs(120),
-        || state.exists(),
-    );
-    kill9(first.id());
-    let _ = first.wait();
+    let state = kill_at_the_first_periodic_state(&run, &mut first);
     let saved = std::fs::read(&state).unwrap();
     // The periodic state held a stand-in for the thread's environments, so
     // the resume was refused ("does not fit the configuration").
