@@ -28,6 +28,9 @@ struct Slot {
     /// Restarts since the slot last ran for [`STEADY`].
     restarts: u32,
     started: Instant,
+    /// When a check last saw it running: how long it ran at least (checks
+    /// can be far apart while a checkpoint is written).
+    seen_running: Instant,
 }
 
 impl Slot {
@@ -77,6 +80,7 @@ impl Supervisor {
                 reader: Some(reader),
                 restarts: 0,
                 started: Instant::now(),
+                seen_running: Instant::now(),
             });
         }
         Ok(s)
@@ -152,11 +156,15 @@ impl Supervisor {
         for i in 0..self.slots.len() {
             let exited = match self.slots[i].child.as_mut().map(Child::try_wait) {
                 Some(Ok(Some(status))) => Some(status),
+                Some(Ok(None)) => {
+                    self.slots[i].seen_running = Instant::now();
+                    None
+                }
                 _ => None,
             };
             let Some(status) = exited else { continue };
             let slot = &mut self.slots[i];
-            if slot.started.elapsed() >= STEADY {
+            if slot.seen_running.duration_since(slot.started) >= STEADY {
                 slot.restarts = 0;
             }
             if slot.restarts >= MAX_RESTARTS {
@@ -174,6 +182,7 @@ impl Supervisor {
             self.slots[i].child = Some(child);
             self.slots[i].reader = Some(reader);
             self.slots[i].started = Instant::now();
+            self.slots[i].seen_running = self.slots[i].started;
         }
         Ok(())
     }

@@ -239,7 +239,9 @@ fn tls_and_the_token_guard_serve_and_training() {
     let run = dir.path().join("run");
     let port = free_port();
     let mut cmd = Command::new(exe());
-    cmd.args(["train", "--episodes", "16", "--seed", "2", "--actors", "1"])
+    // Episodes enough that the outside actor, backing off while the learner
+    // starts, joins before the run is over.
+    cmd.args(["train", "--episodes", "48", "--seed", "2", "--actors", "1"])
         .args([
             "--transport",
             "grpc",
@@ -255,14 +257,16 @@ fn tls_and_the_token_guard_serve_and_training() {
     let url = format!("https://127.0.0.1:{port}");
     // Started first, beside the learner's own actor: were it to wait for the
     // refused one, the run could be over before it joined.
-    let joined = Command::new(exe())
-        .args(["actor", "--learner", &url, "--tls-ca", path_str(&ca)])
-        .args(["--token-file", path_str(&token_file), "--retry-for", "30"])
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let joined = Reaped::new(
+        Command::new(exe())
+            .args(["actor", "--learner", &url, "--tls-ca", path_str(&ca)])
+            .args(["--token-file", path_str(&token_file), "--retry-for", "30"])
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
     let refused = Command::new(exe())
         .args(["actor", "--learner", &url, "--tls-ca", path_str(&ca)])
         .args(["--retry-for", "30"])
@@ -274,7 +278,7 @@ fn tls_and_the_token_guard_serve_and_training() {
         !refused.status.success() && err.contains("Unauthenticated"),
         "{err}"
     );
-    let joined = Reaped::new(joined).output();
+    let joined = joined.output();
     assert!(
         joined.status.success(),
         "{}",

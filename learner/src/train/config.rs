@@ -521,7 +521,8 @@ struct TrainFile {
 /// Without this, resolving set them back to one and dropped them unsaid.
 /// `(flag_lock_step, flag_actors)`: whether `--deterministic`, and whether
 /// `--actors` or a `--transport` other than the thread, were given; they
-/// decide over the file.
+/// decide over the file. A file's `actors = 1` alone keeps a lock-step
+/// preset lock-step: a saved lock-step configuration says just that.
 fn lock_step_from_file(
     c: &mut TrainConfig,
     path: &std::path::Path,
@@ -531,8 +532,11 @@ fn lock_step_from_file(
     let wants_actors =
         f.actors.is_some_and(|a| a != 1) || f.transport.is_some_and(|t| t != Transport::Thread);
     let envs = f.envs.filter(|&e| e != 1);
-    let lock_step = flag_lock_step
-        || !flag_actors && f.deterministic.unwrap_or(c.deterministic && !wants_actors);
+    // A flag decides over the file (and `--deterministic` overrides the
+    // file's actors, as it overrides a saved configuration's).
+    let lock_step = !flag_lock_step
+        && !flag_actors
+        && f.deterministic.unwrap_or(c.deterministic && !wants_actors);
     if f.deterministic == Some(false) || wants_actors && f.deterministic.is_none() {
         c.deterministic = false;
     }
@@ -548,8 +552,8 @@ fn lock_step_from_file(
             said.push(format!("envs = {e}"));
         }
         return Err(ConfigError::Value(format!(
-            "{}: {} on a lock-step run (one environment, in the learner): set \
-             deterministic = false (or give --actors) to train with actors, or drop {}",
+            "{}: {} on a lock-step run (one environment, in the learner): to train \
+             with actors give --actors N (or deterministic = false in the file), or drop {}",
             path.display(),
             said.join(" and "),
             if said.len() == 1 { "it" } else { "them" }
@@ -625,7 +629,20 @@ impl TrainArgs {
                 p.apply(&mut c.observation);
             }
             if let Some(p) = f.epsilon {
-                schedule_x = p.episodes.map(|x| (x, path.display().to_string()));
+                // X of the schedule is the run's episode count: the file's own
+                // where it gives one (a saved config.toml gives both, and
+                // --episodes then changes both), else the run's in the end.
+                match (p.episodes, f.episodes) {
+                    (Some(x), Some(e)) if x != e => {
+                        return Err(ConfigError::Value(format!(
+                            "{}: epsilon.episodes = {x} but episodes = {e}: the schedule spans \
+                             the run, so set episodes alone",
+                            path.display()
+                        )));
+                    }
+                    (Some(x), None) => schedule_x = Some((x, path.display().to_string())),
+                    _ => {}
+                }
                 p.apply(&mut c.epsilon);
             }
             if let Some(p) = f.dqn {
@@ -919,16 +936,18 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("t.toml") && e.contains("actors = 3"), "{e}");
-        let e = with_file(
-            "actors = 3\n",
+        // The flag decides over the file: lock-step, as over a saved
+        // configuration of actor processes.
+        let c = with_file(
+            "actors = 3\ntransport = \"shm\"\nenvs = 8\n",
             TrainArgs {
                 deterministic: true,
                 ..hybrid()
             },
         )
-        .unwrap_err()
-        .to_string();
-        assert!(e.contains("actors = 3"), "{e}");
+        .unwrap();
+        assert!(c.deterministic);
+        assert_eq!((c.actors, c.envs, c.transport), (1, 1, Transport::Thread));
         // Environments alone keep the preset lock-step: refused, unless the
         // command line asks for actors.
         let e = with_file("envs = 8\n", hybrid()).unwrap_err().to_string();
@@ -952,6 +971,14 @@ mod tests {
         };
         let c = with_file("[epsilon]\nepisodes = 300\n", args(Some(300))).unwrap();
         assert_eq!((c.episodes, c.epsilon.episodes), (300, 300));
+        // A saved configuration gives both; --episodes changes both.
+        let saved = "episodes = 300\n[epsilon]\nepisodes = 300\n";
+        let c = with_file(saved, args(Some(500))).unwrap();
+        assert_eq!((c.episodes, c.epsilon.episodes), (500, 500));
+        let e = with_file("episodes = 300\n[epsilon]\nepisodes = 200\n", args(None))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("epsilon.episodes = 200"), "{e}");
         let e = with_file("[epsilon]\nepisodes = 300\n", args(None))
             .unwrap_err()
             .to_string();

@@ -33,7 +33,7 @@ use crate::dqn::Dqn;
 use crate::progress;
 use crate::replay::{Batch, Replay};
 use actor::{EpisodeReport, RolloutConfig, VecRollout};
-use anyhow::{Context, bail};
+use anyhow::Context;
 use serde_json::json;
 use shared::SweepRng;
 use shared::model::{Network, ObsLayout, decode, describe, encode, to_safetensors};
@@ -489,26 +489,21 @@ pub fn run_learner(args: &LearnerArgs) -> anyhow::Result<()> {
 
 /// The error that ends a run whose network has diverged: nothing of it is
 /// saved, so the checkpoints and the resume state are of before.
-/// Training went non-finite: nothing after the last checkpoint is sound.
-#[derive(Debug, thiserror::Error)]
-#[error(
-    "training diverged at update {update}: {what} is not finite; nothing after the last \
-     checkpoint is kept (try a lower [dqn] learning_rate than {learning_rate})"
-)]
-struct Diverged {
-    update: u64,
-    what: String,
-    learning_rate: f64,
+fn diverged(run: &Run, what: &str) -> anyhow::Error {
+    anyhow::anyhow!(
+        "training diverged at update {}: {what} is not finite; nothing after the last \
+         checkpoint is kept (try a lower [dqn] learning_rate than {})",
+        run.dqn.updates(),
+        run.config.dqn.learning_rate
+    )
 }
 
-fn diverged(run: &Run, what: &str) -> anyhow::Error {
-    Diverged {
-        update: run.dqn.updates(),
-        what: what.into(),
-        learning_rate: run.config.dqn.learning_rate,
-    }
-    .into()
-}
+/// The actors failed, not the learner (one that kept crashing, a lost actor
+/// thread): what the learner took in is sound, and is saved before the run
+/// stops with the error.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub(crate) struct ActorsFailed(pub String);
 
 /// `word` as a shell reads it back: quoted where it holds anything but
 /// the characters of plain paths and addresses.
@@ -602,10 +597,10 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     let stopped = match train(&mut run, &stop, args.stop_after, &remote) {
         Ok(stopped) => stopped,
         Err(e) => {
-            // Keep what was trained since the last periodic state where it is
-            // sound (an actor that kept crashing, a lost thread); a diverged
-            // run keeps its last sound state, and a full disk fails again.
-            if e.downcast_ref::<Diverged>().is_none()
+            // Keep what was trained since the last periodic state, where the
+            // actors failed; a learner's own failure (a write, divergence)
+            // may have left it mid-way, and its last sound state stands.
+            if e.downcast_ref::<ActorsFailed>().is_some()
                 && let Err(why) = run.save_state()
             {
                 tracing::warn!(%why, "the state at the failure was not saved");
@@ -890,7 +885,7 @@ fn with_actor_thread(
             break;
         }
         let Ok((ts, done, saved)) = rx.recv() else {
-            outcome = Err(anyhow::anyhow!("the actor thread ended unexpectedly"));
+            outcome = Err(ActorsFailed("the actor thread ended unexpectedly".into()).into());
             break;
         };
         run.rollout_away = Some(saved);
@@ -909,7 +904,7 @@ fn with_actor_thread(
     drop(rx);
     match actor.join() {
         Ok(r) => run.rollout = r,
-        Err(_) => bail!("the actor thread panicked"),
+        Err(_) => return Err(ActorsFailed("the actor thread panicked".into()).into()),
     }
     outcome.map(|()| stopped)
 }

@@ -147,7 +147,8 @@ pub(super) fn with_actor_processes(
                 break;
             }
             if let Some(s) = supervisor.as_mut() {
-                s.check()?;
+                s.check()
+                    .map_err(|e| super::ActorsFailed(format!("{e:#}")))?;
             }
             // Most batches are already waiting; block (with a timeout, to
             // notice signals and dead actors) only when none is.
