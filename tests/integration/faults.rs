@@ -449,7 +449,7 @@ fn actors_in_their_own_network_namespace_reconnect_after_the_link_comes_back() {
     let ns = match Netns::create() {
         Ok(ns) => ns,
         Err(why) => {
-            eprintln!("SKIPPED: cannot create a network namespace here: {why}");
+            crate::skip_unless_required("cannot create a network namespace here", &why);
             return;
         }
     };
@@ -587,7 +587,7 @@ fn a_full_disk_stops_training_with_a_clear_error_and_earlier_checkpoints_intact(
     let disk = match Tmpfs::mount(dir.path().join("disk"), "1m") {
         Ok(d) => d,
         Err(why) => {
-            eprintln!("SKIPPED: cannot mount a small tmpfs here: {why}");
+            crate::skip_unless_required("cannot mount a small tmpfs here", &why);
             return;
         }
     };

@@ -43,6 +43,17 @@ pub fn sweep_fails(args: &[&str], code: i32) -> String {
     err
 }
 
+/// Skips a test that cannot set itself up here (no root for a network
+/// namespace or a tmpfs, no openssl), saying so; with `SWEEP_REQUIRE_ALL`
+/// set it fails instead, for a CI that has what they need.
+pub fn skip_unless_required(what: &str, why: &str) {
+    assert!(
+        std::env::var_os("SWEEP_REQUIRE_ALL").is_none(),
+        "SWEEP_REQUIRE_ALL is set, but {what}: {why}"
+    );
+    eprintln!("SKIPPED: {what}: {why}");
+}
+
 /// The summary `sweep eval --format json` prints for `agent` on `rooms`.
 pub fn eval_json(agent: &str, rooms: &str) -> serde_json::Value {
     let out = sweep_ok(&[

@@ -158,7 +158,7 @@ fn tls_and_the_token_guard_serve_and_training() {
     let Material { ca, cert, key } = match certificate(dir.path()) {
         Ok(m) => m,
         Err(why) => {
-            eprintln!("SKIPPED: cannot make a test certificate with openssl: {why}");
+            crate::skip_unless_required("cannot make a test certificate with openssl", &why);
             return;
         }
     };
