@@ -30,6 +30,13 @@ fn a_short_run_learns_to_cover() {
             run.join(format!("checkpoints/e{k}/weights.safetensors"))
                 .exists()
         );
+        // Each epoch is taken at a trough: its last episode ran at ε 0.
+        let note: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(run.join(format!("checkpoints/e{k}/checkpoint.json")))
+                .unwrap(),
+        )
+        .unwrap();
+        assert!(note["epsilon"].as_f64().unwrap() < 1e-9, "{note}");
     }
     let lines = crate::metrics(&run);
     assert_eq!(crate::of_kind(&lines, "episode").len(), 40);

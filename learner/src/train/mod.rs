@@ -406,7 +406,11 @@ impl Run {
             "episode": self.counters.episodes,
             "updates": self.dqn.updates(),
             "env_steps": self.counters.env_steps,
-            "epsilon": self.config.epsilon.epsilon(self.counters.episodes),
+            // That of the last episode it trained on: 0 at a trough.
+            "epsilon": self
+                .config
+                .epsilon
+                .epsilon(self.counters.episodes.saturating_sub(1)),
         });
         write_checkpoint(
             &self.dir.join("checkpoints").join(name),
