@@ -342,10 +342,9 @@ pub fn weights_from_payload(p: &[u8]) -> Result<proto::v1::Weights, String> {
         .ok_or_else(short)?;
     let run_over = *p.get(8).ok_or_else(short)? != 0;
     let weights = &p[9..];
-    let version = shared::model::decode(weights)
-        .map_err(|e| format!("weights over shared memory: {e}"))?
-        .0
-        .version;
+    // The network is decoded (and checked whole) once, by the policy cell.
+    let version = shared::model::weights_version(weights)
+        .map_err(|e| format!("weights over shared memory: {e}"))?;
     Ok(proto::v1::Weights {
         version,
         epsilon: eps,
@@ -454,15 +453,17 @@ impl ShmSink {
 
     /// Takes the newest weights from shared memory into the policy cell.
     fn poll_weights(&mut self) {
+        // Only the newest counts: the older ones are let go unread.
         let mut newest = None;
         while let Ok(Some(sample)) = self.weights.receive() {
-            newest = Some(weights_from_payload(sample.payload()));
+            newest = Some(sample);
         }
+        let Some(sample) = newest else { return };
         // Weights this actor cannot read are final: say so, rather than wait
         // for weights that will never come.
-        if let Some(Err(why)) =
-            newest.map(|w| w.and_then(|w| self.policy.apply(&w).map_err(|e| e.to_string())))
-        {
+        let applied = weights_from_payload(sample.payload())
+            .and_then(|w| self.policy.apply(&w).map_err(|e| e.to_string()));
+        if let Err(why) = applied {
             self.policy.set_refused(why);
         }
     }

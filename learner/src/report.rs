@@ -139,10 +139,15 @@ pub fn write_summary(
 /// `mean ± spread`, or the mean alone where `n` is under 2: one sample has no
 /// spread, and `± 0.00` would claim it is exact.
 pub fn mean_pm(mean: f64, spread: f64, n: usize, digits: usize) -> String {
+    with_spread(format!("{mean:.digits$}"), spread, n, digits)
+}
+
+/// `mean` as written, then `± spread` where `n` is 2 or more.
+pub fn with_spread(mean: String, spread: f64, n: usize, digits: usize) -> String {
     if n < 2 {
-        format!("{mean:.digits$}")
+        mean
     } else {
-        format!("{mean:.digits$} ± {spread:.digits$}")
+        format!("{mean} ± {spread:.digits$}")
     }
 }
 

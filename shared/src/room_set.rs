@@ -60,9 +60,8 @@ impl FromStr for RoomSpec {
         let (count, seed) = rest
             .split_once('@')
             .ok_or_else(|| bad(format!("expected {kind}:N@SEED, e.g. {kind}:1000@1")))?;
-        let count: usize = plain_digits(count)
-            .and_then(|c| c.parse().ok())
-            .ok_or_else(|| bad("N must be a whole number of rooms".into()))?;
+        let count: usize =
+            plain_number(count).ok_or_else(|| bad("N must be a whole number of rooms".into()))?;
         if count == 0 {
             return Err(bad("N must be at least 1".into()));
         }
@@ -70,8 +69,7 @@ impl FromStr for RoomSpec {
         if count > MAX_ROOMS {
             return Err(bad(format!("N must be at most {MAX_ROOMS}")));
         }
-        let seed: u64 = plain_digits(seed)
-            .and_then(|c| c.parse().ok())
+        let seed: u64 = plain_number(seed)
             .ok_or_else(|| bad("SEED must be a whole number (0 to 2^64 - 1)".into()))?;
         Ok(if kind == "ood" {
             RoomSpec::Ood { count, seed }
@@ -81,12 +79,16 @@ impl FromStr for RoomSpec {
     }
 }
 
-/// `s` if it is a number written the one way [`RoomSpec`]'s `Display` writes
-/// it: decimal digits, no leading zero. Rust's integer parser also takes a
-/// `+` and leading zeros, which would give one set several names.
-fn plain_digits(s: &str) -> Option<&str> {
+/// `s` as a number, if it is written the one way [`RoomSpec`]'s `Display`
+/// writes it: decimal digits, no leading zero. Rust's integer parser also
+/// takes a `+` and leading zeros, which would give one set several names.
+fn plain_number<T: FromStr>(s: &str) -> Option<T> {
     let digits = !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit());
-    (digits && (s == "0" || !s.starts_with('0'))).then_some(s)
+    if digits && (s == "0" || !s.starts_with('0')) {
+        s.parse().ok()
+    } else {
+        None
+    }
 }
 
 impl fmt::Display for RoomSpec {

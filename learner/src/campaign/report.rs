@@ -211,12 +211,12 @@ fn markdown(f: &Finished<'_>, cells: &[Cell<'_>], paired_rows: &[serde_json::Val
                 let d = |k: &str| -> String {
                     let v = &p[k]["diff"];
                     let mean = v["mean"].as_f64().unwrap_or(f64::NAN);
-                    let n = v["n"].as_u64().unwrap_or(0) as usize;
-                    if n < 2 {
-                        format!("{mean:+.2}")
-                    } else {
-                        format!("{mean:+.2} ± {:.2}", v["ci95"].as_f64().unwrap_or(f64::NAN))
-                    }
+                    crate::report::with_spread(
+                        format!("{mean:+.2}"),
+                        v["ci95"].as_f64().unwrap_or(f64::NAN),
+                        v["n"].as_u64().unwrap_or(0) as usize,
+                        2,
+                    )
                 };
                 let c = &p["coverage_pp"];
                 let _ = writeln!(

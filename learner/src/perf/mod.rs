@@ -289,7 +289,7 @@ fn markdown(figures: &[Figure]) -> String {
 
 /// `sweep bench-suite`.
 pub fn run(args: &SuiteArgs) -> anyhow::Result<()> {
-    // Each figure runs this long; a load test takes at most a day.
+    // Each figure runs this long; an hour is more than any needs.
     if !(args.seconds > 0.0 && args.seconds <= 3600.0) {
         return Err(crate::config::ConfigError::Value(
             "--seconds: a positive number of at most 3600".into(),

@@ -515,14 +515,16 @@ struct TrainFile {
 }
 
 /// What a `--config` file says of lock-step, by the flags' rule: asking for
-/// actors (or a transport other than the thread) means actors, even where
-/// the preset is lock-step; with `deterministic = true` in the same file it
-/// is a contradiction, refused, as are environments for a lock-step run.
-/// Without this, resolving set them back to one and dropped them unsaid.
-/// `(flag_lock_step, flag_actors)`: whether `--deterministic`, and whether
-/// `--actors` or a `--transport` other than the thread, were given; they
-/// decide over the file. A file's `actors = 1` alone keeps a lock-step
+/// actors (more than one, or a transport other than the thread) means
+/// actors, even where the preset is lock-step. Beside `deterministic = true`
+/// in the same file that is a contradiction, refused, as are environments
+/// for a run that stays lock-step; resolving would otherwise set them back
+/// to one without a word. A file's `actors = 1` alone keeps a lock-step
 /// preset lock-step: a saved lock-step configuration says just that.
+///
+/// `(flag_lock_step, flag_actors)`: whether `--deterministic`, and whether
+/// `--actors` or a `--transport` other than the thread, were given; a flag
+/// decides over the file.
 fn lock_step_from_file(
     c: &mut TrainConfig,
     path: &std::path::Path,
@@ -532,8 +534,8 @@ fn lock_step_from_file(
     let wants_actors =
         f.actors.is_some_and(|a| a != 1) || f.transport.is_some_and(|t| t != Transport::Thread);
     let envs = f.envs.filter(|&e| e != 1);
-    // A flag decides over the file (and `--deterministic` overrides the
-    // file's actors, as it overrides a saved configuration's).
+    // `--deterministic` overrides the file's actors, as a saved
+    // configuration's.
     let lock_step = !flag_lock_step
         && !flag_actors
         && f.deterministic.unwrap_or(c.deterministic && !wants_actors);
@@ -629,19 +631,8 @@ impl TrainArgs {
                 p.apply(&mut c.observation);
             }
             if let Some(p) = f.epsilon {
-                // X of the schedule is the run's episode count: the file's own
-                // where it gives one (a saved config.toml gives both, and
-                // --episodes then changes both), else the run's in the end.
-                match (p.episodes, f.episodes) {
-                    (Some(x), Some(e)) if x != e => {
-                        return Err(ConfigError::Value(format!(
-                            "{}: epsilon.episodes = {x} but episodes = {e}: the schedule spans \
-                             the run, so set episodes alone",
-                            path.display()
-                        )));
-                    }
-                    (Some(x), None) => schedule_x = Some((x, path.display().to_string())),
-                    _ => {}
+                if let Some(x) = p.episodes {
+                    schedule_x = Some((x, f.episodes, path.display().to_string()));
                 }
                 p.apply(&mut c.epsilon);
             }
@@ -658,13 +649,17 @@ impl TrainArgs {
         if let Some(v) = self.episodes {
             c.episodes = v;
         }
-        // X of the schedule is the run's episode count, by definition.
-        if let Some((x, path)) = schedule_x.filter(|(x, _)| *x != c.episodes) {
-            return Err(ConfigError::Value(format!(
-                "{path}: epsilon.episodes = {x} but the run has {} episodes: the schedule \
-                 spans the run, so set episodes alone",
-                c.episodes
-            )));
+        // X of the schedule is the run's episode count, by definition: the
+        // file's own where it gives one (a saved config.toml gives both, and
+        // --episodes then changes both), else the run's.
+        if let Some((x, file_episodes, path)) = schedule_x {
+            let episodes = file_episodes.unwrap_or(c.episodes);
+            if x != episodes {
+                return Err(ConfigError::Value(format!(
+                    "{path}: epsilon.episodes = {x} but the run has {episodes} episodes: the \
+                     schedule spans the run, so set episodes alone"
+                )));
+            }
         }
         if let Some(v) = self.actors {
             c.actors = v;
@@ -930,8 +925,8 @@ mod tests {
         let c = with_file("actors = 3\ntransport = \"shm\"\n", hybrid()).unwrap();
         assert!(!c.deterministic);
         assert_eq!((c.actors, c.transport), (3, Transport::Shm));
-        // With deterministic = true beside them, or --deterministic: refused,
-        // where they used to be set back to one actor without a word.
+        // With deterministic = true beside them: refused, where they used to
+        // be set back to one actor without a word.
         let e = with_file("deterministic = true\nactors = 3\n", hybrid())
             .unwrap_err()
             .to_string();
@@ -978,7 +973,10 @@ mod tests {
         let e = with_file("episodes = 300\n[epsilon]\nepisodes = 200\n", args(None))
             .unwrap_err()
             .to_string();
-        assert!(e.contains("epsilon.episodes = 200"), "{e}");
+        assert!(
+            e.contains("epsilon.episodes = 200") && e.contains("has 300"),
+            "{e}"
+        );
         let e = with_file("[epsilon]\nepisodes = 300\n", args(None))
             .unwrap_err()
             .to_string();

@@ -194,9 +194,9 @@ pub(super) fn with_actor_processes(
             s.ask_to_stop();
         }
         // Actors from elsewhere are not told that the run is over: they wait
-        // to rejoin it when it resumes (or, after a failure, is fixed and
-        // resumed). Their streams end with the servers,
-        // now, or they would hold the servers' shutdown open.
+        // to rejoin it when it resumes (after a failure, once it is fixed).
+        // Their streams end with the servers, now, or they would hold the
+        // servers' shutdown open.
         let _ = quit_tx.send(true);
     }
     hub.set_progress(progress(run));

@@ -133,8 +133,9 @@ fn u64_at(b: &[u8], at: usize) -> u64 {
     u64::from_le_bytes(b[at..at + 8].try_into().expect("8 bytes"))
 }
 
-/// Decodes weights, checking every field; never panics on bad input.
-pub fn decode(bytes: &[u8]) -> Result<(Header, Network), WeightsError> {
+/// The magic, length and format version of a header: what every reader of
+/// the header's fields needs first.
+fn check_header(bytes: &[u8]) -> Result<(), WeightsError> {
     if bytes.len() < 8 || &bytes[..8] != MAGIC {
         return Err(WeightsError::Magic);
     }
@@ -148,6 +149,20 @@ pub fn decode(bytes: &[u8]) -> Result<(Header, Network), WeightsError> {
     if version != FORMAT_VERSION {
         return Err(WeightsError::Version(version));
     }
+    Ok(())
+}
+
+/// The weights version in the header alone, without decoding the network
+/// (which [`decode`] then checks whole): for a reader that keeps only the
+/// newest of several.
+pub fn weights_version(bytes: &[u8]) -> Result<u64, WeightsError> {
+    check_header(bytes)?;
+    Ok(u64_at(bytes, 24))
+}
+
+/// Decodes weights, checking every field; never panics on bad input.
+pub fn decode(bytes: &[u8]) -> Result<(Header, Network), WeightsError> {
+    check_header(bytes)?;
     let kind = match u32_at(bytes, 12) {
         1 => ModelKind::PaperMlp,
         2 => ModelKind::Cnn,
@@ -237,6 +252,16 @@ mod tests {
         assert_eq!(back, net);
         assert_eq!(h.version, 42);
         assert_eq!(h.layout, allo);
+        // The header alone says the version, and refuses what is no header.
+        assert_eq!(weights_version(&bytes), Ok(42));
+        assert_eq!(
+            weights_version(&bytes[..20]),
+            Err(WeightsError::Truncated {
+                got: 20,
+                need: HEADER_LEN
+            })
+        );
+        assert_eq!(weights_version(b"NOTSWEEP"), Err(WeightsError::Magic));
         // A wider layout carries its own parameter count.
         let wide: ObsLayout = "egocentric+split+hint=nearest".parse().unwrap();
         let net: Network = PaperMlp::init_for(&wide, 2).into();
@@ -298,6 +323,7 @@ mod tests {
             let mut with_magic = b"SWEEPNET".to_vec();
             with_magic.extend_from_slice(&bytes);
             let _ = decode(&with_magic);
+            let _ = weights_version(&with_magic);
         }
     }
 }

@@ -13,7 +13,9 @@ mod network;
 mod safetensors;
 
 pub use cnn::{FILTERS, MAX_FILTERS, SIDE2, SmallCnn, planes};
-pub use format::{FORMAT_VERSION, Header, ModelKind, ObsLayout, WeightsError, decode, encode};
+pub use format::{
+    FORMAT_VERSION, Header, ModelKind, ObsLayout, WeightsError, decode, encode, weights_version,
+};
 pub use mlp::{ACTIONS, HIDDEN, INPUTS, PaperMlp, argmax};
 pub use network::{Network, describe};
 pub use safetensors::to_safetensors;
