@@ -736,13 +736,18 @@ impl Loop {
         Ok(())
     }
 
-    /// Records finished episodes (up to the run's total).
+    /// Records finished episodes (up to the run's total), then saves the
+    /// state if one of them was due a periodic save: the transitions and
+    /// the rollout taken in are the whole message's, so its episodes must
+    /// all be counted in that state, or a resume would never report those
+    /// after the one that was due.
     fn finish(&mut self, run: &mut Run, finished: &[EpisodeReport]) -> anyhow::Result<()> {
+        let mut save_due = false;
         for report in finished {
             if run.counters.episodes >= run.config.episodes {
                 break;
             }
-            episode_done(run, report, &self.troughs, &mut self.recent)?;
+            save_due |= episode_done(run, report, &self.troughs, &mut self.recent)?;
             self.bar.set_position(run.counters.episodes);
             let x = run.counters.episodes;
             if x.is_multiple_of(10) || x == run.config.episodes {
@@ -757,6 +762,9 @@ impl Loop {
                     run.config.epsilon.epsilon(x)
                 ));
             }
+        }
+        if save_due {
+            run.save_state()?;
         }
         Ok(())
     }
@@ -913,12 +921,14 @@ fn with_actor_thread(
     outcome.map(|()| stopped)
 }
 
+/// Logs one finished episode and writes the checkpoints it is due;
+/// returns whether it is due a periodic state, which the caller saves.
 fn episode_done(
     run: &mut Run,
     report: &EpisodeReport,
     troughs: &[u64],
     recent: &mut VecDeque<(f64, u32)>,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<bool> {
     let x = run.counters.episodes;
     let line = json!({
         "kind": "episode",
@@ -943,11 +953,11 @@ fn episode_done(
         run.checkpoint_validated(&format!("e{}", k + 1))?;
     }
     let every = run.config.checkpoint_every;
-    if every > 0 && done.is_multiple_of(every) && done < run.config.episodes {
+    let periodic = every > 0 && done.is_multiple_of(every) && done < run.config.episodes;
+    if periodic {
         run.checkpoint_validated(&format!("ep-{done:07}"))?;
-        run.save_state()?;
     }
-    Ok(())
+    Ok(periodic)
 }
 
 /// Refuses flags that `--resume` cannot honour.
@@ -1005,6 +1015,53 @@ mod run_dir_tests {
 #[cfg(test)]
 mod checkpoint_and_hint_tests {
     use super::*;
+
+    #[test]
+    fn a_periodic_state_counts_every_episode_of_its_message() {
+        let base = tempfile::tempdir().unwrap();
+        let dir = base.path().join("run");
+        let config = TrainConfig {
+            episodes: 10,
+            checkpoint_every: 2,
+            replay_capacity: 1_000,
+            learning_starts: 100,
+            validation_rooms: 1,
+            ..TrainConfig::paper()
+        };
+        let config = TrainConfig {
+            epsilon: shared::epsilon::Sinusoidal {
+                episodes: 10,
+                ..config.epsilon
+            },
+            ..config
+        };
+        config.validate().unwrap();
+        let mut run = Run::fresh(config, dir.clone()).unwrap();
+        let mut lp = Loop::new(&run);
+        let report = EpisodeReport {
+            free: 10,
+            covered: 5,
+            collisions: 1,
+            steps: 1800,
+            complete: false,
+            epsilon: 1.0,
+            weights_version: 0,
+            reward: 4.0,
+        };
+        // Three episodes in one message, the second due a periodic state.
+        lp.finish(&mut run, &[report; 3]).unwrap();
+        assert!(dir.join("checkpoints/ep-0000002").is_dir());
+        let resumed = Run::resume(dir.clone()).unwrap();
+        assert_eq!(resumed.counters.episodes, 3);
+        let lines = std::fs::read_to_string(dir.join(METRICS_FILE)).unwrap();
+        assert_eq!(
+            lines
+                .lines()
+                .filter(|l| l.contains(r#""kind":"episode""#))
+                .count(),
+            3
+        );
+    }
 
     #[test]
     fn a_network_that_is_not_finite_is_not_written() {
