@@ -288,6 +288,7 @@ impl PolicyCell {
 pub async fn follow_weights(
     mut client: LearnerClient<Channel>,
     actor_id: u32,
+    session_key: u64,
     control_only: bool,
     cell: Arc<PolicyCell>,
 ) {
@@ -295,6 +296,7 @@ pub async fn follow_weights(
         actor_id,
         have_version: 0,
         control_only,
+        session_key,
     };
     let why = match client
         .stream_weights(crate::credentials::request(request))

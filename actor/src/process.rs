@@ -181,11 +181,14 @@ pub fn run(args: &ActorArgs, stop: &Arc<AtomicBool>) -> Result<(), ActorError> {
         let follow = rt.spawn(link::follow_weights(
             client.clone(),
             r.actor_id,
+            r.session_key,
             control_only,
             cell.clone(),
         ));
         let sink: Box<dyn Sink> = match args.transport {
-            ActorTransport::Grpc => Box::new(GrpcSink::open(&rt, client, r.actor_id)),
+            ActorTransport::Grpc => {
+                Box::new(GrpcSink::open(&rt, client, r.actor_id, r.session_key))
+            }
             ActorTransport::Shm => Box::new(
                 crate::shm::ShmSink::open(&r, cell.clone(), stop.clone())
                     .map_err(|e| ActorError::Shm(e.to_string()))?,

@@ -52,6 +52,9 @@ pub struct ShmRecord {
     /// Bit 0: the actor's last record (it is leaving).
     pub flags: u32,
     pub _reserved: u32,
+    /// The `session_key` of the actor's registration: a record without it
+    /// counts as a stranger's.
+    pub session_key: u64,
     pub episodes: [ShmEpisode; RECORD_EPISODES],
     pub transitions: [Transition; RECORD_TRANSITIONS],
 }
@@ -67,7 +70,7 @@ impl ShmRecord {
 #[allow(unsafe_code)]
 unsafe impl ZeroCopySend for ShmRecord {
     unsafe fn type_name() -> &'static str {
-        "sweep.v1.ShmRecord.3"
+        "sweep.v1.ShmRecord.4"
     }
 }
 
@@ -439,6 +442,7 @@ impl ShmSink {
                 episode_count: 0,
                 flags: 0,
                 _reserved: 0,
+                session_key: r.session_key,
                 episodes: [ShmEpisode::default(); RECORD_EPISODES],
                 transitions: [EMPTY; RECORD_TRANSITIONS],
             }),

@@ -47,6 +47,7 @@ pub struct GrpcSink {
     call: tokio::task::JoinHandle<Result<v1::StreamSummary, tonic::Status>>,
     handle: tokio::runtime::Handle,
     actor_id: u32,
+    session_key: u64,
     bytes: Vec<u8>,
 }
 
@@ -55,6 +56,7 @@ impl GrpcSink {
         rt: &tokio::runtime::Runtime,
         mut client: LearnerClient<Channel>,
         actor_id: u32,
+        session_key: u64,
     ) -> GrpcSink {
         let (tx, rx) = mpsc::channel(IN_FLIGHT);
         let call = rt.spawn(async move {
@@ -70,6 +72,7 @@ impl GrpcSink {
             call,
             handle: rt.handle().clone(),
             actor_id,
+            session_key,
             bytes: Vec::new(),
         }
     }
@@ -102,6 +105,7 @@ impl Sink for GrpcSink {
             transitions: bytes.into(),
             weights_version: b.weights_version,
             episodes: b.episodes.iter().map(episode_to_wire).collect(),
+            session_key: self.session_key,
         };
         let sent = match &self.tx {
             Some(tx) => tx.blocking_send(msg).is_ok(),

@@ -1,6 +1,7 @@
 //! The learner's own RPCs refuse and count bad input: malformed transition
 //! batches (cells, NaN, action index, layout version, count), batches sent
-//! twice, batches from strangers; good batches around them still count.
+//! twice, batches from strangers or in another actor's name without its
+//! session key; good batches around them still count.
 
 use crate::{Reaped, free_port, path_str};
 use proto::v1;
@@ -28,7 +29,7 @@ fn good() -> Transition {
 }
 
 fn batch(
-    actor_id: u32,
+    (actor_id, session_key): (u32, u64),
     seq: u64,
     damage: impl Fn(&mut Vec<u8>, &mut v1::TransitionBatch),
 ) -> v1::TransitionBatch {
@@ -44,6 +45,7 @@ fn batch(
         transitions: Default::default(),
         weights_version: 0,
         episodes: vec![],
+        session_key,
     };
     damage(&mut bytes, &mut b);
     b.transitions = bytes.into();
@@ -80,24 +82,28 @@ fn malformed_duplicate_and_stranger_batches_are_counted_and_train_nothing() {
         let (mut client, r) = actor::link::register(&url, &reg, Duration::from_secs(30), &|| false)
             .await
             .unwrap();
-        let id = r.actor_id;
+        let (id, me) = (r.actor_id, (r.actor_id, r.session_key));
         let batches = vec![
-            batch(id, 0, |_, _| {}),
+            batch(me, 0, |_, _| {}),
             // Stray bits past the window's last cell, in the second record.
-            batch(id, 1, |bytes, _| bytes[PACKED_SIZE + 20] = 0xfc),
+            batch(me, 1, |bytes, _| bytes[PACKED_SIZE + 20] = 0xfc),
             // A NaN reward.
-            batch(id, 2, |bytes, _| {
+            batch(me, 2, |bytes, _| {
                 bytes[168..172].copy_from_slice(&f32::NAN.to_le_bytes())
             }),
             // Action 3.
-            batch(id, 3, |bytes, _| bytes[158] = 3),
-            batch(id, 4, |_, b| b.layout_version = LAYOUT_VERSION + 1),
-            batch(id, 5, |_, b| b.count = N + 1),
-            batch(id, 6, |_, _| {}),
+            batch(me, 3, |bytes, _| bytes[158] = 3),
+            batch(me, 4, |_, b| b.layout_version = LAYOUT_VERSION + 1),
+            batch(me, 5, |_, b| b.count = N + 1),
+            batch(me, 6, |_, _| {}),
             // Sent again: must not be trained on twice.
-            batch(id, 6, |_, _| {}),
-            batch(id + 1000, 0, |_, _| {}),
-            batch(id, 7, |_, _| {}),
+            batch(me, 6, |_, _| {}),
+            batch((id + 1000, r.session_key), 0, |_, _| {}),
+            // In this actor's name, without its key (a later seq, so
+            // that, counted as the actor's, it would be inserted).
+            batch((id, r.session_key ^ 1), 7, |_, _| {}),
+            batch((id, 0), 7, |_, _| {}),
+            batch(me, 7, |_, _| {}),
         ];
         let summary = client
             .stream_transitions(tokio_stream::iter(batches))
@@ -105,7 +111,7 @@ fn malformed_duplicate_and_stranger_batches_are_counted_and_train_nothing() {
             .unwrap()
             .into_inner();
         let n = u64::from(N);
-        assert_eq!(summary.received, 10 * n + 1, "{summary:?}");
+        assert_eq!(summary.received, 12 * n + 1, "{summary:?}");
         assert_eq!(summary.inserted, 3 * n, "{summary:?}");
 
         // The learner's books say why, per actor, and it still serves.
@@ -139,8 +145,32 @@ fn malformed_duplicate_and_stranger_batches_are_counted_and_train_nothing() {
         assert_eq!(a.dropped.get("duplicate"), Some(&n), "{a:?}");
         assert_eq!(a.received, 9 * n + 1, "{a:?}");
         let stranger = stranger.expect("the stranger's batch is on the books");
-        assert_eq!(stranger.dropped.get("unknown_actor"), Some(&n));
+        assert_eq!(stranger.dropped.get("unknown_actor"), Some(&(3 * n)));
         assert_eq!(stranger.inserted, 0);
+        // Nor may another client follow this actor's weights stream.
+        for key in [r.session_key ^ 1, 0] {
+            let request = v1::WeightsRequest {
+                actor_id: id,
+                session_key: key,
+                ..Default::default()
+            };
+            let e = client.stream_weights(request).await.unwrap_err();
+            assert_eq!(e.code(), tonic::Code::PermissionDenied, "{e:?}");
+            assert!(e.message().contains("session_key"), "{e:?}");
+        }
+        let unknown = v1::WeightsRequest {
+            actor_id: id + 1000,
+            session_key: r.session_key,
+            ..Default::default()
+        };
+        let e = client.stream_weights(unknown).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::NotFound, "{e:?}");
+        let own = v1::WeightsRequest {
+            actor_id: id,
+            session_key: r.session_key,
+            ..Default::default()
+        };
+        assert!(client.stream_weights(own).await.is_ok());
         let again = actor::link::register(&url, &reg, Duration::from_secs(5), &|| false).await;
         assert!(again.is_ok(), "the learner serves on after bad input");
     });

@@ -146,11 +146,12 @@ impl Harness {
 pub fn shm_one_actor() -> anyhow::Result<Harness> {
     let names = names("tx");
     let (hub, rx) = Hub::new(info("bench-shm", Some(names.clone())), first_weights());
-    let id = hub.register("bench", "shm")?;
+    let session = hub.register("bench", "shm")?;
     let ingest = crate::serve::shm::ShmIngest::start(hub.clone(), &names, 1)?;
     let reg = v1::RegisterResponse {
         run_id: "bench-shm".into(),
-        actor_id: id,
+        actor_id: session.actor_id,
+        session_key: session.key.0,
         shm_prefix: names.prefix.clone(),
         shm_root: names.root.clone(),
         ..v1::RegisterResponse::default()
@@ -182,7 +183,7 @@ pub fn grpc_one_actor() -> anyhow::Result<Harness> {
         .enable_all()
         .build()?;
     let (hub, rx) = Hub::new(info("bench-grpc", None), first_weights());
-    let id = hub.register("bench", "grpc")?;
+    let session = hub.register("bench", "grpc")?;
     let listener = rt.block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))?;
     let addr = listener.local_addr()?;
     rt.spawn(crate::serve::grpc::serve(
@@ -208,7 +209,7 @@ pub fn grpc_one_actor() -> anyhow::Result<Harness> {
             )
             .expect("the server listens");
         let client = v1::learner_client::LearnerClient::new(channel);
-        let mut sink = GrpcSink::open(&rt, client, id);
+        let mut sink = GrpcSink::open(&rt, client, session.actor_id, session.key.0);
         send_on_request(&mut sink, &data, &go_rx);
         drop(sink);
     });

@@ -1,7 +1,7 @@
 //! The `Learner` gRPC service: registration, transition streams, weights
 //! streams and stats, with health and reflection beside it.
 
-use super::hub::{DropReason, Hub, Ingress, RegisterError};
+use super::hub::{DropReason, Hub, Ingress, RegisterError, SessionError, UNREGISTERED};
 use actor::wire;
 use proto::v1;
 use proto::v1::learner_server::{Learner, LearnerServer};
@@ -212,13 +212,15 @@ impl Learner for LearnerService {
         let r = request.into_inner();
         let transport = check_registration(&self.hub, &r)?;
         let info = &self.hub.info;
-        let id = self
+        let session = self
             .hub
             .register(&r.actor_name, transport)
             .map_err(|e| match e {
                 RegisterError::NameTooLong(_) => Status::invalid_argument(e.to_string()),
                 RegisterError::Full => Status::resource_exhausted(e.to_string()),
+                RegisterError::NoRandomness => Status::unavailable(e.to_string()),
             })?;
+        let id = session.actor_id;
         tracing::info!(actor_id = id, name = %r.actor_name, transport, "actor registered");
         let (prefix, root) = info
             .shm
@@ -244,6 +246,7 @@ impl Learner for LearnerService {
             },
             shm_prefix: prefix,
             shm_root: root,
+            session_key: session.key.0,
         }))
     }
 
@@ -261,6 +264,7 @@ impl Learner for LearnerService {
             ids: Vec::new(),
         };
         let mut stopping = self.stopping.clone();
+        let mut warned = false;
         let result = loop {
             let next = tokio::select! {
                 m = stream.message() => m,
@@ -275,13 +279,24 @@ impl Learner for LearnerService {
             };
             let n = u64::from(b.count);
             summary.received += n;
-            if let Err(why) = hub.received(b.actor_id, b.seq, n) {
-                hub.dropped(b.actor_id, why, n);
+            // From here on, a batch without its actor's key is a stranger's.
+            let id = match hub.check_session(b.actor_id, b.session_key) {
+                Ok(()) => b.actor_id,
+                Err(e) => {
+                    if matches!(e, SessionError::WrongKey(_)) && !warned {
+                        warned = true;
+                        tracing::warn!(%e, "a transition stream's batches count as a stranger's");
+                    }
+                    UNREGISTERED
+                }
+            };
+            if let Err(why) = hub.received(id, b.seq, n) {
+                hub.dropped(id, why, n);
                 summary.dropped += n;
                 continue;
             }
             // `received` marked it connected; the guard marks the end.
-            actor.named(b.actor_id);
+            actor.named(id);
             match unpack(&b) {
                 Ok(ingress) => {
                     // Waits while the trainer is behind: HTTP/2 flow control
@@ -290,13 +305,13 @@ impl Learner for LearnerService {
                     // dropped mid-wait: the guard counts the batch then.
                     let mut pending = Pending {
                         hub,
-                        actor_id: b.actor_id,
+                        actor_id: id,
                         n,
                     };
                     if let Err(lost) = hub.ingress.send(ingress).await {
                         // The trainer has gone: the run is over.
                         let n = lost.0.transitions.len() as u64;
-                        hub.dropped(b.actor_id, DropReason::RunOver, n);
+                        hub.dropped(id, DropReason::RunOver, n);
                         summary.dropped += n;
                     } else {
                         summary.inserted += n;
@@ -304,8 +319,8 @@ impl Learner for LearnerService {
                     pending.n = 0;
                 }
                 Err(why) => {
-                    tracing::warn!(actor_id = b.actor_id, seq = b.seq, %why, "malformed batch");
-                    hub.dropped(b.actor_id, DropReason::Malformed, n);
+                    tracing::warn!(actor_id = id, seq = b.seq, %why, "malformed batch");
+                    hub.dropped(id, DropReason::Malformed, n);
                     summary.dropped += n;
                 }
             }
@@ -321,12 +336,12 @@ impl Learner for LearnerService {
         request: Request<v1::WeightsRequest>,
     ) -> Result<Response<WeightsStream>, Status> {
         let r = request.into_inner();
-        if !self.hub.is_registered(r.actor_id) {
-            return Err(Status::not_found(format!(
-                "actor_id {} is not registered",
-                r.actor_id
-            )));
-        }
+        self.hub
+            .check_session(r.actor_id, r.session_key)
+            .map_err(|e| match e {
+                SessionError::NotRegistered(_) => Status::not_found(e.to_string()),
+                SessionError::WrongKey(_) => Status::permission_denied(e.to_string()),
+            })?;
         let mut rx = self.hub.weights.subscribe();
         let (have, control_only) = (r.have_version, r.control_only);
         let mut stopping = self.stopping.clone();

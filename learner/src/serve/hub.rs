@@ -55,11 +55,57 @@ pub enum RegisterError {
     NameTooLong(usize),
     #[error("this run has taken {MAX_ACTORS} registrations, as many as it takes")]
     Full,
+    #[error("the operating system gave no random bytes for a session key")]
+    NoRandomness,
+}
+
+/// A registration's secret, shown with every batch and weights request.
+#[derive(Clone, Copy, Default, PartialEq, Eq)]
+pub struct SessionKey(pub u64);
+
+impl std::fmt::Debug for SessionKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // Accounts are logged; their keys must not be.
+        f.write_str("SessionKey(..)")
+    }
+}
+
+impl SessionKey {
+    /// A key no other client can guess: from the operating system, not the
+    /// run's seed (a key decides nothing that is learnt or measured).
+    fn new() -> Result<SessionKey, RegisterError> {
+        loop {
+            // 0 is what a client that shows no key sends.
+            match getrandom::u64() {
+                Ok(0) => continue,
+                Ok(k) => return Ok(SessionKey(k)),
+                Err(_) => return Err(RegisterError::NoRandomness),
+            }
+        }
+    }
+}
+
+/// What a registration gives the actor: its id and the key that proves it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Session {
+    pub actor_id: u32,
+    pub key: SessionKey,
+}
+
+/// Why a client may not act as an actor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum SessionError {
+    #[error("actor_id {0} is not registered")]
+    NotRegistered(u32),
+    #[error("session_key is not that of actor_id {0}'s registration")]
+    WrongKey(u32),
 }
 
 /// One actor's counters.
 #[derive(Debug, Clone, Default)]
 pub struct Account {
+    /// The key its batches must show (none for [`UNREGISTERED`]).
+    pub session_key: SessionKey,
     /// False for [`UNREGISTERED`] (its batches are dropped).
     pub registered: bool,
     pub name: String,
@@ -192,10 +238,11 @@ impl Hub {
     /// A new actor id and its account. It counts as connected from its
     /// first batch on: an actor whose reply was lost registers again, and
     /// the id it never learnt must not hold the end of a run.
-    pub fn register(&self, name: &str, transport: &'static str) -> Result<u32, RegisterError> {
+    pub fn register(&self, name: &str, transport: &'static str) -> Result<Session, RegisterError> {
         if name.len() > MAX_NAME {
             return Err(RegisterError::NameTooLong(name.len()));
         }
+        let key = SessionKey::new()?;
         let mut accounts = self.accounts();
         if accounts.len() >= MAX_ACTORS {
             return Err(RegisterError::Full);
@@ -204,13 +251,35 @@ impl Hub {
         accounts.insert(
             id,
             Account {
+                session_key: key,
                 registered: true,
                 name: name.into(),
                 transport,
                 ..Account::default()
             },
         );
-        Ok(id)
+        Ok(Session { actor_id: id, key })
+    }
+
+    /// Whether `key` proves the registration of `actor_id`.
+    pub fn check_session(&self, actor_id: u32, key: u64) -> Result<(), SessionError> {
+        match self.accounts().get(&actor_id).filter(|a| a.registered) {
+            None => Err(SessionError::NotRegistered(actor_id)),
+            Some(a) if a.session_key != SessionKey(key) => Err(SessionError::WrongKey(actor_id)),
+            Some(_) => Ok(()),
+        }
+    }
+
+    /// The account a batch that names `actor_id` and shows `key` is counted
+    /// on: the actor's own only with its key, so that no client can count
+    /// (or take the sequence numbers of) another's batches; every other
+    /// batch is a stranger's.
+    pub fn account_of(&self, actor_id: u32, key: u64) -> u32 {
+        if self.check_session(actor_id, key).is_ok() {
+            actor_id
+        } else {
+            UNREGISTERED
+        }
     }
 
     /// The account `actor_id`'s batches go to.
@@ -446,7 +515,7 @@ mod tests {
         assert!(!hub.is_registered(7), "counting it must not register it");
         assert_eq!(hub.received(7, 1, 64), Err(DropReason::UnknownActor));
         hub.dropped(7, DropReason::UnknownActor, 128);
-        let id = hub.register("a", "grpc").unwrap();
+        let id = hub.register("a", "grpc").unwrap().actor_id;
         assert_eq!(hub.received(id, 0, 10), Ok(()));
         assert_eq!(hub.received(id, 3, 10), Ok(()), "seq 1 and 2 went missing");
         // A batch sent again is refused, and the sequence stays where it was.
@@ -471,6 +540,39 @@ mod tests {
     }
 
     #[test]
+    fn only_its_session_key_speaks_for_an_actor() {
+        let hub = hub();
+        let a = hub.register("a", "grpc").unwrap();
+        let b = hub.register("b", "grpc").unwrap();
+        assert_ne!(a.key, b.key);
+        assert_ne!(
+            a.key,
+            SessionKey(0),
+            "0 is what a client without a key shows"
+        );
+        assert_eq!(hub.check_session(a.actor_id, a.key.0), Ok(()));
+        assert_eq!(
+            hub.check_session(a.actor_id, b.key.0),
+            Err(SessionError::WrongKey(a.actor_id))
+        );
+        assert_eq!(
+            hub.check_session(a.actor_id, 0),
+            Err(SessionError::WrongKey(a.actor_id))
+        );
+        assert_eq!(
+            hub.check_session(99, a.key.0),
+            Err(SessionError::NotRegistered(99))
+        );
+        assert_eq!(hub.account_of(a.actor_id, a.key.0), a.actor_id);
+        // b's key in a's name: a stranger's batch, not a's.
+        assert_eq!(hub.account_of(a.actor_id, b.key.0), UNREGISTERED);
+        assert!(
+            !format!("{:?}", hub.snapshot()).contains(&a.key.0.to_string()),
+            "keys stay out of logs"
+        );
+    }
+
+    #[test]
     fn made_up_ids_share_one_account_and_registrations_are_bounded() {
         let hub = hub();
         for id in 100..1100 {
@@ -483,10 +585,10 @@ mod tests {
 
         let long = "x".repeat(MAX_NAME + 1);
         assert_eq!(
-            hub.register(&long, "grpc"),
+            hub.register(&long, "grpc").map(|s| s.actor_id),
             Err(RegisterError::NameTooLong(MAX_NAME + 1))
         );
-        let id = hub.register("a", "grpc").unwrap();
+        let id = hub.register("a", "grpc").unwrap().actor_id;
         assert_eq!(hub.connected(), 0, "not before its first batch");
         assert_eq!(hub.received(id, u64::MAX, 1), Err(DropReason::Malformed));
         assert_eq!(hub.connected(), 0, "nor after a bad one");
@@ -499,13 +601,16 @@ mod tests {
         for _ in hub.snapshot().len()..MAX_ACTORS {
             hub.register("a", "grpc").unwrap();
         }
-        assert_eq!(hub.register("one more", "grpc"), Err(RegisterError::Full));
+        assert_eq!(
+            hub.register("one more", "grpc").map(|s| s.actor_id),
+            Err(RegisterError::Full)
+        );
     }
 
     #[test]
     fn an_actor_stays_connected_while_any_of_its_streams_is_open() {
         let hub = hub();
-        let id = hub.register("a", "grpc").unwrap();
+        let id = hub.register("a", "grpc").unwrap().actor_id;
         for seq in 0..2 {
             hub.received(id, seq, 1).unwrap();
             hub.stream_opened(id);
@@ -522,7 +627,7 @@ mod tests {
     #[test]
     fn a_shared_memory_actor_whose_session_ended_stays_disconnected() {
         let hub = hub();
-        let id = hub.register("a", "shm").unwrap();
+        let id = hub.register("a", "shm").unwrap().actor_id;
         hub.received(id, 0, 1).unwrap();
         assert_eq!(hub.connected(), 1);
         hub.session_ended(id);

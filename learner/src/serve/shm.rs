@@ -53,7 +53,7 @@ fn unpack(r: &ShmRecord) -> Result<Ingress, String> {
 /// Counts one record and unpacks it; `None` if there is nothing to train on.
 fn take_record(hub: &Hub, r: &ShmRecord) -> Option<Ingress> {
     let (id, n) = (
-        r.actor_id,
+        hub.account_of(r.actor_id, r.session_key),
         u64::from(r.count.min(RECORD_TRANSITIONS as u32)),
     );
     if let Err(why) = hub.received(id, r.seq, n) {
