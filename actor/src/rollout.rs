@@ -110,9 +110,16 @@ pub struct VecRollout {
     rng: SweepRng,
     obs: Vec<f32>,
     q: Vec<f32>,
-    /// Q(s, a) of the transitions emitted in this step, for priorities.
+    /// Q(s, a) of the transitions that end an episode in this step, for
+    /// their priorities.
     emitted_q: Vec<f32>,
-    /// Their s' laid out flat, its Q-values, and where `forward` is masked.
+    /// With priorities, the last step's transitions whose episode goes on:
+    /// their s' is the slot's next observation, whose Q-values the next
+    /// step's inference computes anyway, so they wait for it (the slot, the
+    /// transition, its Q(s, a)).
+    held: Vec<(usize, Transition, f32)>,
+    /// The s' of the transitions that end an episode, laid out flat, its
+    /// Q-values, and where `forward` is masked.
     next_obs: Vec<f32>,
     next_q: Vec<f32>,
     next_blocked: Vec<bool>,
@@ -192,6 +199,7 @@ impl VecRollout {
             obs: vec![0.0; config.envs * config.layout.inputs()],
             q: vec![0.0; config.envs * ACTIONS],
             emitted_q: Vec::new(),
+            held: Vec::new(),
             next_obs: Vec::new(),
             next_q: Vec::new(),
             next_blocked: Vec::new(),
@@ -205,7 +213,7 @@ impl VecRollout {
     /// Whether every environment is at the start of an episode: the only
     /// moments whose state [`VecRollout::save`] captures completely.
     pub fn at_episode_starts(&self) -> bool {
-        self.slots.iter().all(|s| s.env.t() == 0)
+        self.held.is_empty() && self.slots.iter().all(|s| s.env.t() == 0)
     }
 
     /// The exploration RNG and each slot's episode count. Restored with
@@ -236,6 +244,12 @@ impl VecRollout {
     /// Takes one step in every environment with `net` at `epsilon`, pushing a
     /// transition per environment to `transitions` and a report per finished
     /// episode to `finished`. `version` is the weights version of `net`.
+    ///
+    /// With priorities, a transition whose episode goes on is pushed one
+    /// step late, with its priority from that step's inference; an
+    /// episode's transitions all come before or with its report, and a
+    /// rollout dropped mid-episode loses at most one step per environment
+    /// of an episode that is cut anyway.
     pub fn step(
         &mut self,
         net: &Network,
@@ -253,6 +267,9 @@ impl VecRollout {
             layout.write_flat(&slot.current, obs);
         }
         net.q_batch(&self.obs, &mut self.q);
+        if self.config.priorities {
+            self.release_held(transitions);
+        }
         let first = transitions.len();
         self.emitted_q.clear();
         for (i, slot) in self.slots.iter_mut().enumerate() {
@@ -294,8 +311,14 @@ impl VecRollout {
             });
             let n = self.config.n_steps.max(1);
             while slot.pending.len() == n || (r.done && !slot.pending.is_empty()) {
-                transitions.push(n_step(&slot.pending, self.config.gamma, flags, &next));
-                self.emitted_q.push(slot.pending[0].q);
+                let t = n_step(&slot.pending, self.config.gamma, flags, &next);
+                let q_sa = slot.pending[0].q;
+                if self.config.priorities && !r.done {
+                    self.held.push((i, t, q_sa));
+                } else {
+                    transitions.push(t);
+                    self.emitted_q.push(q_sa);
+                }
                 slot.pending.pop_front();
             }
             slot.current = next;
@@ -320,9 +343,29 @@ impl VecRollout {
         }
     }
 
-    /// Sets each of `emitted`'s initial priority: one batched inference over
-    /// their s' (Ape-X's actors do the same with their copy of the network).
+    /// Pushes the last step's held transitions with their priorities, from
+    /// this step's Q-values of their s' (Ape-X's actors do the same with
+    /// their copy of the network).
+    fn release_held(&mut self, transitions: &mut Vec<Transition>) {
+        let layout = self.config.layout;
+        for (i, mut t, q_sa) in self.held.drain(..) {
+            let blocked = forward_blocked(&layout, &self.slots[i].current);
+            let q_next = &self.q[i * ACTIONS..(i + 1) * ACTIONS];
+            let p = td_error(&t, blocked, self.config.gamma, q_sa, q_next);
+            // A network gone non-finite leaves the learner's default.
+            if p.is_finite() {
+                t.set_priority(p);
+            }
+            transitions.push(t);
+        }
+    }
+
+    /// Sets the initial priority of `emitted`, transitions that end an
+    /// episode: one batched inference over their s'.
     fn prioritize(&mut self, net: &Network, emitted: &mut [Transition]) {
+        if emitted.is_empty() {
+            return;
+        }
         let layout = self.config.layout;
         let n = layout.inputs();
         self.next_obs.resize(emitted.len() * n, 0.0);
@@ -389,16 +432,22 @@ mod tests {
         };
         let (plain, prioritized) = (run(false), run(true));
         assert!(plain.iter().all(|t| t.actor_priority().is_none()));
-        assert_eq!(plain.len(), prioritized.len());
+        // The same experience, only the priority added, and those of the
+        // last step whose episodes go on still held (one per environment).
+        assert_eq!(plain.len() - prioritized.len(), 3);
+        let mut unmatched = plain.clone();
         let n = layout.inputs();
         let (mut obs, mut next) = (vec![0.0; n], vec![0.0; n]);
         let (mut bootstrapped, mut masked) = (0, 0);
-        for (a, b) in plain.iter().zip(&prioritized) {
-            // The same experience, only the priority added.
+        for b in &prioritized {
             let mut stripped = *b;
             stripped.flags &= !Transition::PRIORITIZED;
             stripped.priority = 0.0;
-            assert_eq!(*a, stripped);
+            let at = unmatched
+                .iter()
+                .position(|a| *a == stripped)
+                .expect("a transition of the plain run");
+            unmatched.swap_remove(at);
             b.write_obs(&layout, &mut obs);
             b.write_next_obs(&layout, &mut next);
             let q = net.q_values(&obs)[usize::from(b.action)];
@@ -420,6 +469,50 @@ mod tests {
             bootstrapped > 300 && masked > 10,
             "{bootstrapped}, {masked}"
         );
+        // Both kinds of episode end were priced by their own inference.
+        assert!(prioritized.iter().any(|t| t.truncated()));
+    }
+
+    #[test]
+    fn held_transitions_keep_each_environment_in_order() {
+        let net = Network::from(PaperMlp::init(4));
+        let run = |priorities| {
+            let mut r = VecRollout::new(RolloutConfig {
+                priorities,
+                ..config(9)
+            });
+            let (mut ts, mut done) = (Vec::new(), Vec::new());
+            for _ in 0..130 {
+                r.step(&net, 0, 0.5, &mut ts, &mut done);
+                // Every transition of an episode is out by its report.
+                let ends = ts.iter().filter(|t| t.terminal() || t.truncated()).count();
+                assert_eq!(ends, done.len());
+            }
+            assert!(done.len() >= 8, "{}", done.len());
+            (ts, r.at_episode_starts())
+        };
+        let ((plain, _), (prioritized, at_starts)) = (run(false), run(true));
+        assert_eq!(
+            prioritized.len(),
+            plain.len() - 4,
+            "one step held per environment"
+        );
+        assert!(!at_starts, "held transitions are not a state to save");
+        // Without priorities environment i's transitions are i, i + 4, …: each
+        // environment's come in the same order with them.
+        // (Environments can take equal steps at the start: any equal one
+        // that keeps its environment in order matches.)
+        let (mut last, mut used) = ([None; 4], vec![false; plain.len()]);
+        for t in &prioritized {
+            let mut t = *t;
+            t.flags &= !Transition::PRIORITIZED;
+            t.priority = 0.0;
+            let at = (0..plain.len())
+                .find(|&j| !used[j] && plain[j] == t && last[j % 4] < Some(j))
+                .expect("the same experience, each environment in order");
+            used[at] = true;
+            last[at % 4] = Some(at);
+        }
     }
 
     #[test]
