@@ -220,7 +220,8 @@ impl Replay {
         for (&slot, &d) in slots.iter().zip(td) {
             let v = f64::from(d.abs()) + PRIORITY_FLOOR;
             p.max = p.max.max(v);
-            p.set(slot, v.powf(p.config.alpha));
+            // `libm`: the same priorities, to the bit, on every machine.
+            p.set(slot, libm::pow(v, p.config.alpha));
         }
     }
 
@@ -279,7 +280,7 @@ impl Replay {
                 }
                 _ => p.max,
             };
-            p.set(self.next, v.powf(p.config.alpha));
+            p.set(self.next, libm::pow(v, p.config.alpha));
         }
         if self.items.len() < self.capacity {
             self.items.push(t);
@@ -315,7 +316,7 @@ impl Replay {
                     let prob = p.tree[p.leaves + slot] / total;
                     batch
                         .weights
-                        .push((self.items.len() as f64 * prob).powf(-p.config.beta) as f32);
+                        .push(libm::pow(self.items.len() as f64 * prob, -p.config.beta) as f32);
                     slot
                 }
                 None => {

@@ -40,7 +40,9 @@ impl Sinusoidal {
     pub fn epsilon(&self, x: u64) -> f64 {
         let x = x as f64;
         let phase = std::f64::consts::TAU * x * f64::from(self.periods) / self.episodes as f64;
-        (self.start * self.decay.powf(x) * 0.5 * (1.0 + phase.cos())).clamp(0.0, 1.0)
+        // `libm`, not the platform's: the same ε, to the bit, on every
+        // machine, so that a lock-step run is the same everywhere.
+        (self.start * libm::pow(self.decay, x) * 0.5 * (1.0 + libm::cos(phase))).clamp(0.0, 1.0)
     }
 
     /// The episodes at which the cosine reaches a trough: the middle of each

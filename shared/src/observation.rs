@@ -345,7 +345,15 @@ impl FromStr for ObsLayout {
             .map_err(|e| bad(e.to_string()))?;
         let mut layout = ObsLayout::paper(view);
         let f = &mut layout.features;
+        // Each option once: `hint=nearest+hint=planner` would otherwise
+        // mean whichever came last, and one layout would have many names.
+        let mut seen: Vec<&str> = Vec::new();
         for part in parts {
+            let option = part.split('=').next().unwrap_or(part);
+            if seen.contains(&option) {
+                return Err(bad(format!("{option:?} is given twice")));
+            }
+            seen.push(option);
             match part {
                 "split" => f.cells = Cells::Split,
                 "frontier" => f.frontier = true,
@@ -513,6 +521,14 @@ mod tests {
         assert!("allocentric+mask".parse::<ObsLayout>().is_err());
         let e = "egocentric+wide".parse::<ObsLayout>().unwrap_err();
         assert!(e.to_string().contains("\"wide\""), "{e}");
+        for (name, option) in [
+            ("egocentric+hint=nearest+hint=planner", "hint"),
+            ("egocentric+split+coarse=1+coarse=2", "coarse"),
+            ("egocentric+split+split", "split"),
+        ] {
+            let e = name.parse::<ObsLayout>().unwrap_err().to_string();
+            assert!(e.contains(&format!("{option:?} is given twice")), "{e}");
+        }
     }
 
     #[test]

@@ -67,9 +67,16 @@ impl Grid {
     /// it cannot reach become walls.
     fn finish(&mut self, rng: &mut SweepRng) -> Room {
         let r = self.rows - 2;
-        let candidates: Vec<usize> = (1..self.cols - 1)
-            .filter(|&c| !self.wall[r * self.cols + c] && !self.wall[(r - 1) * self.cols + c])
+        let free = |c: usize| !self.wall[r * self.cols + c];
+        let mut candidates: Vec<usize> = (1..self.cols - 1)
+            .filter(|&c| free(c) && !self.wall[(r - 1) * self.cols + c])
             .collect();
+        if candidates.is_empty() {
+            // Clutter can wall the whole row above (about once in 10^9
+            // rooms): then any free cell of the south row, which every
+            // layout keeps clear.
+            candidates = (1..self.cols - 1).filter(|&c| free(c)).collect();
+        }
         let c = candidates[rng.index(candidates.len())];
         let base = Pos::new(r, c);
         let reached = crate::room::flood_fill(self.rows, self.cols, &self.wall, base);
@@ -169,6 +176,14 @@ fn hall(rng: &mut SweepRng) -> Grid {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_base_is_found_when_clutter_walls_the_row_above_the_south_one() {
+        let mut g = Grid::open(12, 12);
+        g.fill(9..10, 1..11);
+        let room = g.finish(&mut SweepRng::new(1));
+        assert_eq!(room.base().row, 10);
+    }
 
     #[test]
     fn every_family_makes_valid_rooms_reproducibly() {

@@ -44,9 +44,6 @@ impl Room {
         base: Pos,
         heading: Heading,
     ) -> Result<Room, RoomError> {
-        if rows < 3 || cols < 3 {
-            return Err(RoomError::TooSmall { rows, cols });
-        }
         if obstacle.len() != rows * cols {
             return Err(RoomError::WrongCellCount {
                 rows,
@@ -54,6 +51,8 @@ impl Room {
                 got: obstacle.len(),
             });
         }
+        // Before the size: in a grid under 3x3 every cell is on the border,
+        // and a free one there is what can be located.
         for row in 0..rows {
             for col in 0..cols {
                 let border = row == 0 || col == 0 || row == rows - 1 || col == cols - 1;
@@ -61,6 +60,9 @@ impl Room {
                     return Err(RoomError::FreeOnBorder(Pos::new(row, col)));
                 }
             }
+        }
+        if rows < 3 || cols < 3 {
+            return Err(RoomError::TooSmall { rows, cols });
         }
         if base.row >= rows || base.col >= cols || obstacle[base.row * cols + base.col] {
             return Err(RoomError::BaseNotFree(base));

@@ -40,6 +40,8 @@ pub enum RoomFileErrorKind {
     RowLength { got: usize, expected: usize },
     #[error("blank line inside the grid")]
     BlankLine,
+    #[error("blank line before the grid: only blank lines after it are ignored")]
+    LeadingBlankLine,
     #[error("second base marker (the first is at line {line}, column {col}): a room has one base")]
     SecondBase { line: usize, col: usize },
     #[error("no base: mark the start cell with '^', '>', 'v' or '<'")]
@@ -95,15 +97,19 @@ pub fn parse(text: &str, file: &str) -> Result<Room, RoomFileError> {
         if line.starts_with(';') {
             continue;
         }
-        if line.trim().is_empty() {
+        // Only an empty line is blank: a line of spaces is stray characters,
+        // named where they are.
+        if line.is_empty() {
             blank_at.get_or_insert(line_no);
             continue;
         }
         if let Some(blank) = blank_at {
-            if !row_lines.is_empty() {
-                return Err(fail(Some((blank, 1)), RoomFileErrorKind::BlankLine));
-            }
-            blank_at = None;
+            let kind = if row_lines.is_empty() {
+                RoomFileErrorKind::LeadingBlankLine
+            } else {
+                RoomFileErrorKind::BlankLine
+            };
+            return Err(fail(Some((blank, 1)), kind));
         }
         let row = row_lines.len();
         let mut len = 0;
@@ -233,6 +239,32 @@ mod tests {
         assert!(parse("###\r\n#^#\r\n###\r\n", "w.room").is_ok());
         let e = parse("###\n#^#\n\n###\n", "b.room").unwrap_err();
         assert_eq!(e.to_string(), "b.room:3:1: blank line inside the grid");
+        // Only the trailing ones are ignored (the spec), and only empty
+        // lines are blank.
+        assert!(parse("; a room\n###\n#^#\n###\n\n\r\n", "t.room").is_ok());
+        let e = parse("; a room\n\n###\n#^#\n###\n", "f.room").unwrap_err();
+        assert_eq!(
+            (e.at, e.kind),
+            (Some((2, 1)), RoomFileErrorKind::LeadingBlankLine)
+        );
+        for (text, at, ch) in [
+            ("###\n#^#\n###\n  \n", (4, 1), ' '),
+            ("###\n#^#\n\u{a0}\n###\n", (3, 1), '\u{a0}'),
+        ] {
+            let e = parse(text, "w.room").unwrap_err();
+            assert_eq!(
+                (e.at, e.kind),
+                (Some(at), RoomFileErrorKind::BadCharacter(ch))
+            );
+        }
+    }
+
+    #[test]
+    fn a_grid_too_small_is_located_at_its_open_border() {
+        for (text, at) in [("##\n#^\n##\n", (2, 2)), ("#^#\n", (1, 2))] {
+            let e = parse(text, "s.room").unwrap_err();
+            assert_eq!((e.at, e.kind), (Some(at), RoomFileErrorKind::FreeOnBorder));
+        }
     }
 
     #[test]

@@ -8,8 +8,10 @@ use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use thiserror::Error;
 
-/// The most rooms a `generated:` or `ood:` set may name.
-pub const MAX_ROOMS: usize = 10_000_000;
+/// The most rooms a `generated:` or `ood:` set may name. Every room is held
+/// at once (about 1 KB each): a million is a gigabyte, and a misspelt
+/// count must not ask for ten.
+pub const MAX_ROOMS: usize = 1_000_000;
 
 /// Where rooms come from.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -178,7 +180,7 @@ mod tests {
             "generated:10",
             "generated:x@1",
             "generated:0@1",
-            "generated:10000001@1",
+            "generated:1000001@1",
             "generated:5@-1",
             "generated:+3@1",
             "generated:3@+1",
@@ -195,6 +197,7 @@ mod tests {
         assert_eq!(rooms.len(), 3);
         assert_eq!(rooms[2].room, generate(9, 2).room);
         assert!("generated:3@0".parse::<RoomSpec>().is_ok());
+        assert!("generated:1000000@1".parse::<RoomSpec>().is_ok());
         let ood: RoomSpec = "ood:6@2".parse().unwrap();
         assert_eq!(ood, RoomSpec::Ood { count: 6, seed: 2 });
         assert_eq!(ood.to_string(), "ood:6@2");

@@ -273,6 +273,13 @@ impl Transition {
                 "expected bits 0 to 6 only",
             ));
         }
+        if t.terminal() && t.truncated() {
+            return Err(bad(
+                "flags",
+                t.flags.to_string(),
+                "expected terminal (bit 0) or truncated (bit 1), not both: an episode ends one way",
+            ));
+        }
         for (field, v) in [("time", t.time), ("next_time", t.next_time)] {
             if !(0.0..=1.0).contains(&v) {
                 return Err(bad(field, v.to_string(), "expected a number in [0, 1]"));
@@ -386,6 +393,9 @@ mod tests {
         b[ACTION_AT] = 3;
         assert!(err(&b).contains("action is 3"));
         let mut b = good.clone();
+        b[ACTION_AT + 1] = Transition::TERMINAL | Transition::TRUNCATED;
+        assert!(err(&b).contains("flags is 3, expected terminal (bit 0) or truncated"));
+        let mut b = good.clone();
         b[EXTRA_AT + 1] = 5;
         assert!(err(&b).contains("extra is 5, expected a hint action"));
         let mut b = good.clone();
@@ -424,7 +434,8 @@ mod tests {
             (window.clone(), maps.clone(), extra.clone()),
             (window, maps, extra),
             0u8..3,
-            0u8..128,
+            // Never both ends of an episode.
+            (0u8..128).prop_map(|f| if f & 3 == 3 { f & !2 } else { f }),
             (0.0f32..=1.0, 0.0f32..=1.0),
             -1.0f32..=1.0,
             0.0f32..1e6,

@@ -48,12 +48,14 @@ class Room:
             line = line.removesuffix("\r")
             if line.startswith(";"):
                 continue
-            if not line.strip():
+            # Only trailing blank lines are ignored, and only empty ones are
+            # blank.
+            if not line:
                 blank = blank or number
                 continue
-            if blank and grid:
-                fail(blank, 1, "blank line inside the grid")
-            blank = None
+            if blank:
+                fail(blank, 1, "blank line inside the grid" if grid
+                     else "blank line before the grid")
             row = []
             for col, ch in enumerate(line, start=1):
                 if ch == "#":
@@ -74,8 +76,6 @@ class Room:
             lines.append(number)
         if not grid:
             fail(None, None, "empty: the file has no grid rows")
-        if len(grid) < 3 or len(grid[0]) < 3:
-            fail(None, None, "a room needs at least 3x3 cells")
         if not base:
             fail(None, None, "no base: mark the start cell with '^', '>', 'v' or '<'")
         rows, cols = len(grid), len(grid[0])

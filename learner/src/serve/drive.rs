@@ -44,9 +44,9 @@ fn map_fits(tracker: &Tracker) -> Result<(), Status> {
 }
 
 /// The widest map, in cells each way, that a search hint plans over: the
-/// planner's breadth-first search over poses (four per cell) counts steps in
-/// 16 bits and holds a few bytes per pose, so a session costs at most a few
-/// MB. A room 126 cells a side is 40 m at a robot's 32 cm.
+/// planner's breadth-first search over poses (four per cell) holds a few
+/// bytes per pose, so a session costs at most a few MB and each step's plan
+/// a bounded time. A room 126 cells a side is 40 m at a robot's 32 cm.
 pub const HINT_MAP_SIDE: usize = 126;
 
 type Tx = mpsc::Sender<Result<v1::DriveResponse, Status>>;

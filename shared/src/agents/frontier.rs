@@ -32,7 +32,8 @@ use super::{Agent, Percept};
 use crate::env::Belief;
 use crate::geometry::{Action, Heading, Pos};
 
-const UNSEEN: u16 = u16::MAX;
+/// 32 bits: a room file can be large enough for 16-bit step counts to wrap.
+const UNSEEN: u32 = u32::MAX;
 /// How much `P(free)` weighs against distance: a probe's score is
 /// `(steps + 1) / P(free)^ALPHA`. At 1 this would be the expected steps per
 /// new cell; below 1 it favours near probes, because a near cell left for
@@ -45,7 +46,7 @@ pub struct Frontier {
     cols: usize,
     /// Copy of the belief map taken at each replan, row-major.
     map: Vec<Belief>,
-    dist: Vec<u16>,
+    dist: Vec<u32>,
     /// The state each state was first reached from, and by which action.
     parent: Vec<(u32, Action)>,
     queue: Vec<u32>,
@@ -165,7 +166,7 @@ impl Frontier {
     }
 
     /// Expected steps per new cell of probing `q` towards `h` from `dist` steps away.
-    fn score(&mut self, q: Pos, h: Heading, dist: u16) -> f32 {
+    fn score(&mut self, q: Pos, h: Heading, dist: u32) -> f32 {
         let mut features = std::mem::take(&mut self.features);
         probe_model::active_features(self, q, h, false, &mut features);
         let model = self.model.as_deref().unwrap_or_else(|| &FITTED);
@@ -178,7 +179,7 @@ impl Frontier {
             });
         }
         self.features = features;
-        (f32::from(dist) + 1.0) / p_free.max(1e-4).powf(ALPHA)
+        (dist as f32 + 1.0) / libm::powf(p_free.max(1e-4), ALPHA)
     }
 
     fn replan(&mut self, p: &Percept<'_>) {
@@ -208,7 +209,7 @@ impl Frontier {
             let d = self.dist[s as usize];
             // A score is at least `dist + 1` (P(free) <= 1): once BFS depth
             // passes the best score, nothing better can appear.
-            if best.is_some_and(|(b, _)| f32::from(d) + 1.0 > b) {
+            if best.is_some_and(|(b, _)| d as f32 + 1.0 > b) {
                 break;
             }
             let (pos, h) = self.pose(s);

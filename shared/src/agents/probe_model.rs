@@ -236,7 +236,9 @@ impl Model {
     pub fn p_obstacle(&self, active: &[u16]) -> f32 {
         let mut h = [0.0; HIDDEN];
         self.hidden(active, &mut h);
-        1.0 / (1.0 + (-self.logit(&h)).exp())
+        // `libm`, not the platform's: the planner's choices, and the hint
+        // bytes it gives, are the same on every machine.
+        1.0 / (1.0 + libm::expf(-self.logit(&h)))
     }
 
     /// Adds the log-loss gradient of one sample to `grad`; returns its loss.
@@ -244,7 +246,7 @@ impl Model {
         let mut h = [0.0; HIDDEN];
         self.hidden(active, &mut h);
         let z = self.logit(&h);
-        let p = 1.0 / (1.0 + (-z).exp());
+        let p = 1.0 / (1.0 + libm::expf(-z));
         let y = if obstacle { 1.0 } else { 0.0 };
         let dz = p - y;
         let out = FEATURES * HIDDEN;

@@ -96,8 +96,16 @@ pub enum WeightsError {
     ParamCount { expected: u64, got: u64 },
     #[error("corrupted weights: checksum {got:#010x}, expected {expected:#010x}")]
     Checksum { got: u32, expected: u32 },
-    #[error("a parameter is not finite (index {0})")]
-    NotFinite(usize),
+    #[error("parameter {0} is not finite or is beyond ±1e30")]
+    OutOfRange(usize),
+}
+
+/// The largest parameter magnitude a weights file may hold.
+pub const MAX_PARAM: f32 = 1e30;
+
+/// Whether `p` may be a parameter: finite, and within ±[`MAX_PARAM`].
+pub fn in_range(p: f32) -> bool {
+    p.is_finite() && p.abs() <= MAX_PARAM
 }
 
 /// Encodes `net` with its header.
@@ -217,8 +225,11 @@ pub fn decode(bytes: &[u8]) -> Result<(Header, Network), WeightsError> {
         .chunks_exact(4)
         .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
         .collect();
-    if let Some(i) = params.iter().position(|p| !p.is_finite()) {
-        return Err(WeightsError::NotFinite(i));
+    // No trained network comes near the bound; past it, a product with an
+    // input could overflow in one kernel and not in the other (FMA), and
+    // machines would disagree.
+    if let Some(i) = params.iter().position(|p| !in_range(*p)) {
+        return Err(WeightsError::OutOfRange(i));
     }
     let net = match kind {
         ModelKind::PaperMlp => {
@@ -286,6 +297,15 @@ mod tests {
         let mut v2 = bytes.clone();
         v2[8] = 2;
         assert_eq!(decode(&v2), Err(WeightsError::Version(2)));
+        // Finite but past the bound: refused, as a non-finite one is.
+        for huge in [2e30f32, -3e38, f32::NAN, f32::INFINITY] {
+            let mut mlp = PaperMlp::init(1);
+            mlp.w1[5] = huge;
+            let net: Network = mlp.into();
+            assert_eq!(net.first_non_finite(), Some(5));
+            let bytes = encode(&net, allo, 1);
+            assert_eq!(decode(&bytes), Err(WeightsError::OutOfRange(5)));
+        }
     }
 
     #[test]

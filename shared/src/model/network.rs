@@ -71,10 +71,14 @@ impl Network {
         }
     }
 
-    /// The index of the first parameter that is not finite, if one is: such
-    /// a network is refused when its weights are decoded.
+    /// The index of the first parameter that is not finite (or beyond
+    /// ±1e30, as good as infinite), if one is: such a network is refused
+    /// when its weights are decoded.
     pub fn first_non_finite(&self) -> Option<usize> {
-        self.to_flat().iter().position(|p| !p.is_finite())
+        // The bound the weights format keeps: what passes here can be read back.
+        self.to_flat()
+            .iter()
+            .position(|p| !super::format::in_range(*p))
     }
 
     /// Q-values of `obs.len() / inputs` observations into `out` (3 per row);
