@@ -324,6 +324,47 @@ fn serve_answers_refuses_bad_input_and_reloads() {
     assert!(wait(&mut server.child, Duration::from_secs(10)).success());
 }
 
+#[test]
+fn a_watcher_of_health_does_not_hold_a_stopping_server_open() {
+    use tonic_health::pb::health_check_response::ServingStatus;
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("ckpt");
+    write_checkpoint(&ckpt, 1, 1);
+    let mut server = serve(&ckpt, &[]);
+    let rt = runtime();
+    // Health needs no token, and a Watch stream never ends by itself.
+    let mut watch = rt.block_on(async {
+        let mut h = tonic_health::pb::health_client::HealthClient::new(connect(&server.addr).await);
+        let mut w = h
+            .watch(tonic_health::pb::HealthCheckRequest {
+                service: "sweep.v1.Policy".into(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let first = w.message().await.unwrap().unwrap();
+        assert_eq!(first.status, ServingStatus::Serving as i32);
+        w
+    });
+    let kill = Command::new("kill")
+        .args(["-TERM", &server.child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    // The watcher hears that it is stopping, and the stream is cut off after
+    // the grace (5 s) rather than holding the process.
+    let heard = rt.block_on(async {
+        tokio::time::timeout(Duration::from_secs(5), watch.message())
+            .await
+            .expect("an update before the grace ends")
+    });
+    assert_eq!(
+        heard.unwrap().unwrap().status,
+        ServingStatus::NotServing as i32
+    );
+    assert!(wait(&mut server.child, Duration::from_secs(15)).success());
+}
+
 type Outbox = tokio::sync::mpsc::Sender<v1::DriveRequest>;
 
 async fn open_drive(

@@ -195,12 +195,12 @@ async fn serve(c: ServeConfig, security: super::security::Security) -> anyhow::R
         session_idle: seconds("session_idle", c.session_idle)?,
     };
     let (stop_tx, stopping) = tokio::sync::watch::channel(false);
-    let mut policy = PolicyService::new(served.clone(), limits, stopping);
+    let mut policy = PolicyService::new(served.clone(), limits, stopping.clone());
     if c.spin_ms > 0.0 {
         let window = Duration::from_secs_f64(c.spin_ms / 1e3);
         policy = policy.with_spinner(super::spin::Spinner::start(window)?);
     }
-    let (health, reflection) = health_and_reflection(&[
+    let (health, reflection, reporter) = health_and_reflection(&[
         "",
         proto::v1::policy_server::PolicyServer::<PolicyService>::NAME,
     ])
@@ -221,9 +221,12 @@ async fn serve(c: ServeConfig, security: super::security::Security) -> anyhow::R
         .serve_with_incoming_shutdown(incoming(listener), async move {
             stop_signal().await;
             eprintln!("stopping: ending open Drive sessions");
+            reporter.stopping().await;
             let _ = stop_tx.send(true);
         });
-    server.await.context("the policy server failed")?;
+    super::grpc::drained(server, stopping)
+        .await
+        .context("the policy server failed")?;
     drop(served);
     Ok(())
 }

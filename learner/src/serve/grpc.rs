@@ -411,15 +411,48 @@ where
 /// Accepted connections with Nagle's algorithm off: `Server::tcp_nodelay`
 /// applies only to addresses tonic binds itself, and with Nagle on, small
 /// HTTP/2 window updates wait for delayed ACKs (stalls of 40 to 200 ms).
+///
+/// A failed accept is handled here: tonic would retry it at once, so out of
+/// file descriptors (EMFILE) the server would spin a core and starve the
+/// calls it has. Must be called inside a runtime: the accepting task lives
+/// until the server drops the stream.
 pub fn incoming(
     listener: tokio::net::TcpListener,
 ) -> impl Stream<Item = std::io::Result<TcpStream>> + use<> {
-    use tokio_stream::StreamExt;
-    tokio_stream::wrappers::TcpListenerStream::new(listener).map(|s| {
-        let s = s?;
-        s.set_nodelay(true)?;
-        Ok(s)
-    })
+    use std::io::ErrorKind;
+    let (tx, rx) = tokio::sync::mpsc::channel(16);
+    tokio::spawn(async move {
+        let mut warned = false;
+        loop {
+            let accepted = tokio::select! {
+                a = listener.accept() => a,
+                () = tx.closed() => return,
+            };
+            match accepted {
+                Ok((s, _)) => {
+                    // A socket that cannot take the option is failing anyway.
+                    let _ = s.set_nodelay(true);
+                    if tx.send(Ok(s)).await.is_err() {
+                        return;
+                    }
+                }
+                // One peer gave up mid-accept: nothing to wait for.
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        ErrorKind::ConnectionAborted | ErrorKind::ConnectionReset
+                    ) => {}
+                Err(e) => {
+                    if !warned {
+                        tracing::warn!(%e, "cannot accept connections; retrying every 100 ms");
+                        warned = true;
+                    }
+                    tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+                }
+            }
+        }
+    });
+    tokio_stream::wrappers::ReceiverStream::new(rx)
 }
 
 /// [`builder`] with the TLS `security` asks for, and the token check to
@@ -449,6 +482,60 @@ pub fn builder() -> tonic::transport::Server {
         // link) is noticed, and its streams and Drive sessions freed.
         .http2_keepalive_interval(Some(std::time::Duration::from_secs(30)))
         .http2_keepalive_timeout(Some(std::time::Duration::from_secs(10)))
+        // Each open stream holds a task: one connection must not open them
+        // without bound (health needs no token).
+        .max_concurrent_streams(MAX_STREAMS_PER_CONNECTION)
+}
+
+/// Streams one connection may have open at once: an actor uses three, a
+/// client of the Policy service one per call in flight.
+pub const MAX_STREAMS_PER_CONNECTION: u32 = 256;
+
+/// How long a stopping server waits for its calls to end. Health.Watch
+/// and reflection streams never end on their own, and health needs no
+/// token: without a bound, any client that can reach the port would hold
+/// the process open after SIGINT or SIGTERM.
+pub const DRAIN_GRACE: std::time::Duration = std::time::Duration::from_secs(5);
+
+/// Runs `server` (a `serve_with_incoming_shutdown` future whose shutdown
+/// sets `stopping`) until it ends, or until [`DRAIN_GRACE`] after the stop
+/// began; what is then still open is cut off when the runtime goes.
+pub async fn drained<E>(
+    server: impl Future<Output = Result<(), E>>,
+    mut stopping: tokio::sync::watch::Receiver<bool>,
+) -> Result<(), E> {
+    tokio::select! {
+        r = server => r,
+        () = async {
+            super::stopped(&mut stopping).await;
+            tokio::time::sleep(DRAIN_GRACE).await;
+        } => {
+            tracing::warn!(
+                grace_s = DRAIN_GRACE.as_secs(),
+                "calls still open after the stop: cutting them off"
+            );
+            Ok(())
+        }
+    }
+}
+
+/// The Health service's view of a server.
+#[derive(Clone, Debug)]
+pub struct HealthReporter {
+    reporter: tonic_health::server::HealthReporter,
+    services: Vec<String>,
+}
+
+impl HealthReporter {
+    /// Every service not serving: what a stopping server tells its
+    /// watchers and load balancers.
+    pub async fn stopping(&self) {
+        for s in &self.services {
+            self.reporter
+                .set_service_status(s, tonic_health::ServingStatus::NotServing)
+                .await;
+        }
+    }
 }
 
 /// Health and reflection for `services`, all reported serving.
@@ -459,6 +546,7 @@ pub async fn health_and_reflection(
     tonic_reflection::server::v1::ServerReflectionServer<
         impl tonic_reflection::server::v1::ServerReflection,
     >,
+    HealthReporter,
 ) {
     let (health, health_service) = tonic_health::server::health_reporter();
     for s in services {
@@ -466,12 +554,16 @@ pub async fn health_and_reflection(
             .set_service_status(*s, tonic_health::ServingStatus::Serving)
             .await;
     }
+    let reporter = HealthReporter {
+        reporter: health,
+        services: services.iter().map(|s| s.to_string()).collect(),
+    };
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()
         .expect("the embedded descriptor sets are valid");
-    (health_service, reflection)
+    (health_service, reflection, reporter)
 }
 
 /// Serves the learner and, with its live weights, the Policy service on
@@ -488,26 +580,27 @@ pub async fn serve(
     let served = super::live::follow_training(hub.weights.subscribe(), hub.info.layout);
     let (stop_tx, stopping) = tokio::sync::watch::channel(false);
     let policy = super::policy::PolicyService::new(served, Default::default(), stopping.clone());
-    let (health, reflection) = health_and_reflection(&[
+    let (health, reflection, reporter) = health_and_reflection(&[
         "",
         LearnerServer::<LearnerService>::NAME,
         v1::policy_server::PolicyServer::<super::policy::PolicyService>::NAME,
     ])
     .await;
     let (mut server, auth) = secured(security)?;
-    server
+    let server = server
         .add_service(health)
         .add_service(InterceptedService::new(reflection, auth.clone()))
         .add_service(InterceptedService::new(
-            LearnerService::server(hub, stopping),
+            LearnerService::server(hub, stopping.clone()),
             auth.clone(),
         ))
         .add_service(InterceptedService::new(policy.server(), auth))
         .serve_with_incoming_shutdown(incoming(listener), async move {
             shutdown.await;
+            reporter.stopping().await;
             // Drive sessions and actors' streams would hold the graceful
             // shutdown open.
             let _ = stop_tx.send(true);
-        })
-        .await
+        });
+    drained(server, stopping).await
 }

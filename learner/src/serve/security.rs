@@ -10,6 +10,9 @@ use std::sync::Arc;
 use tonic::transport::{Identity, ServerTlsConfig};
 use tonic::{Request, Status};
 
+/// How long a client has to finish its TLS handshake.
+const TLS_HANDSHAKE: std::time::Duration = std::time::Duration::from_secs(10);
+
 /// Security flags of every sweep server.
 #[derive(Debug, Clone, Default, Args)]
 pub struct SecurityArgs {
@@ -78,8 +81,11 @@ impl SecurityArgs {
                         reason: e.to_string(),
                     })
                 };
-                let config =
-                    ServerTlsConfig::new().identity(Identity::from_pem(read(cert)?, read(key)?));
+                // A connection that never finishes its handshake is let go,
+                // not held (and its descriptor with it) for good.
+                let config = ServerTlsConfig::new()
+                    .identity(Identity::from_pem(read(cert)?, read(key)?))
+                    .timeout(TLS_HANDSHAKE);
                 // Checked now, so that a bad file stops the server before it
                 // says it is serving, and the message names the files.
                 tonic::transport::Server::builder()
