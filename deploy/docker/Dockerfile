@@ -9,6 +9,10 @@
 # full ten minutes.
 
 FROM rust:1.95-bookworm AS build
+# The commit campaigns record (.git is not in the build context):
+#   docker build --build-arg SWEEP_GIT_COMMIT=$(git rev-parse HEAD) …
+ARG SWEEP_GIT_COMMIT=unknown
+ENV SWEEP_GIT_COMMIT=${SWEEP_GIT_COMMIT}
 WORKDIR /src
 COPY . .
 RUN --mount=type=cache,target=/usr/local/cargo/registry,sharing=locked \

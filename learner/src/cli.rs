@@ -65,6 +65,10 @@ fn init_logging() {
 /// a run directory that cannot be written (EX_IOERR).
 pub const EXIT_IO: u8 = 74;
 
+/// Exit status when another process holds what a command needs, such as a
+/// campaign's output directory (EX_TEMPFAIL: try again later).
+pub const EXIT_BUSY: u8 = 75;
+
 /// Exit status of a command stopped by SIGINT or SIGTERM (128 + SIGINT).
 pub const EXIT_INTERRUPTED: u8 = 130;
 
@@ -77,11 +81,10 @@ fn exit_code(err: &anyhow::Error) -> u8 {
         {
             return EXIT_INTERRUPTED;
         }
-        if cause
-            .downcast_ref::<crate::campaign::journal::JournalError>()
-            .is_some()
-        {
-            return EXIT_DATA;
+        match cause.downcast_ref::<crate::campaign::journal::JournalError>() {
+            Some(crate::campaign::journal::JournalError::Busy { .. }) => return EXIT_BUSY,
+            Some(_) => return EXIT_DATA,
+            None => {}
         }
         if cause.downcast_ref::<crate::train::StateError>().is_some() {
             return EXIT_DATA;

@@ -38,11 +38,10 @@ fn read(p: &Path) -> String {
     std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
 }
 
-/// The summary without what differs between runs (wall time, run count).
-fn results(out: &Path) -> serde_json::Value {
-    let mut v: serde_json::Value = serde_json::from_str(&read(&out.join("summary.json"))).unwrap();
-    v.as_object_mut().unwrap().remove("meta");
-    v
+/// The summary, bytes and all: what differs between runs (wall time, run
+/// count) is in `meta.json` only.
+fn results(out: &Path) -> String {
+    read(&out.join("summary.json"))
 }
 
 #[test]

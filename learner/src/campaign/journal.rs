@@ -98,6 +98,10 @@ pub enum JournalError {
         line: usize,
         message: String,
     },
+    #[error(
+        "{path}: another campaign is running in this directory; wait for it, or use another --out"
+    )]
+    Busy { path: String },
 }
 
 /// Whether `start`, a first line with no newline, is a header this module
@@ -136,7 +140,23 @@ impl Journal {
             line,
             message,
         };
-        if path.exists() {
+        // Held as long as the journal is: two campaigns in one directory
+        // would each write a header, or run every chunk twice.
+        let mut file = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(|e| io(&path, e))?;
+        match file.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                return Err(JournalError::Busy {
+                    path: path.display().to_string(),
+                });
+            }
+            Err(std::fs::TryLockError::Error(e)) => return Err(io(&path, e)),
+        }
+        {
             let f = File::open(&path).map_err(|e| io(&path, e))?;
             let mut reader = BufReader::new(f);
             let mut buf = Vec::new();
@@ -183,11 +203,6 @@ impl Journal {
                 keep += n as u64;
             }
         }
-        let mut file = OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&path)
-            .map_err(|e| io(&path, e))?;
         let len = file.metadata().map_err(|e| io(&path, e))?.len();
         if keep < len {
             // Only a torn last line goes; whole lines stay as they are.
@@ -286,6 +301,20 @@ mod tests {
     }
 
     #[test]
+    fn one_campaign_at_a_time_in_a_directory() {
+        let dir = tempfile::tempdir().unwrap();
+        let j = Journal::open(dir.path(), &fp("abc")).unwrap();
+        let e = Journal::open(dir.path(), &fp("abc")).unwrap_err();
+        assert!(matches!(e, JournalError::Busy { .. }), "{e}");
+        assert!(e.to_string().contains("another campaign is running"), "{e}");
+        // The refused one wrote nothing: one header.
+        let text = std::fs::read_to_string(dir.path().join(JOURNAL_FILE)).unwrap();
+        assert_eq!(text.lines().count(), 1);
+        drop(j);
+        Journal::open(dir.path(), &fp("abc")).unwrap();
+    }
+
+    #[test]
     fn resumes_drops_a_torn_line_and_refuses_other_campaigns() {
         let dir = tempfile::tempdir().unwrap();
         let mut j = Journal::open(dir.path(), &fp("abc")).unwrap();
@@ -307,6 +336,7 @@ mod tests {
             j.done[&("roomba".into(), "generated:2@1".into(), 1)],
             chunk("roomba", 1)
         );
+        drop(j);
         let e = refusal(dir.path(), &fp("xyz"));
         assert!(
             e.contains("another campaign") && e.contains("or this one on other rooms"),

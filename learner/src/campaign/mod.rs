@@ -61,15 +61,7 @@ pub struct Finished<'a> {
 
 /// Runs (or finishes) the campaign's training run in `dir`.
 fn train_step(t: &TrainSpec, dir: &Path, stop: &AtomicBool) -> anyhow::Result<()> {
-    let fresh = TrainArgs {
-        preset: Some(t.preset.clone()),
-        episodes: t.episodes,
-        seed: Some(t.seed),
-        view: t.view,
-        deterministic: t.deterministic,
-        run_dir: Some(dir.to_path_buf()),
-        ..TrainArgs::default()
-    };
+    let fresh = t.args(dir);
     if dir.exists() {
         // Only a run of this very [train] is continued, trusted as done or
         // started again: anything else there is refused, and left alone.
@@ -139,16 +131,9 @@ pub fn cpu_model() -> String {
         .unwrap_or_else(|| std::env::consts::ARCH.to_string())
 }
 
-fn git_commit(dir: &Path) -> String {
-    std::process::Command::new("git")
-        .args(["rev-parse", "HEAD"])
-        .current_dir(dir)
-        .output()
-        .ok()
-        .filter(|o| o.status.success())
-        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-        .unwrap_or_else(|| "unknown".into())
-}
+/// The commit this binary was built from (`build.rs`), not that of
+/// whatever repository the campaign happens to run in.
+const GIT_COMMIT: &str = env!("SWEEP_GIT_COMMIT");
 
 /// The coverage fraction at steps 0, every, 2 every, … max_steps, from
 /// the covered count after each step (an episode that ended early stays
@@ -420,7 +405,7 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
     let meta = serde_json::json!({
         "campaign": campaign.name,
         "fingerprint": fingerprint.id,
-        "git_commit": git_commit(Path::new(".")),
+        "git_commit": GIT_COMMIT,
         "sweep_version": env!("CARGO_PKG_VERSION"),
         "cpu": cpu_model(),
         "cores": std::thread::available_parallelism().map_or(1, |n| n.get()),

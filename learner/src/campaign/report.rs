@@ -9,6 +9,7 @@ use super::{Finished, RoomSet};
 use crate::atomic::write_atomic;
 use crate::report::csv_field;
 use serde_json::json;
+use std::collections::BTreeMap;
 use std::fmt::Write;
 use std::path::Path;
 
@@ -75,19 +76,62 @@ pub fn size_class(set: &RoomSet, room: usize) -> &'static str {
 
 const SIZES: [&str; 5] = ["< 10", "10-13", "14-16", "17-20", "> 20"];
 
+/// Each room's mean of `f` over its episodes, in room order. These are the
+/// samples every interval stands on: episodes in one room are not
+/// independent (a deterministic agent repeats itself exactly), so counting
+/// them apart would narrow an interval without measuring anything new. With
+/// one episode a room they are the episodes' own values, bit for bit.
+fn per_room<'e>(
+    episodes: impl IntoIterator<Item = &'e Episode>,
+    f: impl Fn(&Episode) -> f64,
+) -> Vec<f64> {
+    let mut sums: BTreeMap<usize, (f64, u32)> = BTreeMap::new();
+    for e in episodes {
+        let s = sums.entry(e.room).or_default();
+        s.0 += f(e);
+        s.1 += 1;
+    }
+    sums.into_values().map(|(s, n)| s / f64::from(n)).collect()
+}
+
+fn collisions(e: &Episode) -> f64 {
+    f64::from(e.collisions)
+}
+
+fn steps(e: &Episode) -> f64 {
+    f64::from(e.steps)
+}
+
+fn complete(e: &Episode) -> f64 {
+    f64::from(u8::from(e.complete))
+}
+
+/// Mean of `f` over `episodes`, with its interval over rooms.
+fn mean<'e>(episodes: impl IntoIterator<Item = &'e Episode>, f: fn(&Episode) -> f64) -> Mean {
+    Mean::of(per_room(episodes, f))
+}
+
+/// Share of `episodes` that finished their room, with its interval over rooms.
+fn done<'e>(episodes: impl IntoIterator<Item = &'e Episode>) -> Proportion {
+    Proportion::over_rooms(&per_room(episodes, complete))
+}
+
 fn cell_json(c: &Cell<'_>) -> serde_json::Value {
     let e = &c.episodes;
     let by_size: Vec<_> = SIZES
         .iter()
         .filter_map(|&s| {
-            let sub: Vec<&Episode> = e.iter().filter(|x| size_class(c.set, x.room) == s).collect();
+            let sub: Vec<&Episode> = e
+                .iter()
+                .filter(|x| size_class(c.set, x.room) == s)
+                .collect();
             (!sub.is_empty()).then(|| {
                 json!({
                     "size": s,
                     "episodes": sub.len(),
-                    "coverage_percent": Mean::of(sub.iter().map(|x| coverage(x))),
-                    "collisions": Mean::of(sub.iter().map(|x| f64::from(x.collisions))),
-                    "complete": Proportion::of(sub.iter().filter(|x| x.complete).count(), sub.len()),
+                    "coverage_percent": mean(sub.iter().copied(), coverage),
+                    "collisions": mean(sub.iter().copied(), collisions),
+                    "complete": done(sub.iter().copied()),
                 })
             })
         })
@@ -96,25 +140,25 @@ fn cell_json(c: &Cell<'_>) -> serde_json::Value {
         "agent": c.agent,
         "rooms": c.set.spec,
         "episodes": e.len(),
-        "coverage_percent": Mean::of(e.iter().map(coverage)),
-        "collisions": Mean::of(e.iter().map(|x| f64::from(x.collisions))),
-        "steps": Mean::of(e.iter().map(|x| f64::from(x.steps))),
-        "complete": Proportion::of(e.iter().filter(|x| x.complete).count(), e.len()),
+        "coverage_percent": mean(e, coverage),
+        "collisions": mean(e, collisions),
+        "steps": mean(e, steps),
+        "complete": done(e),
         "by_size": by_size,
     })
 }
 
-/// Each agent against the first (the baseline) on the same episodes.
+/// Each agent against the first (the baseline) on the same rooms and seeds,
+/// room by room.
 fn paired(base: &Cell<'_>, c: &Cell<'_>) -> serde_json::Value {
-    let get =
-        |cell: &Cell<'_>, f: fn(&Episode) -> f64| cell.episodes.iter().map(f).collect::<Vec<_>>();
+    let get = |cell: &Cell<'_>, f: fn(&Episode) -> f64| per_room(&cell.episodes, f);
     json!({
         "rooms": c.set.spec,
         "baseline": base.agent,
         "agent": c.agent,
         "coverage_pp": Paired::of(&get(base, coverage), &get(c, coverage)),
-        "collisions": Paired::of(&get(base, |e| f64::from(e.collisions)), &get(c, |e| f64::from(e.collisions))),
-        "steps": Paired::of(&get(base, |e| f64::from(e.steps)), &get(c, |e| f64::from(e.steps))),
+        "collisions": Paired::of(&get(base, collisions), &get(c, collisions)),
+        "steps": Paired::of(&get(base, steps), &get(c, steps)),
     })
 }
 
@@ -130,7 +174,8 @@ fn markdown(f: &Finished<'_>, cells: &[Cell<'_>], paired_rows: &[serde_json::Val
         md,
         "{} agents × {} room sets, {} episodes per room, at most {} steps; agent seed {}. \
          Every agent ran on the same rooms with the same seeds. ± is the half-width of the 95 % \
-         confidence interval (Student's t; Wilson for % complete).\n",
+         confidence interval (Student's t; Wilson for % complete), over rooms: each room's mean \
+         over its episodes is one sample, and n counts rooms.\n",
         f.agents.len(),
         f.sets.len(),
         f.campaign.episodes_per_room,
@@ -158,15 +203,15 @@ fn markdown(f: &Finished<'_>, cells: &[Cell<'_>], paired_rows: &[serde_json::Val
         let _ = writeln!(md, "|---|---|---|---|---|---|");
         for c in &here {
             let e = &c.episodes;
-            let done = Proportion::of(e.iter().filter(|x| x.complete).count(), e.len());
+            let done = done(e);
             let _ = writeln!(
                 md,
                 "| {} | {} | {} | {} | {} | {:.1} ({:.1}–{:.1}) |",
                 c.agent,
                 e.len(),
-                pm(&Mean::of(e.iter().map(coverage)), 2),
-                pm(&Mean::of(e.iter().map(|x| f64::from(x.collisions))), 1),
-                pm(&Mean::of(e.iter().map(|x| f64::from(x.steps))), 0),
+                pm(&mean(e, coverage), 2),
+                pm(&mean(e, collisions), 1),
+                pm(&mean(e, steps), 0),
                 100.0 * done.p,
                 100.0 * done.low,
                 100.0 * done.high
@@ -185,7 +230,7 @@ fn markdown(f: &Finished<'_>, cells: &[Cell<'_>], paired_rows: &[serde_json::Val
                 .iter()
                 .map(|s| {
                     let sub = c.episodes.iter().filter(|x| size_class(set, x.room) == *s);
-                    let m = Mean::of(sub.map(coverage));
+                    let m = mean(sub, coverage);
                     format!("{} (n {})", pm(&m, 1), m.n)
                 })
                 .collect();
@@ -198,8 +243,8 @@ fn markdown(f: &Finished<'_>, cells: &[Cell<'_>], paired_rows: &[serde_json::Val
         if let Some(first) = rows.first() {
             let _ = writeln!(
                 md,
-                "\nPaired against `{}` (the same episodes; Δ = agent − baseline; \
-                 coverage wins / ties / losses):\n",
+                "\nPaired against `{}` (the same rooms and seeds; Δ = agent − baseline, \
+                 room by room; coverage wins / ties / losses, rooms):\n",
                 first["baseline"].as_str().unwrap_or("")
             );
             let _ = writeln!(
@@ -291,7 +336,6 @@ pub fn write_all(f: &Finished<'_>, out: &Path) -> anyhow::Result<()> {
     if wants(Report::Json) {
         let summary = json!({
             "campaign": f.campaign.name,
-            "meta": f.meta,
             "cells": cells.iter().map(cell_json).collect::<Vec<_>>(),
             "paired": paired_rows,
             "curves": cells.iter().map(|c| json!({
@@ -316,4 +360,56 @@ pub fn write_all(f: &Finished<'_>, out: &Path) -> anyhow::Result<()> {
         super::plots::write(f, &cells, &out.join("plots"))?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn episode(room: usize, episode: u32, covered: u32, complete: bool) -> Episode {
+        Episode {
+            room,
+            episode,
+            free: 10,
+            covered,
+            collisions: room as u32,
+            steps: 100,
+            complete,
+        }
+    }
+
+    #[test]
+    fn intervals_count_rooms_not_the_episodes_in_them() {
+        let once: Vec<Episode> = (0..6)
+            .map(|r| episode(r, 0, 4 + r as u32, r % 2 == 0))
+            .collect();
+        // A deterministic agent: each room's second episode repeats its first.
+        let twice: Vec<Episode> = once
+            .iter()
+            .flat_map(|e| [*e, Episode { episode: 1, ..*e }])
+            .collect();
+        for f in [coverage, collisions] {
+            assert_eq!(mean(&twice, f), mean(&once, f));
+        }
+        assert_eq!(mean(&twice, coverage).n, 6);
+        assert_eq!(done(&twice), done(&once));
+        assert_eq!(done(&once), Proportion::of(3, 6));
+        // Episodes apart, the interval would be narrower for nothing new.
+        assert!(Mean::of(twice.iter().map(coverage)).ci95 < mean(&twice, coverage).ci95);
+        // With one episode a room, the episodes themselves, bit for bit.
+        assert_eq!(mean(&once, coverage), Mean::of(once.iter().map(coverage)));
+    }
+
+    #[test]
+    fn a_room_whose_episodes_differ_counts_once_at_their_mean() {
+        let e = [
+            episode(0, 0, 2, false),
+            episode(0, 1, 6, true),
+            episode(1, 0, 5, true),
+        ];
+        let m = mean(&e, coverage);
+        assert_eq!((m.n, m.mean), (2, 45.0));
+        let d = done(&e);
+        assert_eq!((d.n, d.p), (2, 0.75));
+    }
 }

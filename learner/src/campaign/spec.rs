@@ -40,6 +40,21 @@ pub struct TrainSpec {
     pub deterministic: bool,
 }
 
+impl TrainSpec {
+    /// The `sweep train` arguments of this run, in `run_dir`.
+    pub fn args(&self, run_dir: &Path) -> crate::train::TrainArgs {
+        crate::train::TrainArgs {
+            preset: Some(self.preset.clone()),
+            episodes: self.episodes,
+            seed: Some(self.seed),
+            view: self.view,
+            deterministic: self.deterministic,
+            run_dir: Some(run_dir.to_path_buf()),
+            ..crate::train::TrainArgs::default()
+        }
+    }
+}
+
 fn paper() -> String {
     "paper".into()
 }
@@ -132,8 +147,9 @@ impl Campaign {
             }
         }
         // Every episode holds its curve, and every journal line a chunk's.
-        let points = c.max_steps / c.curve_every + 1;
-        if points > MAX_CURVE_POINTS {
+        // In 64 bits: u32::MAX steps every step would wrap to 0 points.
+        let points = u64::from(c.max_steps / c.curve_every) + 1;
+        if points > u64::from(MAX_CURVE_POINTS) {
             return Err(bad(format!(
                 "curve_every: {} gives {points} points over max_steps {}, at most \
                  {MAX_CURVE_POINTS}: make it at least {}",
@@ -164,6 +180,13 @@ impl Campaign {
             if !seen.insert(r) {
                 return Err(bad(format!("rooms: {r:?} is listed twice")));
             }
+        }
+        // Before anything is written or trained: a misspelt preset must not
+        // cost an output directory.
+        if let Some(t) = &c.train {
+            t.args(Path::new("train"))
+                .resolve()
+                .map_err(|e| bad(format!("[train]: {e}")))?;
         }
         Ok(c)
     }
@@ -342,12 +365,23 @@ pub fn expand_agent(written: &str, trained_run: &Path) -> Result<Vec<AgentEntry>
             epsilon,
         }]);
     }
-    let dir = path.parent().unwrap_or(Path::new("."));
+    // `e?` alone has the parent "", which cannot be listed.
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    // Only checkpoints: a run's `resume.state`, and the hidden sets an
+    // interrupted write leaves, are not networks to evaluate.
+    let is_checkpoint = |n: &str| {
+        !n.starts_with('.')
+            && (dir.join(n).join(crate::agent_spec::WEIGHTS_FILE).is_file()
+                || (n.ends_with(".sweepnet") && dir.join(n).is_file()))
+    };
     let mut found: Vec<String> = std::fs::read_dir(dir)
         .map_err(|e| format!("agents: {written:?}: cannot list {}: {e}", dir.display()))?
         .filter_map(Result::ok)
         .map(|e| e.file_name().to_string_lossy().into_owned())
-        .filter(|n| glob_match(&file, n))
+        .filter(|n| glob_match(&file, n) && is_checkpoint(n))
         .collect();
     found.sort_by(|x, y| natural_cmp(x, y));
     if found.is_empty() {
@@ -411,9 +445,35 @@ mod tests {
     #[test]
     fn expands_trained_checkpoints_and_refuses_empty_globs() {
         let dir = tempfile::tempdir().unwrap();
-        for n in ["e1", "e2", "e10", "final", "ep-0001000"] {
-            std::fs::create_dir_all(dir.path().join("checkpoints").join(n)).unwrap();
+        let checkpoints = dir.path().join("checkpoints");
+        for n in ["e1", "e2", "e10", "final", "ep-0001000", ".e3.old", "e4"] {
+            std::fs::create_dir_all(checkpoints.join(n)).unwrap();
+            if n != "e4" {
+                std::fs::write(
+                    checkpoints.join(n).join(crate::agent_spec::WEIGHTS_FILE),
+                    b"",
+                )
+                .unwrap();
+            }
         }
+        std::fs::write(checkpoints.join("resume.state"), b"").unwrap();
+        std::fs::write(checkpoints.join("e5.sweepnet"), b"").unwrap();
+        // A hidden set, a directory without weights and the resume state
+        // are not checkpoints; a weights file is.
+        let got = expand_agents(&["trained:*".into()], dir.path()).unwrap();
+        let labels: Vec<_> = got.iter().map(|e| e.label.as_str()).collect();
+        assert_eq!(
+            labels,
+            [
+                "trained:e1",
+                "trained:e2",
+                "trained:e5.sweepnet",
+                "trained:e10",
+                "trained:ep-0001000",
+                "trained:final"
+            ]
+        );
+        std::fs::remove_file(checkpoints.join("e5.sweepnet")).unwrap();
         let agents = ["roomba".into(), "trained:e?".into(), "trained:final".into()];
         let got = expand_agents(&agents, dir.path()).unwrap();
         let labels: Vec<_> = got.iter().map(|e| e.label.as_str()).collect();
@@ -444,7 +504,9 @@ mod tests {
     fn an_epsilon_after_a_network_is_its_own_agent() {
         let dir = tempfile::tempdir().unwrap();
         for n in ["e1", "e2"] {
-            std::fs::create_dir_all(dir.path().join("checkpoints").join(n)).unwrap();
+            let d = dir.path().join("checkpoints").join(n);
+            std::fs::create_dir_all(&d).unwrap();
+            std::fs::write(d.join(crate::agent_spec::WEIGHTS_FILE), b"").unwrap();
         }
         let agents = [
             "trained:e?".into(),
@@ -560,5 +622,19 @@ mod tests {
         let e = with("max_steps = 4000000000\ncurve_every = 1\n").unwrap_err();
         assert!(e.contains("make it at least 40001"), "{e}");
         with("max_steps = 4000000000\ncurve_every = 40001\n").unwrap();
+        // A bad [train] is named with its file before anything is written.
+        let e = with("[train]\nepisodes = 0\n").unwrap_err();
+        assert!(
+            e.contains("c.toml: [train]: ") && e.contains("episodes"),
+            "{e}"
+        );
+        let e = with("[train]\npreset = \"papr\"\n").unwrap_err();
+        assert!(
+            e.contains("c.toml: [train]: unknown preset \"papr\""),
+            "{e}"
+        );
+        // The most steps of all, a point at each: not 0 points (wrapped).
+        let e = with("max_steps = 4294967295\ncurve_every = 1\n").unwrap_err();
+        assert!(e.contains("gives 4294967296 points"), "{e}");
     }
 }

@@ -78,6 +78,25 @@ pub struct Proportion {
 impl Proportion {
     pub fn of(successes: usize, n: usize) -> Proportion {
         if n == 0 {
+            return Proportion::wilson(f64::NAN, 0);
+        }
+        Proportion::wilson(successes as f64 / n as f64, n)
+    }
+
+    /// The share over clusters of trials (a room's episodes), each given as
+    /// its own share: the interval counts clusters, not trials, which is
+    /// conservative where the trials of a cluster are alike. With one trial
+    /// a cluster it is [`Proportion::of`], bit for bit.
+    pub fn over_rooms(shares: &[f64]) -> Proportion {
+        let n = shares.len();
+        if n == 0 {
+            return Proportion::wilson(f64::NAN, 0);
+        }
+        Proportion::wilson(shares.iter().sum::<f64>() / n as f64, n)
+    }
+
+    fn wilson(p: f64, n: usize) -> Proportion {
+        if n == 0 {
             return Proportion {
                 n,
                 p: f64::NAN,
@@ -86,7 +105,7 @@ impl Proportion {
             };
         }
         let z = 1.959_964f64;
-        let (nf, p) = (n as f64, successes as f64 / n as f64);
+        let nf = n as f64;
         let denom = 1.0 + z * z / nf;
         let centre = (p + z * z / (2.0 * nf)) / denom;
         let half = z * (p * (1.0 - p) / nf + z * z / (4.0 * nf * nf)).sqrt() / denom;
