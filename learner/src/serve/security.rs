@@ -136,9 +136,17 @@ impl SecurityArgs {
     }
 }
 
-/// Compares in time that does not depend on where the inputs differ.
-fn same(a: &[u8], b: &[u8]) -> bool {
-    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+/// Whether `given` is `secret`, in time that depends on the secret's length
+/// alone: not on where the two differ, nor on how long `given` is (an early
+/// return on a length mismatch would tell a prober the token's length).
+fn same(given: &[u8], secret: &[u8]) -> bool {
+    let differ = secret
+        .iter()
+        .enumerate()
+        .fold(u8::from(given.len() != secret.len()), |acc, (i, s)| {
+            acc | (s ^ given.get(i).copied().unwrap_or(0))
+        });
+    differ == 0
 }
 
 /// The check every call but health passes: the token, when there is one.
@@ -189,6 +197,15 @@ mod tests {
         listen
             .to_socket_addrs()
             .is_ok_and(|addrs| all_loopback(addrs.collect()))
+    }
+
+    #[test]
+    fn the_token_compare_is_exact() {
+        assert!(same(b"secret", b"secret"));
+        for given in [&b"secreT"[..], b"secre", b"secrets", b"", b"secret\0"] {
+            assert!(!same(given, b"secret"), "{given:?}");
+        }
+        assert!(same(b"", b""));
     }
 
     #[test]
