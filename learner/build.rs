@@ -13,16 +13,17 @@ fn main() {
         .or_else(|| git(&["rev-parse", "HEAD"]))
         .unwrap_or_else(|| "unknown".into());
     println!("cargo:rustc-env=SWEEP_GIT_COMMIT={commit}");
-    // A new commit changes HEAD or the ref it points at.
-    if let Some(git_dir) = git(&["rev-parse", "--absolute-git-dir"]) {
-        let dir = Path::new(&git_dir);
-        println!("cargo:rerun-if-changed={}", dir.join("HEAD").display());
-        println!(
-            "cargo:rerun-if-changed={}",
-            dir.join("packed-refs").display()
-        );
-        if let Some(head) = git(&["symbolic-ref", "-q", "HEAD"]) {
-            println!("cargo:rerun-if-changed={}", dir.join(head).display());
+    // A new commit or checkout changes HEAD, the ref it points at, or HEAD's
+    // log. Only files that exist: cargo takes a missing one as changed, and
+    // would run this (and rebuild the crate) on every build.
+    let mut watch = vec!["HEAD".to_string(), "logs/HEAD".to_string()];
+    watch.extend(git(&["symbolic-ref", "-q", "HEAD"]));
+    for name in watch {
+        // `--git-path` knows linked worktrees, whose refs live elsewhere.
+        if let Some(path) = git(&["rev-parse", "--path-format=absolute", "--git-path", &name])
+            && Path::new(&path).is_file()
+        {
+            println!("cargo:rerun-if-changed={path}");
         }
     }
 }

@@ -97,6 +97,7 @@ impl Registration {
             layout: Some(layout),
             config_hash: wire::settings_hash(&settings),
             settings: Some(settings),
+            protocol: wire::PROTOCOL,
         }
     }
 }

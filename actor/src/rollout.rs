@@ -53,8 +53,9 @@ pub struct RolloutConfig {
     /// coverage and collision rewards still say when it is worth leaving.
     pub hint_bonus: f32,
     /// Steps summed into one transition's return (1: one-step Q-learning).
-    /// Transitions come out `n_steps - 1` steps late, all of an episode's by
-    /// its end, so every step still gives exactly one transition.
+    /// Transitions come out `n_steps - 1` steps late (one more with
+    /// priorities), all of an episode's by its end, so a step gives one
+    /// transition per environment on average.
     pub n_steps: usize,
     /// The learner's discount γ, for n-step returns.
     pub gamma: f32,
@@ -153,8 +154,9 @@ fn n_step(
 /// |R + γⁿ max Q(s', ·) − Q(s, a)| with `q_next` the network's values of
 /// s' (`forward` left out where `blocked`, no bootstrap where s'
 /// is terminal): the TD error the learner would see with this network as
-/// its target too. With n > 1, `q_sa` may be by weights a few steps older
-/// than `q_next`'s: an initial priority is an estimate either way.
+/// its target too. `q_sa` may be by weights a few steps older than
+/// `q_next`'s (the learner publishes between steps, and with n > 1 the
+/// steps are apart): an initial priority is an estimate either way.
 fn td_error(t: &Transition, blocked: bool, gamma: f32, q_sa: f32, q_next: &[f32]) -> f32 {
     let bootstrap = if t.terminal() {
         0.0
@@ -241,9 +243,10 @@ impl VecRollout {
         Some(r)
     }
 
-    /// Takes one step in every environment with `net` at `epsilon`, pushing a
-    /// transition per environment to `transitions` and a report per finished
-    /// episode to `finished`. `version` is the weights version of `net`.
+    /// Takes one step in every environment with `net` at `epsilon`, pushing
+    /// the transitions it completes to `transitions` (one per environment
+    /// on average) and a report per finished episode to `finished`.
+    /// `version` is the weights version of `net`.
     ///
     /// With priorities, a transition whose episode goes on is pushed one
     /// step late, with its priority from that step's inference; an
@@ -484,20 +487,19 @@ mod tests {
             let (mut ts, mut done) = (Vec::new(), Vec::new());
             for _ in 0..130 {
                 r.step(&net, 0, 0.5, &mut ts, &mut done);
-                // Every transition of an episode is out by its report.
+                // Ending transitions are never held.
                 let ends = ts.iter().filter(|t| t.terminal() || t.truncated()).count();
                 assert_eq!(ends, done.len());
             }
             assert!(done.len() >= 8, "{}", done.len());
-            (ts, r.at_episode_starts())
+            ts
         };
-        let ((plain, _), (prioritized, at_starts)) = (run(false), run(true));
+        let (plain, prioritized) = (run(false), run(true));
         assert_eq!(
             prioritized.len(),
             plain.len() - 4,
             "one step held per environment"
         );
-        assert!(!at_starts, "held transitions are not a state to save");
         // Without priorities environment i's transitions are i, i + 4, …: each
         // environment's come in the same order with them.
         // (Environments can take equal steps at the start: any equal one

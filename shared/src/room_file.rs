@@ -97,9 +97,9 @@ pub fn parse(text: &str, file: &str) -> Result<Room, RoomFileError> {
         if line.starts_with(';') {
             continue;
         }
-        // Only an empty line is blank: a line of spaces is stray characters,
-        // named where they are.
-        if line.is_empty() {
+        // Blank: nothing but spaces and tabs (other whitespace, such as a
+        // no-break space, is a stray character, named where it is).
+        if line.chars().all(|c| c == ' ' || c == '\t') {
             blank_at.get_or_insert(line_no);
             continue;
         }
@@ -239,24 +239,21 @@ mod tests {
         assert!(parse("###\r\n#^#\r\n###\r\n", "w.room").is_ok());
         let e = parse("###\n#^#\n\n###\n", "b.room").unwrap_err();
         assert_eq!(e.to_string(), "b.room:3:1: blank line inside the grid");
-        // Only the trailing ones are ignored (the spec), and only empty
-        // lines are blank.
-        assert!(parse("; a room\n###\n#^#\n###\n\n\r\n", "t.room").is_ok());
+        // Only the trailing ones are ignored (the spec); spaces and tabs
+        // alone make a line blank.
+        assert!(parse("; a room\n###\n#^#\n###\n\n \t\r\n", "t.room").is_ok());
         let e = parse("; a room\n\n###\n#^#\n###\n", "f.room").unwrap_err();
         assert_eq!(
             (e.at, e.kind),
             (Some((2, 1)), RoomFileErrorKind::LeadingBlankLine)
         );
-        for (text, at, ch) in [
-            ("###\n#^#\n###\n  \n", (4, 1), ' '),
-            ("###\n#^#\n\u{a0}\n###\n", (3, 1), '\u{a0}'),
-        ] {
-            let e = parse(text, "w.room").unwrap_err();
-            assert_eq!(
-                (e.at, e.kind),
-                (Some(at), RoomFileErrorKind::BadCharacter(ch))
-            );
-        }
+        let e = parse("###\n#^#\n  \n###\n", "i.room").unwrap_err();
+        assert_eq!((e.at, e.kind), (Some((3, 1)), RoomFileErrorKind::BlankLine));
+        let e = parse("###\n#^#\n###\n\u{a0}\n", "w.room").unwrap_err();
+        assert_eq!(
+            (e.at, e.kind),
+            (Some((4, 1)), RoomFileErrorKind::BadCharacter('\u{a0}'))
+        );
     }
 
     #[test]

@@ -171,6 +171,19 @@ fn malformed_duplicate_and_stranger_batches_are_counted_and_train_nothing() {
             ..Default::default()
         };
         assert!(client.stream_weights(own).await.is_ok());
+        // An actor of a build before session keys is refused for good.
+        let layout = actor::wire::layout(None);
+        let old = v1::RegisterRequest {
+            actor_name: "old".into(),
+            transport: "grpc".into(),
+            layout_hash: actor::wire::layout_hash(&layout),
+            layout: Some(layout),
+            protocol: 0,
+            ..Default::default()
+        };
+        let e = client.register(old).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
+        assert!(e.message().contains("speaks protocol 0"), "{e:?}");
         let again = actor::link::register(&url, &reg, Duration::from_secs(5), &|| false).await;
         assert!(again.is_ok(), "the learner serves on after bad input");
     });

@@ -48,9 +48,9 @@ class Room:
             line = line.removesuffix("\r")
             if line.startswith(";"):
                 continue
-            # Only trailing blank lines are ignored, and only empty ones are
-            # blank.
-            if not line:
+            # Only trailing blank lines are ignored; spaces and tabs alone
+            # make a line blank.
+            if not line.strip(" \t"):
                 blank = blank or number
                 continue
             if blank:

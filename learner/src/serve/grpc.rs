@@ -97,6 +97,14 @@ fn check_registration(hub: &Hub, r: &v1::RegisterRequest) -> Result<&'static str
             )));
         }
     };
+    if r.protocol != wire::PROTOCOL {
+        return Err(Status::failed_precondition(format!(
+            "the actor speaks protocol {} and this learner {} (a session key with every batch): \
+             run actors of the learner's build",
+            r.protocol,
+            wire::PROTOCOL
+        )));
+    }
     if !r.run_id.is_empty() && r.run_id != info.run_id {
         return Err(Status::failed_precondition(format!(
             "run id differs: the actor wants {:?}, this learner runs {:?}",

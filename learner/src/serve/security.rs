@@ -199,6 +199,8 @@ mod tests {
             .is_ok_and(|addrs| all_loopback(addrs.collect()))
     }
 
+    /// What it compares (its timing, which a unit test cannot see, is the
+    /// reason it is written this way).
     #[test]
     fn the_token_compare_is_exact() {
         assert!(same(b"secret", b"secret"));

@@ -266,6 +266,52 @@ impl Drop for ShmIngest {
 mod tests {
     use super::*;
     use crate::perf::transport::{first_weights, info, names};
+    use crate::serve::hub::UNREGISTERED;
+    use shared::transition::Transition;
+
+    #[test]
+    fn a_record_without_its_actors_key_is_a_strangers() {
+        let (hub, _rx) = Hub::new(info("keys", None), first_weights());
+        let me = hub.register("a", "shm").unwrap();
+        let t = Transition {
+            window: [0; shared::observation::WINDOW_BYTES],
+            next_window: [0; shared::observation::WINDOW_BYTES],
+            maps: [0; shared::coarse::BYTES],
+            next_maps: [0; shared::coarse::BYTES],
+            extra: [0; shared::observation::EXTRA],
+            next_extra: [0; shared::observation::EXTRA],
+            action: 0,
+            flags: 0,
+            time: 0.5,
+            next_time: 0.5,
+            reward: 1.0,
+            priority: 0.0,
+        };
+        let record = |seq, key, flags| ShmRecord {
+            actor_id: me.actor_id,
+            layout_version: LAYOUT_VERSION,
+            seq,
+            weights_version: 1,
+            count: 1,
+            episode_count: 0,
+            flags,
+            _reserved: 0,
+            session_key: key,
+            episodes: [shm::ShmEpisode::default(); RECORD_EPISODES],
+            transitions: [t; RECORD_TRANSITIONS],
+        };
+        assert!(take_record(&hub, &record(0, me.key.0, 0)).is_some());
+        // Another's key, or none, and even its goodbye: not this actor's.
+        for (seq, key, flags) in [(1, me.key.0 ^ 1, 0), (2, 0, ShmRecord::LAST)] {
+            assert!(take_record(&hub, &record(seq, key, flags)).is_none());
+        }
+        let books = hub.snapshot();
+        let (mine, strangers) = (&books[&me.actor_id], &books[&UNREGISTERED]);
+        assert_eq!((mine.received, mine.next_seq, mine.ended), (1, 1, false));
+        assert!(mine.connected);
+        assert_eq!(strangers.received, 2);
+        assert_eq!(strangers.dropped[&DropReason::UnknownActor], 2);
+    }
 
     #[test]
     fn the_runs_files_go_also_without_a_stop() {
