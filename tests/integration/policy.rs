@@ -325,6 +325,34 @@ fn serve_answers_refuses_bad_input_and_reloads() {
 }
 
 #[test]
+fn a_small_max_batch_decodes_small_requests_only() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("ckpt");
+    write_checkpoint(&ckpt, 2, 1);
+    let server = serve(&ckpt, &["--max-batch", "64"]);
+    runtime().block_on(async {
+        let mut c = PolicyClient::new(connect(&server.addr).await);
+        let batch = |n: usize, o: v1::Observation| v1::ActBatchRequest {
+            observations: vec![o; n],
+            packed: None,
+        };
+        let r = c.act_batch(batch(64, observation(3))).await.unwrap();
+        assert_eq!(r.into_inner().actions.len(), 64);
+        // Small enough to decode, then refused by count.
+        let e = c.act_batch(batch(65, observation(3))).await.unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+        // 200 KB of empty observations (6 MB decoded) is not decoded at all.
+        let e = c
+            .act_batch(batch(100_000, v1::Observation::default()))
+            .await
+            .unwrap_err();
+        assert!(e.message().contains("message length too large"), "{e:?}");
+        // And the server answers on.
+        assert!(c.act_batch(batch(1, observation(3))).await.is_ok());
+    });
+}
+
+#[test]
 fn a_watcher_of_health_does_not_hold_a_stopping_server_open() {
     use tonic_health::pb::health_check_response::ServingStatus;
     let dir = tempfile::tempdir().unwrap();

@@ -47,6 +47,19 @@ pub const MAX_SESSIONS: usize = 1 << 20;
 /// 6 MiB on the wire.
 pub const MAX_MESSAGE: usize = 8 << 20;
 
+/// The largest request a server that takes `max_batch` observations a call
+/// decodes. A request is decoded whole before its size is checked, and in
+/// memory it is many times its wire size (an empty observation is 2 bytes on
+/// the wire, 32 decoded): a server with a small `--max-batch` must not decode
+/// 8 MiB for anyone. A paper observation is under 100 bytes on the wire,
+/// packed or not; the slack covers Drive's messages.
+pub fn decode_limit(max_batch: usize) -> usize {
+    max_batch
+        .saturating_mul(128)
+        .saturating_add(64 << 10)
+        .min(MAX_MESSAGE)
+}
+
 /// Calls served and refused, for `Info`.
 #[derive(Debug, Default)]
 pub struct Counters {
@@ -98,8 +111,9 @@ impl PolicyService {
     }
 
     pub fn server(self) -> PolicyServer<PolicyService> {
+        let decode = decode_limit(self.limits.max_batch);
         PolicyServer::new(self)
-            .max_decoding_message_size(MAX_MESSAGE)
+            .max_decoding_message_size(decode)
             .max_encoding_message_size(MAX_MESSAGE)
     }
 
