@@ -155,7 +155,7 @@ async fn client(
         match failed {
             None if t0 >= from => calls
                 .latencies
-                .push(t0.elapsed().as_nanos().min(u128::from(u32::MAX)) as u32),
+                .push(t0.elapsed().as_nanos().min(u128::from(u64::MAX)) as u64),
             None => {}
             Some(status) => {
                 // As the latencies: the warm-up does not count.
@@ -175,7 +175,8 @@ async fn client(
 /// What one client's calls came to.
 struct Calls {
     /// Of the calls that succeeded, in nanoseconds.
-    latencies: Vec<u32>,
+    /// Nanoseconds: 64 bits, or a call over 4.3 s would be counted as 4.3 s.
+    latencies: Vec<u64>,
     errors: u64,
     /// The status of the client's first call that failed after the warm-up.
     first_error: Option<String>,
@@ -183,13 +184,15 @@ struct Calls {
 
 /// Longest `--seconds` taken: a day.
 const MAX_SECONDS: f64 = 86_400.0;
+/// Observations all clients hold together (about 1.4 GB).
+const MAX_OBSERVATIONS: usize = 1 << 22;
 
-fn percentile(sorted: &[u32], p: f64) -> f64 {
+fn percentile(sorted: &[u64], p: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
     }
     let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
-    f64::from(sorted[i]) / 1e3
+    sorted[i] as f64 / 1e3
 }
 
 impl LoadReport {
@@ -221,6 +224,19 @@ pub async fn measure(args: &LoadArgs) -> anyhow::Result<LoadReport> {
     }
     if args.batch == 0 {
         return Err(usage("--batch: at least 1".into()));
+    }
+    // Every client builds its observations before the first call.
+    if args.batch > crate::serve::policy::MAX_BATCH {
+        return Err(usage(format!(
+            "--batch: at most {} (what a server takes)",
+            crate::serve::policy::MAX_BATCH
+        )));
+    }
+    if args.clients.saturating_mul(args.batch) > MAX_OBSERVATIONS {
+        return Err(usage(format!(
+            "--clients x --batch: at most {MAX_OBSERVATIONS} observations held at once, not {} x {}",
+            args.clients, args.batch
+        )));
     }
     if !(args.seconds > 0.0 && args.seconds <= MAX_SECONDS) {
         return Err(usage(format!(
@@ -295,7 +311,7 @@ pub async fn measure(args: &LoadArgs) -> anyhow::Result<LoadReport> {
         p90_us: percentile(&all, 0.9),
         p99_us: percentile(&all, 0.99),
         p999_us: percentile(&all, 0.999),
-        max_us: all.last().map_or(f64::NAN, |&m| f64::from(m) / 1e3),
+        max_us: all.last().map_or(f64::NAN, |&m| m as f64 / 1e3),
     })
 }
 
@@ -342,7 +358,7 @@ mod tests {
 
     #[test]
     fn percentiles_pick_the_ranked_sample() {
-        let v: Vec<u32> = (1..=1000).map(|i| i * 1000).collect();
+        let v: Vec<u64> = (1..=1000).map(|i| i * 1000).collect();
         assert_eq!(percentile(&v, 0.5), 501.0);
         assert_eq!(percentile(&v, 0.99), 990.0);
         assert_eq!(percentile(&v, 0.0), 1.0);

@@ -87,9 +87,9 @@ impl Supervisor {
     }
 
     fn spawn(&self, i: usize) -> anyhow::Result<(Child, std::thread::JoinHandle<()>)> {
-        let exe = std::env::current_exe()?;
+        let exe = own_binary()?;
         let c = &self.command;
-        let mut child = Command::new(exe)
+        let mut child = Command::new(&exe)
             .args([
                 "actor",
                 "--learner",
@@ -113,7 +113,9 @@ impl Supervisor {
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
             .spawn()
-            .map_err(|e| anyhow::anyhow!("cannot start actor process {i}: {e}"))?;
+            .map_err(|e| {
+                anyhow::anyhow!("cannot start actor process {i} ({}): {e}", exe.display())
+            })?;
         let stdout = child.stdout.take().expect("piped");
         let sessions = self.sessions.clone();
         let reader = std::thread::spawn(move || {
@@ -227,6 +229,18 @@ impl Supervisor {
             .unwrap_or_else(|e| e.into_inner())
             .clone()
     }
+}
+
+/// The binary actors are started from: this very process's. On Linux the
+/// kernel's link to its image, which still runs it after the file was
+/// rebuilt or removed (the path `current_exe` gives then names nothing, or
+/// another build), so a restarted actor is always of the learner's build.
+fn own_binary() -> std::io::Result<std::path::PathBuf> {
+    let proc = std::path::Path::new("/proc/self/exe");
+    if cfg!(target_os = "linux") && proc.exists() {
+        return Ok(proc.to_path_buf());
+    }
+    std::env::current_exe()
 }
 
 impl Drop for Supervisor {

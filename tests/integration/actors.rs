@@ -1,7 +1,7 @@
 //! Actor processes feeding one learner over shared memory and gRPC: every
 //! transition is accounted for, weights reach the actors, and training works.
 
-use crate::{coverage, free_port, metrics, of_kind as kind, path_str, sweep_ok, wait};
+use crate::{Reaped, coverage, free_port, metrics, of_kind as kind, path_str, sweep_ok, wait};
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::process::{Command, Stdio};
@@ -111,51 +111,60 @@ fn a_learner_and_an_actor_started_apart_train_together() {
     let addr = format!("127.0.0.1:{}", free_port());
     let url = format!("http://{addr}");
     let exe = env!("CARGO_BIN_EXE_sweep-under-test");
-    let mut learner = Command::new(exe)
-        .args([
-            "learner",
-            "--listen",
-            &addr,
-            "--episodes",
-            "16",
-            "--seed",
-            "4",
-        ])
-        .args(["--run-dir", path_str(&run)])
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut learner = Reaped::new(
+        Command::new(exe)
+            .args([
+                "learner",
+                "--listen",
+                &addr,
+                "--episodes",
+                "16",
+                "--seed",
+                "4",
+            ])
+            .args(["--run-dir", path_str(&run)])
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
     // An actor that insists on settings the learner does not run is refused
     // and told why (it retries while the learner is still starting).
-    let refused = Command::new(exe)
-        .args([
-            "actor",
-            "--learner",
-            &url,
-            "--envs",
-            "3",
-            "--retry-for",
-            "60",
-        ])
-        .output()
-        .unwrap();
+    let refused = Reaped::new(
+        Command::new(exe)
+            .args([
+                "actor",
+                "--learner",
+                &url,
+                "--envs",
+                "3",
+                "--retry-for",
+                "60",
+            ])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    )
+    .output();
     assert!(!refused.status.success());
     let err = String::from_utf8_lossy(&refused.stderr);
     assert!(
         err.contains("FailedPrecondition") && err.contains("envs 3 (learner: 8)"),
         "{err}"
     );
-    let actor = Command::new(exe)
-        .args(["actor", "--learner", &url, "--retry-for", "60"])
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let actor = Reaped::new(
+        Command::new(exe)
+            .args(["actor", "--learner", &url, "--retry-for", "60"])
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
     // While it trains, the learner answers policy queries with live weights.
     let versions = crate::policy::versions_while(&addr, || learner.try_wait().unwrap().is_none());
-    let actor = actor.wait_with_output().unwrap();
+    let actor = actor.output();
     eprintln!("served weights versions: {versions:?}");
     assert!(
         versions.windows(2).all(|w| w[0] <= w[1]) && versions.iter().any(|&v| v > 0),

@@ -128,8 +128,10 @@ fn the_bench_suite_measures_every_figure() {
     let dir = tempfile::tempdir().unwrap();
     let out = crate::sweep_ok(&[
         "bench-suite",
+        // Long enough that a loaded machine still finishes calls of 4096
+        // observations inside each window.
         "--seconds",
-        "0.05",
+        "0.2",
         "--out",
         path_str(dir.path()),
     ]);

@@ -11,16 +11,24 @@ mod security;
 mod train;
 
 use std::path::Path;
-use std::process::{Command, Output};
+use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
+
+/// The longest any one process of these tests may run: one that hangs fails
+/// its test (and is killed) rather than holding CI until its own limit.
+pub const PROCESS_LIMIT: Duration = Duration::from_secs(300);
 
 /// Runs `sweep` with `args` and returns its output.
 pub fn sweep(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_sweep-under-test"))
+    let child = Command::new(env!("CARGO_BIN_EXE_sweep-under-test"))
         .args(args)
         .env("RUST_LOG", "warn")
-        .output()
-        .expect("sweep runs")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("sweep runs");
+    Reaped::new(child).output()
 }
 
 /// Runs `sweep`, asserts success and returns stdout.
@@ -43,13 +51,27 @@ pub fn sweep_fails(args: &[&str], code: i32) -> String {
     err
 }
 
-/// Skips a test that cannot set itself up here (no root for a network
-/// namespace or a tmpfs, no openssl), saying so; with `SWEEP_REQUIRE_ALL`
-/// set it fails instead, for a CI that has what they need.
+/// Skips a test that cannot set itself up here for want of a capability (no
+/// root for a network namespace or a tmpfs, no `ip` or openssl), saying so;
+/// with `SWEEP_REQUIRE_ALL` set it fails instead, for a CI that has what
+/// they need. Any other failure to set up (a broken script, a namespace left
+/// behind) fails the test: only a missing capability may skip it.
 pub fn skip_unless_required(what: &str, why: &str) {
     assert!(
         std::env::var_os("SWEEP_REQUIRE_ALL").is_none(),
         "SWEEP_REQUIRE_ALL is set, but {what}: {why}"
+    );
+    const MISSING: [&str; 6] = [
+        "Operation not permitted",
+        "Permission denied",
+        "must be superuser",
+        "only root",
+        "No such file or directory",
+        "is not installed",
+    ];
+    assert!(
+        MISSING.iter().any(|m| why.contains(m)),
+        "{what}, and not for want of a permission or a tool: {why}"
     );
     eprintln!("SKIPPED: {what}: {why}");
 }
@@ -118,6 +140,7 @@ pub fn wait(child: &mut std::process::Child, limit: Duration) -> std::process::E
         }
         if start.elapsed() > limit {
             let _ = child.kill();
+            let _ = child.wait();
             panic!("process {} did not finish in {limit:?}", child.id());
         }
         std::thread::sleep(Duration::from_millis(20));
@@ -134,10 +157,35 @@ impl Reaped {
         Reaped(Some(child))
     }
 
-    /// Waits for the child to exit on its own and collects its output.
-    pub fn output(mut self) -> Output {
-        let child = self.0.take().expect("the child is held until now");
-        child.wait_with_output().unwrap()
+    /// Waits for the child to exit on its own, for at most
+    /// [`PROCESS_LIMIT`], and collects its output.
+    pub fn output(self) -> Output {
+        self.output_within(PROCESS_LIMIT)
+    }
+
+    /// Waits at most `limit` for the child to exit on its own (killing it
+    /// and failing after that), and collects its output.
+    pub fn output_within(mut self, limit: Duration) -> Output {
+        use std::io::Read;
+        fn drain<R: Read + Send + 'static>(pipe: Option<R>) -> std::thread::JoinHandle<Vec<u8>> {
+            std::thread::spawn(move || {
+                let mut bytes = Vec::new();
+                if let Some(mut p) = pipe {
+                    let _ = p.read_to_end(&mut bytes);
+                }
+                bytes
+            })
+        }
+        let child = self.0.as_mut().expect("the child is held until now");
+        // Read as it runs: a child that fills a pipe would never exit.
+        let (out, err) = (drain(child.stdout.take()), drain(child.stderr.take()));
+        let status = wait(child, limit);
+        self.0 = None;
+        Output {
+            status,
+            stdout: out.join().unwrap(),
+            stderr: err.join().unwrap(),
+        }
     }
 }
 

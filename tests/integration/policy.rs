@@ -115,12 +115,18 @@ async fn connect(addr: &str) -> Channel {
 }
 
 /// The weights versions that Act answers with at `addr`, asked every 20 ms
-/// while `running` says so.
+/// while `running` says so (for at most [`crate::PROCESS_LIMIT`]).
 pub fn versions_while(addr: &str, mut running: impl FnMut() -> bool) -> Vec<u64> {
     runtime().block_on(async {
         let mut c = PolicyClient::new(connect(addr).await);
         let mut seen = Vec::new();
+        let start = Instant::now();
         while running() {
+            assert!(
+                start.elapsed() < crate::PROCESS_LIMIT,
+                "still running after {:?}",
+                crate::PROCESS_LIMIT
+            );
             match act(&mut c, observation(0)).await {
                 Ok(r) if seen.last() != Some(&r.weights_version) => seen.push(r.weights_version),
                 Ok(_) => {}
@@ -536,10 +542,17 @@ fn drive_sessions_are_checked_bounded_and_freed() {
             e.message()
         );
 
-        // The call's deadline covers the whole session.
-        let (_tx, mut s) = open_drive(&mut c, start, Some(Duration::from_millis(300))).await;
-        next_command(&mut s).await;
-        let e = s.message().await.unwrap_err();
+        // The call's deadline covers the whole session: the robot never
+        // reports, and the call ends when its deadline does (on a slow
+        // machine, maybe before the first command).
+        let (_tx, mut s) = open_drive(&mut c, start, Some(Duration::from_secs(2))).await;
+        let e = loop {
+            match s.message().await {
+                Ok(Some(_)) => {}
+                Ok(None) => panic!("the session ended without its deadline"),
+                Err(e) => break e,
+            }
+        };
         assert_eq!(e.code(), Code::DeadlineExceeded, "{e:?}");
     });
 }

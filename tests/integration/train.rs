@@ -15,6 +15,10 @@ fn a_short_run_learns_to_cover() {
         "40",
         "--seed",
         "1",
+        // Lock-step: with actor processes what is learnt depends on which
+        // weights each acted with, that is on the machine's load, and a
+        // learning claim must not (the actor tests cover the processes).
+        "--deterministic",
         "--run-dir",
         path_str(&run),
     ]);
@@ -41,15 +45,13 @@ fn a_short_run_learns_to_cover() {
     let lines = crate::metrics(&run);
     assert_eq!(crate::of_kind(&lines, "episode").len(), 40);
     assert!(!crate::of_kind(&lines, "train").is_empty());
-    // Rooms training never saw; the untrained network barely moves. The
-    // run's best (picked on its own validation rooms), not its last: actor
-    // processes are not lock-step, and a short run's last network is now and
-    // then a collapsed one (see `actors::three_actors`).
+    // Rooms training never saw; the untrained network barely moves (0.5 %;
+    // this run's last network covers 54 %).
     let rooms = "generated:40@4242";
     let before = coverage(&run.join("checkpoints/initial"), rooms);
-    let after = coverage(&run.join("checkpoints/best"), rooms);
+    let after = coverage(&run.join("checkpoints/final"), rooms);
     assert!(
-        after > before + 10.0,
+        after > before + 30.0,
         "greedy coverage {before:.1} % -> {after:.1} %"
     );
     // Every checkpoint was validated; `best` is the one that scored highest,

@@ -296,11 +296,16 @@ pub fn run(args: &SuiteArgs) -> anyhow::Result<()> {
         )
         .into());
     }
+    // Before the measurements: a bad --out must not cost them.
+    if let Some(dir) = &args.out {
+        use anyhow::Context;
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("--out {}: cannot create the directory", dir.display()))?;
+    }
     let figures = measure(args.seconds)?;
     let md = markdown(&figures);
     print!("{md}");
     if let Some(dir) = &args.out {
-        std::fs::create_dir_all(dir)?;
         let json = serde_json::json!({
             "cpu": crate::campaign::cpu_model(),
             "cores": std::thread::available_parallelism().map_or(1, |n| n.get()),

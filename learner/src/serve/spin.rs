@@ -88,11 +88,24 @@ mod tests {
     fn parks_when_calls_stop_and_ends_with_its_owner() {
         let s = Spinner::start(Duration::from_millis(5)).unwrap();
         s.poke();
-        std::thread::sleep(Duration::from_millis(50));
-        assert!(s.parked.load(Ordering::SeqCst), "idle: parked");
-        s.poke();
-        std::thread::sleep(Duration::from_millis(1));
-        assert!(!s.parked.load(Ordering::SeqCst), "poked: spinning");
+        // Polled, with deadlines: on two busy cores the spinner thread may
+        // not run for a while, and a fixed sleep would race it.
+        let until = |want_parked: bool, poke: bool| {
+            let t = Instant::now();
+            while s.parked.load(Ordering::SeqCst) != want_parked {
+                assert!(
+                    t.elapsed() < Duration::from_secs(3),
+                    "parked never became {want_parked}"
+                );
+                if poke {
+                    s.poke();
+                }
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        };
+        until(true, false);
+        until(false, true);
+        until(true, false);
         let weak = Arc::downgrade(&s);
         drop(s);
         let t = Instant::now();

@@ -247,6 +247,21 @@ impl Run {
             .write(true)
             .open(&metrics_path)
             .with_context(cannot)?;
+        let held = metrics.metadata().with_context(cannot)?.len();
+        if held < s.counters.metrics_len {
+            // Growing it would pad it with zero bytes: an older copy, not
+            // this state's metrics.
+            return Err(StateError::Mismatch {
+                path: path.display().to_string(),
+                what: format!(
+                    "{} holds {held} bytes, and the state was saved after {} bytes of it \
+                     (an older copy of the run?)",
+                    metrics_path.display(),
+                    s.counters.metrics_len
+                ),
+            }
+            .into());
+        }
         metrics
             .set_len(s.counters.metrics_len)
             .with_context(cannot)?;
@@ -1061,6 +1076,17 @@ mod checkpoint_and_hint_tests {
                 .count(),
             3
         );
+        // An older, shorter copy of the metrics beside the state is refused,
+        // not padded with zero bytes up to the state's length.
+        drop(resumed);
+        let metrics = std::fs::OpenOptions::new()
+            .write(true)
+            .open(dir.join(METRICS_FILE))
+            .unwrap();
+        metrics.set_len(10).unwrap();
+        let e = Run::resume(dir.clone()).err().unwrap().to_string();
+        assert!(e.contains("holds 10 bytes"), "{e}");
+        assert_eq!(std::fs::metadata(dir.join(METRICS_FILE)).unwrap().len(), 10);
     }
 
     #[test]

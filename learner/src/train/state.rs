@@ -187,9 +187,10 @@ impl RunState {
         if crc32fast::hash(body) != u32::from_le_bytes(crc.try_into().expect("4 bytes")) {
             return Err(damaged("checksum mismatch"));
         }
-        let mut at = 8;
+        let mut at: usize = 8;
         let mut take = |n: usize| -> Result<&[u8], StateError> {
-            let s = body.get(at..at + n).ok_or_else(|| damaged("truncated"))?;
+            let end = at.checked_add(n).ok_or_else(|| damaged("truncated"))?;
+            let s = body.get(at..end).ok_or_else(|| damaged("truncated"))?;
             at += n;
             Ok(s)
         };
@@ -222,7 +223,12 @@ impl RunState {
         let capacity = u64::from_le_bytes(take(8)?.try_into().expect("8")) as usize;
         let inserted = u64::from_le_bytes(take(8)?.try_into().expect("8"));
         let stored = u64::from_le_bytes(take(8)?.try_into().expect("8")) as usize;
-        if capacity == 0 || stored > capacity {
+        // Bounded as a configuration is, before anything is sized by it.
+        if capacity == 0
+            || stored > capacity
+            || capacity > super::config::MAX_REPLAY_CAPACITY
+            || !(credit.is_finite() && credit >= 0.0)
+        {
             return Err(damaged("replay sizes"));
         }
         let bytes = take(
@@ -249,6 +255,9 @@ impl RunState {
                 initial,
             };
             let max = f64_()?;
+            if config.validate().is_err() || !(max.is_finite() && max >= 0.0) {
+                return Err(damaged("replay priorities"));
+            }
             let values = (0..replay.len())
                 .map(|_| f64_())
                 .collect::<Result<Vec<_>, _>>()?;
@@ -318,6 +327,10 @@ mod tests {
     use shared::model::{ObsLayout, PaperMlp};
 
     fn saved(best: Option<&Best>, window: Window) -> Vec<u8> {
+        saved_with(best, window, &Replay::new(16), 0.5)
+    }
+
+    fn saved_with(best: Option<&Best>, window: Window, replay: &Replay, credit: f64) -> Vec<u8> {
         let layout = ObsLayout::paper(shared::View::Egocentric);
         let net: Network = PaperMlp::init(1).into();
         let dqn = Dqn::new(DqnConfig::default(), layout, &net);
@@ -325,7 +338,7 @@ mod tests {
             counters: Counters {
                 episodes: 7,
                 env_steps: 70,
-                credit: 0.5,
+                credit,
                 metrics_len: 99,
             },
             sampler_rng: [3; 56],
@@ -334,7 +347,7 @@ mod tests {
             dqn: &dqn,
             published: &net,
             published_version: 5,
-            replay: &Replay::new(16),
+            replay,
             window,
             best,
         }
@@ -371,6 +384,18 @@ mod tests {
         let s = RunState::decode(&v3, DqnConfig::default(), "s").unwrap();
         assert_eq!((s.window, s.best), (Window::default(), None));
         assert_eq!(s.counters.episodes, 7);
+
+        // Sizes past what a configuration may ask are damage, refused before
+        // anything is sized by them.
+        let huge = Replay::new(super::super::config::MAX_REPLAY_CAPACITY + 1);
+        for bytes in [
+            saved_with(None, window, &huge, 0.5),
+            saved_with(None, window, &Replay::new(16), -1.0),
+            saved_with(None, window, &Replay::new(16), f64::NAN),
+        ] {
+            let e = RunState::decode(&bytes, DqnConfig::default(), "s").unwrap_err();
+            assert!(e.to_string().contains("replay sizes"), "{e}");
+        }
 
         // Bytes past the end are damage, not a newer field to skip.
         let mut long = v4[..v4.len() - 4].to_vec();
