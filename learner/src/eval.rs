@@ -240,9 +240,8 @@ mod tests {
 
     #[test]
     fn flags_override_the_file_which_overrides_defaults() {
-        let dir = std::env::temp_dir().join(format!("sweep-eval-cfg-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("eval.toml");
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("eval.toml");
         std::fs::write(
             &path,
             "agent = \"roomba\"\nrooms = \"generated:5@2\"\nseed = 4\n",

@@ -168,9 +168,8 @@ fn bad_arguments_are_ex_usage_and_a_stopped_eval_prints_nothing() {
         .status()
         .unwrap();
     assert!(kill.success());
-    let start = std::time::Instant::now();
+    // `wait` fails the test (and kills it) past 30 s.
     let status = wait(&mut child, std::time::Duration::from_secs(30));
-    assert!(start.elapsed() < std::time::Duration::from_secs(30));
     let out = child.wait_with_output().unwrap();
     assert_eq!(
         status.code(),

@@ -183,7 +183,10 @@ fn load(
 /// Measures every figure.
 pub fn measure(seconds: f64) -> anyhow::Result<Vec<Figure>> {
     let mut out = Vec::new();
-    let mut add = |name, value, unit, target, how| {
+    // SIGINT or SIGTERM ends the suite after the figure in progress, whose
+    // harness then removes what it made (shared-memory files among them).
+    let stop = crate::signals::stop_flag();
+    let mut add = |name, value, unit, target, how| -> anyhow::Result<()> {
         eprintln!("{name}: {value:.3} {unit}");
         out.push(Figure {
             name,
@@ -192,6 +195,12 @@ pub fn measure(seconds: f64) -> anyhow::Result<Vec<Figure>> {
             target,
             how,
         });
+        if stop.load(std::sync::atomic::Ordering::SeqCst) {
+            return Err(
+                crate::signals::Stopped("bench-suite was stopped; nothing was written").into(),
+            );
+        }
+        Ok(())
     };
     add(
         "simulator",
@@ -199,42 +208,42 @@ pub fn measure(seconds: f64) -> anyhow::Result<Vec<Figure>> {
         "M steps/s",
         ">= 20",
         "one core, random actions, egocentric observation every step",
-    );
+    )?;
     add(
         "DQN update, batch 64",
         update_us(seconds),
         "µs",
         "<= 80",
         "Huber, backward, Adam; one core",
-    );
+    )?;
     add(
         "inference, batch 1024",
         inference_us(seconds, 1024),
         "µs per observation",
         "<= 0.25",
         "PaperMlp::q_batch",
-    );
+    )?;
     add(
         "inference, batch 1",
         inference_us(seconds, 1),
         "µs",
         "<= 3",
         "PaperMlp::q_batch",
-    );
+    )?;
     add(
         "transport, shared memory",
         transport_per_s(seconds, transport::shm_one_actor())? / 1e6,
         "M transitions/s",
         ">= 10",
         "one actor thread into the replay buffer",
-    );
+    )?;
     add(
         "transport, gRPC",
         transport_per_s(seconds, transport::grpc_one_actor())? / 1e6,
         "M transitions/s",
         ">= 2",
         "one actor thread, client stream, into the replay buffer",
-    );
+    )?;
     let (rt, addr) = policy_server()?;
     let one = load(&addr, seconds, crate::load::Rpc::Act, 1)?;
     add(
@@ -243,14 +252,14 @@ pub fn measure(seconds: f64) -> anyhow::Result<Vec<Figure>> {
         "µs",
         "<= 50",
         "loopback gRPC, in-process server and client",
-    );
+    )?;
     add(
         "Act p99, one client",
         one.p99_us,
         "µs",
         "<= 250",
         "loopback gRPC, in-process server and client",
-    );
+    )?;
     let many = load(&addr, seconds, crate::load::Rpc::Act, 16)?;
     add(
         "Act, 16 clients",
@@ -258,7 +267,7 @@ pub fn measure(seconds: f64) -> anyhow::Result<Vec<Figure>> {
         "calls/s",
         ">= 30000",
         "16 connections, one client thread",
-    );
+    )?;
     let batch = load(&addr, seconds, crate::load::Rpc::ActBatch, 1)?;
     add(
         "ActBatch, packed",
@@ -266,7 +275,7 @@ pub fn measure(seconds: f64) -> anyhow::Result<Vec<Figure>> {
         "M observations/s",
         ">= 2",
         "4096 observations a call, one client",
-    );
+    )?;
     drop(rt);
     Ok(out)
 }
