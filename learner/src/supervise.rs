@@ -89,7 +89,12 @@ impl Supervisor {
     fn spawn(&self, i: usize) -> anyhow::Result<(Child, std::thread::JoinHandle<()>)> {
         let exe = own_binary()?;
         let c = &self.command;
-        let mut child = Command::new(&exe)
+        let mut command = Command::new(&exe);
+        // Named as the command it is (in `ps`, and in its own usage lines),
+        // not as the link it was started through.
+        #[cfg(unix)]
+        std::os::unix::process::CommandExt::arg0(&mut command, "sweep");
+        let mut child = command
             .args([
                 "actor",
                 "--learner",

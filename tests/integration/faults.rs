@@ -379,6 +379,7 @@ struct Netns {
 fn ip(args: &[&str]) -> Result<(), String> {
     let out = Command::new("ip")
         .args(args)
+        .env("LC_ALL", "C")
         .output()
         .map_err(|e| format!("ip: {e}"))?;
     if out.status.success() {
@@ -556,6 +557,7 @@ impl Tmpfs {
     fn mount(at: PathBuf, size: &str) -> Result<Tmpfs, String> {
         std::fs::create_dir_all(&at).map_err(|e| e.to_string())?;
         let out = Command::new("mount")
+            .env("LC_ALL", "C")
             .args([
                 "-t",
                 "tmpfs",

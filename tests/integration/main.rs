@@ -61,16 +61,20 @@ pub fn skip_unless_required(what: &str, why: &str) {
         std::env::var_os("SWEEP_REQUIRE_ALL").is_none(),
         "SWEEP_REQUIRE_ALL is set, but {what}: {why}"
     );
-    const MISSING: [&str; 6] = [
-        "Operation not permitted",
-        "Permission denied",
+    // The tools run with LC_ALL=C; their wording still varies in case.
+    const MISSING: [&str; 8] = [
+        "operation not permitted",
+        "permission denied",
         "must be superuser",
         "only root",
-        "No such file or directory",
+        "no such file or directory",
         "is not installed",
+        "operation not supported",
+        "unknown device type",
     ];
+    let lower = why.to_lowercase();
     assert!(
-        MISSING.iter().any(|m| why.contains(m)),
+        MISSING.iter().any(|m| lower.contains(m)),
         "{what}, and not for want of a permission or a tool: {why}"
     );
     eprintln!("SKIPPED: {what}: {why}");

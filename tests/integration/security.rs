@@ -106,6 +106,7 @@ fn certificate(dir: &Path) -> Result<Material, String> {
     let out = Command::new("bash")
         .arg(&script)
         .arg(dir)
+        .env("LC_ALL", "C")
         .output()
         .map_err(|e| format!("{}: {e}", script.display()))?;
     if !out.status.success() {

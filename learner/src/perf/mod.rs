@@ -196,9 +196,10 @@ pub fn measure(seconds: f64) -> anyhow::Result<Vec<Figure>> {
             how,
         });
         if stop.load(std::sync::atomic::Ordering::SeqCst) {
-            return Err(
-                crate::signals::Stopped("bench-suite was stopped; nothing was written").into(),
-            );
+            return Err(crate::signals::Stopped(
+                "bench-suite was stopped before its last figure; no results were written",
+            )
+            .into());
         }
         Ok(())
     };

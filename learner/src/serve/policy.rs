@@ -51,11 +51,12 @@ pub const MAX_MESSAGE: usize = 8 << 20;
 /// decodes. A request is decoded whole before its size is checked, and in
 /// memory it is many times its wire size (an empty observation is 2 bytes on
 /// the wire, 32 decoded): a server with a small `--max-batch` must not decode
-/// 8 MiB for anyone. A paper observation is under 100 bytes on the wire,
-/// packed or not; the slack covers Drive's messages.
+/// 8 MiB for anyone. A paper observation takes 90 bytes on the wire (85
+/// in the packed form), 172 with its cells in proto3's unpacked encoding,
+/// which parsers must accept; the slack covers Drive's messages.
 pub fn decode_limit(max_batch: usize) -> usize {
     max_batch
-        .saturating_mul(128)
+        .saturating_mul(192)
         .saturating_add(64 << 10)
         .min(MAX_MESSAGE)
 }

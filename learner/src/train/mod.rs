@@ -247,6 +247,18 @@ impl Run {
             .write(true)
             .open(&metrics_path)
             .with_context(cannot)?;
+        // A state is saved between updates: its credit is under a batch. A
+        // larger one (a hand-edited state) would train for ever at once.
+        if s.counters.credit >= config.batch_size as f64 {
+            return Err(StateError::Damaged {
+                path: path.display().to_string(),
+                what: format!(
+                    "its replay credit {} is not under a batch ({})",
+                    s.counters.credit, config.batch_size
+                ),
+            }
+            .into());
+        }
         let held = metrics.metadata().with_context(cannot)?.len();
         if held < s.counters.metrics_len {
             // Growing it would pad it with zero bytes: an older copy, not
