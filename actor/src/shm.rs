@@ -506,7 +506,7 @@ impl ShmSink {
 }
 
 /// A placeholder transition for unused record slots.
-const EMPTY: Transition = Transition {
+pub const EMPTY: Transition = Transition {
     window: [0; shared::observation::WINDOW_BYTES],
     next_window: [0; shared::observation::WINDOW_BYTES],
     maps: [0; shared::coarse::BYTES],

@@ -274,18 +274,8 @@ mod tests {
         let (hub, _rx) = Hub::new(info("keys", None), first_weights());
         let me = hub.register("a", "shm").unwrap();
         let t = Transition {
-            window: [0; shared::observation::WINDOW_BYTES],
-            next_window: [0; shared::observation::WINDOW_BYTES],
-            maps: [0; shared::coarse::BYTES],
-            next_maps: [0; shared::coarse::BYTES],
-            extra: [0; shared::observation::EXTRA],
-            next_extra: [0; shared::observation::EXTRA],
-            action: 0,
-            flags: 0,
-            time: 0.5,
-            next_time: 0.5,
             reward: 1.0,
-            priority: 0.0,
+            ..shm::EMPTY
         };
         let record = |seq, key, flags| ShmRecord {
             actor_id: me.actor_id,
