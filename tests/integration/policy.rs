@@ -316,9 +316,18 @@ fn serve_answers_refuses_bad_input_and_reloads() {
             assert!(start.elapsed() < Duration::from_secs(10), "not reloaded");
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
-        // A broken replacement is not served.
+        // A broken replacement is not served: once the server has read it
+        // (Info counts it), the weights are still version 42.
+        let info = |mut c: PolicyClient<Channel>| async move {
+            c.info(v1::InfoRequest {}).await.unwrap().into_inner()
+        };
+        assert_eq!(info(c.clone()).await.refused_reloads, 0);
         std::fs::write(ckpt.join("weights.sweepnet"), b"SWEEPNET broken").unwrap();
-        tokio::time::sleep(Duration::from_millis(300)).await;
+        let start = Instant::now();
+        while info(c.clone()).await.refused_reloads == 0 {
+            assert!(start.elapsed() < Duration::from_secs(20), "never read");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
         assert_eq!(act(&mut c, o).await.unwrap().weights_version, 42);
     });
     // SIGTERM: a clean exit.

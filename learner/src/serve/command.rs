@@ -184,7 +184,8 @@ pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
 async fn serve(c: ServeConfig, security: super::security::Security) -> anyhow::Result<()> {
     use tonic::server::NamedService;
     use tonic::service::interceptor::InterceptedService;
-    let served = watch_checkpoint(&c.checkpoint, seconds("reload_every", c.reload_every)?)?;
+    let (served, refused) =
+        watch_checkpoint(&c.checkpoint, seconds("reload_every", c.reload_every)?)?;
     let listener = tokio::net::TcpListener::bind(&c.listen)
         .await
         .with_context(|| format!("cannot listen on {}", c.listen))?;
@@ -195,7 +196,8 @@ async fn serve(c: ServeConfig, security: super::security::Security) -> anyhow::R
         session_idle: seconds("session_idle", c.session_idle)?,
     };
     let (stop_tx, stopping) = tokio::sync::watch::channel(false);
-    let mut policy = PolicyService::new(served.clone(), limits, stopping.clone());
+    let mut policy =
+        PolicyService::new(served.clone(), limits, stopping.clone()).with_refused_reloads(refused);
     if c.spin_ms > 0.0 {
         let window = Duration::from_secs_f64(c.spin_ms / 1e3);
         policy = policy.with_spinner(super::spin::Spinner::start(window)?);

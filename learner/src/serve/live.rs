@@ -59,7 +59,14 @@ fn stamp(file: &Path) -> Option<Stamp> {
 /// Serves the checkpoint at `path`, checking it for a replacement every
 /// `every`. A replacement that does not decode (half copied, corrupt) is
 /// logged and the current network kept; it is tried again until it does.
-pub fn watch_checkpoint(path: &Path, every: Duration) -> anyhow::Result<ServedRx> {
+///
+/// The counter it returns counts the replacements read and kept out.
+pub fn watch_checkpoint(
+    path: &Path,
+    every: Duration,
+) -> anyhow::Result<(ServedRx, Arc<std::sync::atomic::AtomicU64>)> {
+    let refused = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let counted = refused.clone();
     let file = weights_file(path);
     let mut seen = stamp(&file);
     let first = load(path)?;
@@ -106,6 +113,7 @@ pub fn watch_checkpoint(path: &Path, every: Duration) -> anyhow::Result<ServedRx
                     tx.send_replace(Arc::new(s));
                 }
                 Err(e) => {
+                    counted.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                     let e = format!("{e:#}");
                     if e != last_error {
                         tracing::warn!("keeping the current weights: {e}");
@@ -115,7 +123,7 @@ pub fn watch_checkpoint(path: &Path, every: Duration) -> anyhow::Result<ServedRx
             }
         }
     });
-    Ok(rx)
+    Ok((rx, refused))
 }
 
 /// Serves what a training learner publishes: each new weights version is
@@ -199,23 +207,36 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let file = dir.path().join(WEIGHTS_FILE);
         write(&file, 1, 10);
-        let mut rx = watch_checkpoint(dir.path(), Duration::from_millis(20)).unwrap();
+        let (mut rx, refused) = watch_checkpoint(dir.path(), Duration::from_millis(20)).unwrap();
         assert_eq!(rx.borrow().version, 10);
+        // Until the watcher has read (and refused) it: a fixed wait would pass
+        // whether it had or not.
+        let refused_once_more = |before: u64| {
+            let refused = refused.clone();
+            async move {
+                let t = std::time::Instant::now();
+                while refused.load(std::sync::atomic::Ordering::Relaxed) <= before {
+                    assert!(t.elapsed() < Duration::from_secs(5), "never read");
+                    tokio::time::sleep(Duration::from_millis(5)).await;
+                }
+            }
+        };
         write(&file, 2, 11);
         version_becomes(&mut rx, 11).await;
         assert_eq!(rx.borrow().net, PaperMlp::init(2).into());
         // Half a file: the current weights stay.
         let good = std::fs::read(&file).unwrap();
         std::fs::write(&file, &good[..good.len() / 2]).unwrap();
-        tokio::time::sleep(Duration::from_millis(100)).await;
+        refused_once_more(0).await;
         assert_eq!(rx.borrow().version, 11);
         // Finished copying: served.
         write(&file, 3, 12);
         version_becomes(&mut rx, 12).await;
         // A network of another layout would answer the same queries with
         // another meaning: the current one stays.
+        let before = refused.load(std::sync::atomic::Ordering::Relaxed);
         write_view(&file, 4, 13, shared::View::Allocentric);
-        tokio::time::sleep(Duration::from_millis(100)).await;
+        refused_once_more(before).await;
         assert_eq!(rx.borrow().version, 12);
         write(&file, 5, 14);
         version_becomes(&mut rx, 14).await;

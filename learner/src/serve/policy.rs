@@ -84,6 +84,8 @@ pub struct PolicyService {
     /// Turns true when the server stops: open Drive sessions end.
     stopping: watch::Receiver<bool>,
     spinner: Option<Arc<Spinner>>,
+    /// Replaced checkpoints read and kept out, for `Info`.
+    refused_reloads: Option<Arc<AtomicU64>>,
 }
 
 impl PolicyService {
@@ -95,7 +97,14 @@ impl PolicyService {
             counters: Arc::default(),
             stopping,
             spinner: None,
+            refused_reloads: None,
         }
+    }
+
+    /// Reports the watcher's count of refused reloads in `Info`.
+    pub fn with_refused_reloads(mut self, refused: Arc<AtomicU64>) -> Self {
+        self.refused_reloads = Some(refused);
+        self
     }
 
     /// Keeps a core awake while calls keep coming (see [`Spinner`]).
@@ -265,6 +274,10 @@ impl Policy for PolicyService {
             max_drive_sessions: self.limits.max_sessions as u32,
             requests: self.counters.requests.load(Ordering::Relaxed),
             invalid_requests: self.counters.invalid.load(Ordering::Relaxed),
+            refused_reloads: self
+                .refused_reloads
+                .as_ref()
+                .map_or(0, |r| r.load(Ordering::Relaxed)),
         }))
     }
 }
