@@ -385,12 +385,18 @@ fn session(
     }
 }
 
-/// Ends the stream with its last batch. An actor asked to stop has stopped
-/// even where that last batch found no room (a full shared-memory queue).
+/// Ends the stream with its last batch. An actor asked to stop has stopped,
+/// and a run that is over is over, even where that last batch found no room
+/// (a full shared-memory queue, a learner that stopped taking records): only
+/// a session cut off otherwise is lost, and joined again.
 fn finish(sink: Box<dyn Sink>, ended: Ended, stop: &AtomicBool) -> Ended {
     match sink.finish() {
         Ok(()) => ended,
         Err(_) if stop.load(Ordering::SeqCst) => Ended::Stopped,
+        Err(SinkError::Gone(why)) if matches!(ended, Ended::RunOver) => {
+            tracing::warn!(%why, "the run is over; its last batch did not get through");
+            Ended::RunOver
+        }
         Err(SinkError::Gone(why)) => Ended::Lost(why),
     }
 }
@@ -531,10 +537,15 @@ mod tests {
             finish(Box::new(Full), Ended::Stopped, &stop),
             Ended::Stopped
         ));
-        // Not asked to stop: the learner is gone.
+        // The run is over: the actor is done, not cut off.
         let stop = AtomicBool::new(false);
         assert!(matches!(
             finish(Box::new(Full), Ended::RunOver, &stop),
+            Ended::RunOver
+        ));
+        // Otherwise the learner is gone, and the actor joins again.
+        assert!(matches!(
+            finish(Box::new(Full), Ended::Lost("cut".into()), &stop),
             Ended::Lost(_)
         ));
     }

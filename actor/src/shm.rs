@@ -358,6 +358,9 @@ pub fn weights_from_payload(p: &[u8]) -> Result<proto::v1::Weights, String> {
 
 /// How long an actor waits for room before checking that the learner lives.
 const ROOM_WAIT: Duration = Duration::from_millis(5);
+/// How long a record may wait for room once the run is over: the learner
+/// drains what is queued within its grace, then reads no more.
+const RUN_OVER_WAIT: Duration = Duration::from_secs(2);
 
 /// The actor's shared-memory side: publishes records, reads weights.
 pub struct ShmSink {
@@ -477,6 +480,7 @@ impl ShmSink {
     fn publish(&mut self) -> Result<(), SinkError> {
         self.record.seq = self.seq;
         let start = Instant::now();
+        let mut over_since: Option<Instant> = None;
         loop {
             let sample = self
                 .publisher
@@ -495,6 +499,15 @@ impl ShmSink {
             // and give up only if the learner is gone.
             if !(self.alive)() {
                 return Err(SinkError::Gone("the learner's weights stream ended".into()));
+            }
+            // Once the run is over the learner stops reading: a record that
+            // finds no room soon after will never find it.
+            if self.policy.run_over()
+                && over_since.get_or_insert_with(Instant::now).elapsed() > RUN_OVER_WAIT
+            {
+                return Err(SinkError::Gone(
+                    "the run is over, and the learner took no more records".into(),
+                ));
             }
             if start.elapsed() > Duration::from_secs(1) {
                 // Pushes history and reconnects ports after a learner restart.
