@@ -328,6 +328,12 @@ fn session(
     let mut transitions = Vec::with_capacity(batch + r.envs as usize);
     let mut episodes: Vec<EpisodeReport> = Vec::new();
     let mut oldest = u64::MAX;
+    // The versions of the steps whose transitions may still be on their way
+    // out (an n-step return's, one held for its priority): a batch reports
+    // the oldest version among its transitions' actions.
+    let lag = rollout.config().n_steps.max(1) - 1 + usize::from(rollout.config().priorities);
+    let mut recent: std::collections::VecDeque<u64> =
+        std::collections::VecDeque::with_capacity(lag);
     let mut seen = None;
     loop {
         if stop.load(Ordering::SeqCst) {
@@ -354,6 +360,12 @@ fn session(
             }
         }
         oldest = oldest.min(policy.version);
+        if lag > 0 {
+            if recent.len() == lag {
+                recent.pop_front();
+            }
+            recent.push_back(policy.version);
+        }
         rollout.step(
             &policy.net,
             policy.version,
@@ -380,7 +392,8 @@ fn session(
             }
             transitions.clear();
             episodes.clear();
-            oldest = u64::MAX;
+            // The steps whose transitions are not out yet count for the next.
+            oldest = recent.iter().copied().min().unwrap_or(u64::MAX);
         }
     }
 }
