@@ -331,7 +331,7 @@ fn session(
     // The versions of the steps whose transitions may still be on their way
     // out (an n-step return's, one held for its priority): a batch reports
     // the oldest version among its transitions' actions.
-    let lag = rollout.config().n_steps.max(1) - 1 + usize::from(rollout.config().priorities);
+    let lag = rollout.lag();
     let mut recent: std::collections::VecDeque<u64> =
         std::collections::VecDeque::with_capacity(lag);
     let mut seen = None;

@@ -212,6 +212,13 @@ impl VecRollout {
         &self.config
     }
 
+    /// Steps a transition may wait before it is pushed: its n-step return's,
+    /// and one more held for its priority. A batch's weights version must
+    /// cover the actions of that many steps back.
+    pub fn lag(&self) -> usize {
+        self.config.n_steps.max(1) - 1 + usize::from(self.config.priorities)
+    }
+
     /// Whether every environment is at the start of an episode: the only
     /// moments whose state [`VecRollout::save`] captures completely.
     pub fn at_episode_starts(&self) -> bool {

@@ -6,11 +6,11 @@ use proto::v1;
 use shared::env::{OBS_LEN, View};
 use shared::transition::{LAYOUT_VERSION, PACKED_SIZE};
 
-/// FNV-1a, 64 bits: stable across builds and machines, unlike `DefaultHasher`.
 /// The actor protocol of this build (`RegisterRequest.protocol`): 2 since
 /// batches and weights requests carry the registration's session key.
 pub const PROTOCOL: u32 = 2;
 
+/// FNV-1a, 64 bits: stable across builds and machines, unlike `DefaultHasher`.
 pub fn fnv1a(parts: &[&[u8]]) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     for part in parts {

@@ -161,15 +161,9 @@ impl Reaped {
         Reaped(Some(child))
     }
 
-    /// Waits for the child to exit on its own, for at most
-    /// [`PROCESS_LIMIT`], and collects its output.
-    pub fn output(self) -> Output {
-        self.output_within(PROCESS_LIMIT)
-    }
-
-    /// Waits at most `limit` for the child to exit on its own (killing it
-    /// and failing after that), and collects its output.
-    pub fn output_within(mut self, limit: Duration) -> Output {
+    /// Waits at most [`PROCESS_LIMIT`] for the child to exit on its own
+    /// (killing it and failing after that), and collects its output.
+    pub fn output(mut self) -> Output {
         use std::io::Read;
         fn drain<R: Read + Send + 'static>(pipe: Option<R>) -> std::thread::JoinHandle<Vec<u8>> {
             std::thread::spawn(move || {
@@ -183,7 +177,7 @@ impl Reaped {
         let child = self.0.as_mut().expect("the child is held until now");
         // Read as it runs: a child that fills a pipe would never exit.
         let (out, err) = (drain(child.stdout.take()), drain(child.stderr.take()));
-        let status = wait(child, limit);
+        let status = wait(child, PROCESS_LIMIT);
         self.0 = None;
         Output {
             status,

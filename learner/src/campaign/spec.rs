@@ -407,6 +407,10 @@ pub fn expand_agent(written: &str, trained_run: &Path) -> Result<Vec<AgentEntry>
 mod tests {
     use super::*;
 
+    fn labels(agents: &[AgentEntry]) -> Vec<&str> {
+        agents.iter().map(|e| e.label.as_str()).collect()
+    }
+
     /// The file's agents, expanded and checked as a campaign does.
     fn expand_agents(agents: &[String], trained_run: &Path) -> Result<Vec<AgentEntry>, String> {
         let mut out = Vec::new();
@@ -461,9 +465,8 @@ mod tests {
         // A hidden set, a directory without weights and the resume state
         // are not checkpoints; a weights file is.
         let got = expand_agents(&["trained:*".into()], dir.path()).unwrap();
-        let labels: Vec<_> = got.iter().map(|e| e.label.as_str()).collect();
         assert_eq!(
-            labels,
+            labels(&got),
             [
                 "trained:e1",
                 "trained:e2",
@@ -476,17 +479,15 @@ mod tests {
         std::fs::remove_file(checkpoints.join("e5.sweepnet")).unwrap();
         let agents = ["roomba".into(), "trained:e?".into(), "trained:final".into()];
         let got = expand_agents(&agents, dir.path()).unwrap();
-        let labels: Vec<_> = got.iter().map(|e| e.label.as_str()).collect();
         assert_eq!(
-            labels,
+            labels(&got),
             ["roomba", "trained:e1", "trained:e2", "trained:final"]
         );
         assert!(got[1].spec.ends_with("checkpoints/e1") && got[1].spec.starts_with("dqn:"));
         // `*` takes the periodic checkpoints too, in natural order.
         let got = expand_agents(&["trained:e*".into()], dir.path()).unwrap();
-        let labels: Vec<_> = got.iter().map(|e| e.label.as_str()).collect();
         assert_eq!(
-            labels,
+            labels(&got),
             [
                 "trained:e1",
                 "trained:e2",

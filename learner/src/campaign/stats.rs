@@ -77,9 +77,6 @@ pub struct Proportion {
 
 impl Proportion {
     pub fn of(successes: usize, n: usize) -> Proportion {
-        if n == 0 {
-            return Proportion::wilson(f64::NAN, 0);
-        }
         Proportion::wilson(successes as f64 / n as f64, n)
     }
 
@@ -89,12 +86,10 @@ impl Proportion {
     /// a cluster it is [`Proportion::of`], bit for bit.
     pub fn over_rooms(shares: &[f64]) -> Proportion {
         let n = shares.len();
-        if n == 0 {
-            return Proportion::wilson(f64::NAN, 0);
-        }
         Proportion::wilson(shares.iter().sum::<f64>() / n as f64, n)
     }
 
+    /// With no trials, every figure is NaN (whatever `p`).
     fn wilson(p: f64, n: usize) -> Proportion {
         if n == 0 {
             return Proportion {

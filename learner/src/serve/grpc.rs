@@ -1,7 +1,7 @@
 //! The `Learner` gRPC service: registration, transition streams, weights
 //! streams and stats, with health and reflection beside it.
 
-use super::hub::{DropReason, Hub, Ingress, RegisterError, SessionError, UNREGISTERED};
+use super::hub::{DropReason, Hub, Ingress, RegisterError, SessionError};
 use actor::wire;
 use proto::v1;
 use proto::v1::learner_server::{Learner, LearnerServer};
@@ -288,17 +288,16 @@ impl Learner for LearnerService {
             let n = u64::from(b.count);
             summary.received += n;
             // From here on, a batch without its actor's key is a stranger's.
-            let id = match hub.check_session(b.actor_id, b.session_key) {
-                Ok(()) => b.actor_id,
-                Err(e) => {
-                    if matches!(e, SessionError::WrongKey(_)) && !warned {
-                        warned = true;
-                        tracing::warn!(%e, "a transition stream's batches count as a stranger's");
-                    }
-                    UNREGISTERED
+            let (id, counted) = hub.received(b.actor_id, b.session_key, b.seq, n);
+            if let Err(why) = counted {
+                if id != b.actor_id && !warned && hub.is_registered(b.actor_id) {
+                    warned = true;
+                    tracing::warn!(
+                        actor_id = b.actor_id,
+                        "a transition stream's batches name an actor without its session key: \
+                         they count as a stranger's"
+                    );
                 }
-            };
-            if let Err(why) = hub.received(id, b.seq, n) {
                 hub.dropped(id, why, n);
                 summary.dropped += n;
                 continue;

@@ -270,18 +270,6 @@ impl Hub {
         }
     }
 
-    /// The account a batch that names `actor_id` and shows `key` is counted
-    /// on: the actor's own only with its key, so that no client can count
-    /// (or take the sequence numbers of) another's batches; every other
-    /// batch is a stranger's.
-    pub fn account_of(&self, actor_id: u32, key: u64) -> u32 {
-        if self.check_session(actor_id, key).is_ok() {
-            actor_id
-        } else {
-            UNREGISTERED
-        }
-    }
-
     /// The account `actor_id`'s batches go to.
     fn key(accounts: &BTreeMap<u32, Account>, actor_id: u32) -> u32 {
         if accounts.get(&actor_id).is_some_and(|a| a.registered) {
@@ -295,15 +283,39 @@ impl Hub {
         self.accounts().get(&actor_id).is_some_and(|a| a.registered)
     }
 
-    /// Counts a batch as received and notes a gap in its sequence numbers;
-    /// `Err` says why the caller must drop it instead of training on it: its
-    /// actor never registered (it is counted on [`UNREGISTERED`]), its
-    /// sequence number was taken already (a batch sent twice must not be
-    /// trained on twice), or is `u64::MAX`.
-    pub fn received(&self, actor_id: u32, seq: u64, n: u64) -> Result<(), DropReason> {
+    /// Counts a batch that names `actor_id` and shows `key` as received, and
+    /// notes a gap in its sequence numbers; returns the account it was
+    /// counted on (the actor's own only with its key, so that no client can
+    /// count, or take the sequence numbers of, another's batches) and `Err`
+    /// where the caller must drop it instead of training on it: it is a
+    /// stranger's (counted on [`UNREGISTERED`]), its sequence number was
+    /// taken already (a batch sent twice must not be trained on twice), or
+    /// is `u64::MAX`.
+    pub fn received(
+        &self,
+        actor_id: u32,
+        key: u64,
+        seq: u64,
+        n: u64,
+    ) -> (u32, Result<(), DropReason>) {
         let mut accounts = self.accounts();
-        let key = Self::key(&accounts, actor_id);
-        let a = accounts.entry(key).or_insert_with(|| Account {
+        let own = accounts
+            .get(&actor_id)
+            .is_some_and(|a| a.registered && a.session_key == SessionKey(key));
+        let account = if own { actor_id } else { UNREGISTERED };
+        (
+            account,
+            Self::count_received(&mut accounts, account, seq, n),
+        )
+    }
+
+    fn count_received(
+        accounts: &mut BTreeMap<u32, Account>,
+        actor_id: u32,
+        seq: u64,
+        n: u64,
+    ) -> Result<(), DropReason> {
+        let a = accounts.entry(actor_id).or_insert_with(|| Account {
             name: "unregistered".into(),
             ..Account::default()
         });
@@ -486,6 +498,12 @@ pub fn accounting_json(stats: &v1::StatsResponse) -> serde_json::Value {
 mod tests {
     use super::*;
 
+    /// What the transports do with a batch of `id`, shown with its key.
+    fn received(hub: &Hub, id: u32, seq: u64, n: u64) -> Result<(), DropReason> {
+        let key = hub.snapshot().get(&id).map_or(0, |a| a.session_key.0);
+        hub.received(id, key, seq, n).1
+    }
+
     fn hub() -> Arc<Hub> {
         let info = RunInfo {
             run_id: "t".into(),
@@ -508,21 +526,25 @@ mod tests {
     fn an_unregistered_actor_stays_unregistered_and_gaps_are_counted() {
         let hub = hub();
         assert_eq!(
-            hub.received(7, 0, 64),
+            received(&hub, 7, 0, 64),
             Err(DropReason::UnknownActor),
             "nobody registered 7"
         );
         assert!(!hub.is_registered(7), "counting it must not register it");
-        assert_eq!(hub.received(7, 1, 64), Err(DropReason::UnknownActor));
+        assert_eq!(received(&hub, 7, 1, 64), Err(DropReason::UnknownActor));
         hub.dropped(7, DropReason::UnknownActor, 128);
         let id = hub.register("a", "grpc").unwrap().actor_id;
-        assert_eq!(hub.received(id, 0, 10), Ok(()));
-        assert_eq!(hub.received(id, 3, 10), Ok(()), "seq 1 and 2 went missing");
+        assert_eq!(received(&hub, id, 0, 10), Ok(()));
+        assert_eq!(
+            received(&hub, id, 3, 10),
+            Ok(()),
+            "seq 1 and 2 went missing"
+        );
         // A batch sent again is refused, and the sequence stays where it was.
-        assert_eq!(hub.received(id, 3, 10), Err(DropReason::Duplicate));
-        assert_eq!(hub.received(id, 1, 10), Err(DropReason::Duplicate));
+        assert_eq!(received(&hub, id, 3, 10), Err(DropReason::Duplicate));
+        assert_eq!(received(&hub, id, 1, 10), Err(DropReason::Duplicate));
         hub.dropped(id, DropReason::Duplicate, 20);
-        assert_eq!(hub.received(id, 4, 10), Ok(()));
+        assert_eq!(received(&hub, id, 4, 10), Ok(()));
         hub.inserted(id, 30, 1, 5, 9);
         let stats = hub.stats();
         let a = stats.actors.iter().find(|a| a.actor_id == id).unwrap();
@@ -563,9 +585,15 @@ mod tests {
             hub.check_session(99, a.key.0),
             Err(SessionError::NotRegistered(99))
         );
-        assert_eq!(hub.account_of(a.actor_id, a.key.0), a.actor_id);
+        assert_eq!(
+            hub.received(a.actor_id, a.key.0, 0, 1),
+            (a.actor_id, Ok(()))
+        );
         // b's key in a's name: a stranger's batch, not a's.
-        assert_eq!(hub.account_of(a.actor_id, b.key.0), UNREGISTERED);
+        assert_eq!(
+            hub.received(a.actor_id, b.key.0, 1, 1),
+            (UNREGISTERED, Err(DropReason::UnknownActor))
+        );
         assert!(
             !format!("{:?}", hub.snapshot()).contains(&a.key.0.to_string()),
             "keys stay out of logs"
@@ -576,7 +604,7 @@ mod tests {
     fn made_up_ids_share_one_account_and_registrations_are_bounded() {
         let hub = hub();
         for id in 100..1100 {
-            assert_eq!(hub.received(id, 0, 1), Err(DropReason::UnknownActor));
+            assert_eq!(received(&hub, id, 0, 1), Err(DropReason::UnknownActor));
             hub.dropped(id, DropReason::UnknownActor, 1);
         }
         let stats = hub.stats();
@@ -590,12 +618,12 @@ mod tests {
         );
         let id = hub.register("a", "grpc").unwrap().actor_id;
         assert_eq!(hub.connected(), 0, "not before its first batch");
-        assert_eq!(hub.received(id, u64::MAX, 1), Err(DropReason::Malformed));
+        assert_eq!(received(&hub, id, u64::MAX, 1), Err(DropReason::Malformed));
         assert_eq!(hub.connected(), 0, "nor after a bad one");
-        assert_eq!(hub.received(id, u64::MAX - 1, 1), Ok(()));
+        assert_eq!(received(&hub, id, u64::MAX - 1, 1), Ok(()));
         assert_eq!(hub.connected(), 1);
         assert_eq!(
-            hub.received(id, u64::MAX - 1, 1),
+            received(&hub, id, u64::MAX - 1, 1),
             Err(DropReason::Duplicate)
         );
         for _ in hub.snapshot().len()..MAX_ACTORS {
@@ -612,7 +640,7 @@ mod tests {
         let hub = hub();
         let id = hub.register("a", "grpc").unwrap().actor_id;
         for seq in 0..2 {
-            hub.received(id, seq, 1).unwrap();
+            received(&hub, id, seq, 1).unwrap();
             hub.stream_opened(id);
         }
         hub.stream_closed(id);
@@ -628,11 +656,11 @@ mod tests {
     fn a_shared_memory_actor_whose_session_ended_stays_disconnected() {
         let hub = hub();
         let id = hub.register("a", "shm").unwrap().actor_id;
-        hub.received(id, 0, 1).unwrap();
+        received(&hub, id, 0, 1).unwrap();
         assert_eq!(hub.connected(), 1);
         hub.session_ended(id);
         // A record it published before it died, taken from the queue late.
-        hub.received(id, 1, 1).unwrap();
+        received(&hub, id, 1, 1).unwrap();
         assert_eq!(hub.connected(), 0);
         assert_eq!(hub.snapshot()[&id].received, 2, "still counted");
     }

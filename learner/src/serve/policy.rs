@@ -85,7 +85,7 @@ pub struct PolicyService {
     stopping: watch::Receiver<bool>,
     spinner: Option<Arc<Spinner>>,
     /// Replaced checkpoints read and kept out, for `Info`.
-    refused_reloads: Option<Arc<AtomicU64>>,
+    refused_reloads: Arc<AtomicU64>,
 }
 
 impl PolicyService {
@@ -97,13 +97,13 @@ impl PolicyService {
             counters: Arc::default(),
             stopping,
             spinner: None,
-            refused_reloads: None,
+            refused_reloads: Arc::default(),
         }
     }
 
     /// Reports the watcher's count of refused reloads in `Info`.
     pub fn with_refused_reloads(mut self, refused: Arc<AtomicU64>) -> Self {
-        self.refused_reloads = Some(refused);
+        self.refused_reloads = refused;
         self
     }
 
@@ -274,10 +274,7 @@ impl Policy for PolicyService {
             max_drive_sessions: self.limits.max_sessions as u32,
             requests: self.counters.requests.load(Ordering::Relaxed),
             invalid_requests: self.counters.invalid.load(Ordering::Relaxed),
-            refused_reloads: self
-                .refused_reloads
-                .as_ref()
-                .map_or(0, |r| r.load(Ordering::Relaxed)),
+            refused_reloads: self.refused_reloads.load(Ordering::Relaxed),
         }))
     }
 }

@@ -52,11 +52,9 @@ fn unpack(r: &ShmRecord) -> Result<Ingress, String> {
 
 /// Counts one record and unpacks it; `None` if there is nothing to train on.
 fn take_record(hub: &Hub, r: &ShmRecord) -> Option<Ingress> {
-    let (id, n) = (
-        hub.account_of(r.actor_id, r.session_key),
-        u64::from(r.count.min(RECORD_TRANSITIONS as u32)),
-    );
-    if let Err(why) = hub.received(id, r.seq, n) {
+    let n = u64::from(r.count.min(RECORD_TRANSITIONS as u32));
+    let (id, counted) = hub.received(r.actor_id, r.session_key, r.seq, n);
+    if let Err(why) = counted {
         hub.dropped(id, why, n);
         return None;
     }

@@ -531,8 +531,10 @@ fn lock_step_from_file(
     f: &TrainFile,
     (flag_lock_step, flag_actors): (bool, bool),
 ) -> Result<(), ConfigError> {
-    let wants_actors =
-        f.actors.is_some_and(|a| a != 1) || f.transport.is_some_and(|t| t != Transport::Thread);
+    // What the file asks for beyond one actor thread.
+    let actors = f.actors.filter(|&a| a != 1);
+    let transport = f.transport.filter(|&t| t != Transport::Thread);
+    let wants_actors = actors.is_some() || transport.is_some();
     let envs = f.envs.filter(|&e| e != 1);
     // `--deterministic` overrides the file's actors, as a saved
     // configuration's.
@@ -544,10 +546,10 @@ fn lock_step_from_file(
     }
     if lock_step && (wants_actors || envs.is_some()) {
         let mut said = Vec::new();
-        if let Some(a) = f.actors.filter(|&a| a != 1) {
+        if let Some(a) = actors {
             said.push(format!("actors = {a}"));
         }
-        if let Some(t) = f.transport.filter(|&t| t != Transport::Thread) {
+        if let Some(t) = transport {
             said.push(format!("transport = {:?}", t.name()));
         }
         if let Some(e) = envs {
@@ -582,6 +584,12 @@ impl TrainArgs {
 
     /// Preset (with `sweep learner`'s defaults over it), then file, then
     /// flags. A flag that conflicts with another is refused, not dropped.
+    /// Whether `--actors`, or a `--transport` other than the thread, was
+    /// given: actors, even where a preset or file is lock-step.
+    fn asks_for_actors(&self) -> bool {
+        self.actors.is_some() || self.transport.is_some_and(|t| t != Transport::Thread)
+    }
+
     pub fn resolve(&self) -> Result<TrainConfig, ConfigError> {
         let file = match &self.config {
             Some(path) => Some((path, load_toml::<TrainFile>(path)?)),
@@ -595,10 +603,7 @@ impl TrainArgs {
         }
         let mut schedule_x = None;
         if let Some((path, f)) = file {
-            let flags = (
-                self.deterministic,
-                self.actors.is_some() || self.transport.is_some_and(|t| t != Transport::Thread),
-            );
+            let flags = (self.deterministic, self.asks_for_actors());
             lock_step_from_file(&mut c, path, &f, flags)?;
             macro_rules! take {
                 ($($field:ident),*) => { $( if let Some(v) = f.$field { c.$field = v; } )* };
@@ -693,7 +698,7 @@ impl TrainArgs {
                 )));
             }
             c.deterministic = true;
-        } else if self.actors.is_some() || self.transport.is_some_and(|t| t != Transport::Thread) {
+        } else if self.asks_for_actors() {
             // Asking for actors means actors, even where a preset is lock-step.
             c.deterministic = false;
         }
