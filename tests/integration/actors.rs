@@ -1,7 +1,7 @@
 //! Actor processes feeding one learner over shared memory and gRPC: every
 //! transition is accounted for, weights reach the actors, and training works.
 
-use crate::{Reaped, coverage, free_port, metrics, of_kind as kind, path_str, sweep_ok, wait};
+use crate::{Reaped, coverage, metrics, of_kind as kind, path_str, start_server, sweep_ok, wait};
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::process::{Command, Stdio};
@@ -108,28 +108,19 @@ fn three_actor_processes_over_grpc() {
 fn a_learner_and_an_actor_started_apart_train_together() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let addr = format!("127.0.0.1:{}", free_port());
-    let url = format!("http://{addr}");
     let exe = env!("CARGO_BIN_EXE_sweep-under-test");
-    let mut learner = Reaped::new(
+    let (mut learner, addr) = start_server(
         Command::new(exe)
-            .args([
-                "learner",
-                "--listen",
-                &addr,
-                "--episodes",
-                "16",
-                "--seed",
-                "4",
-            ])
+            .args(["learner", "--listen", "127.0.0.1:0"])
+            .args(["--episodes", "16", "--seed", "4"])
             .args(["--run-dir", path_str(&run)])
             .env("RUST_LOG", "warn")
-            .stdout(Stdio::null())
-            .spawn()
-            .unwrap(),
+            .stdout(Stdio::null()),
     );
+    let addr = addr.to_string();
+    let url = format!("http://{addr}");
     // An actor that insists on settings the learner does not run is refused
-    // and told why (it retries while the learner is still starting).
+    // and told why.
     let refused = Reaped::new(
         Command::new(exe)
             .args([

@@ -722,30 +722,30 @@ fn a_learner_stopped_with_actors_from_elsewhere_stops_and_they_wait_to_rejoin() 
 fn stop_with_an_outside_actor(transport: &str) {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let addr = format!("127.0.0.1:{}", crate::free_port());
     let quiet = |args: &[&str]| {
-        Reaped::new(
-            Command::new(exe())
-                .args(args)
-                .args(["--transport", transport])
-                .env("RUST_LOG", "warn")
-                .stdout(Stdio::null())
-                .stderr(Stdio::null())
-                .spawn()
-                .unwrap(),
-        )
+        let mut cmd = Command::new(exe());
+        cmd.args(args)
+            .args(["--transport", transport])
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null());
+        cmd
     };
-    let mut learner = quiet(&[
+    let (mut learner, addr) = crate::start_server(&mut quiet(&[
         "learner",
         "--listen",
-        &addr,
+        "127.0.0.1:0",
         "--run-dir",
         path_str(&run),
         "--episodes",
         "100000",
-    ]);
+    ]));
     let url = format!("http://{addr}");
-    let mut actor = quiet(&["actor", "--learner", &url, "--retry-for", "120"]);
+    let mut actor = Reaped::new(
+        quiet(&["actor", "--learner", &url, "--retry-for", "120"])
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
     wait_until("training", Duration::from_secs(60), || {
         episodes_logged(&run) >= 5
     });

@@ -3,7 +3,7 @@
 //! twice, batches from strangers or in another actor's name without its
 //! session key; good batches around them still count.
 
-use crate::{Reaped, free_port, path_str};
+use crate::{path_str, start_server};
 use proto::v1;
 use shared::transition::{LAYOUT_VERSION, PACKED_SIZE, Transition};
 use std::process::{Command, Stdio};
@@ -55,15 +55,11 @@ fn batch(
 #[test]
 fn malformed_duplicate_and_stranger_batches_are_counted_and_train_nothing() {
     let dir = tempfile::tempdir().unwrap();
-    let addr = format!("127.0.0.1:{}", free_port());
-    let _learner = Reaped::new(
+    let (_learner, addr) = start_server(
         Command::new(env!("CARGO_BIN_EXE_sweep-under-test"))
-            .args(["learner", "--listen", &addr, "--episodes", "1000"])
+            .args(["learner", "--listen", "127.0.0.1:0", "--episodes", "1000"])
             .args(["--run-dir", path_str(&dir.path().join("run"))])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
+            .stdout(Stdio::null()),
     );
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()

@@ -112,18 +112,66 @@ pub fn of_kind<'a>(lines: &'a [serde_json::Value], k: &str) -> Vec<&'a serde_jso
     lines.iter().filter(|v| v["kind"] == k).collect()
 }
 
-/// A port nobody listens on now.
-pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
+/// Starts `cmd`, a server told to `--listen` on port 0, and returns it with
+/// the address it says it bound (an unspecified host as loopback). The
+/// kernel picks the port as the server binds it, so no other test can take
+/// it in between, as it could one picked beforehand and bound later.
+pub fn start_server(cmd: &mut Command) -> (Reaped, std::net::SocketAddr) {
+    use std::io::{BufRead, BufReader};
+    let mut child = Reaped::new(
+        cmd.stderr(Stdio::piped())
+            .spawn()
+            .expect("the server starts"),
+    );
+    let err = child.stderr.take().expect("stderr is piped");
+    let (tx, rx) = std::sync::mpsc::channel();
+    // Reads to the end: a server that cannot write its stderr would fail.
+    std::thread::spawn(move || {
+        let mut tx = Some(tx);
+        let mut before = Vec::new();
+        for line in BufReader::new(err).lines().map_while(Result::ok) {
+            let Some(t) = &tx else { continue };
+            match bound_addr(&line) {
+                Some(addr) => {
+                    let _ = t.send(Ok(addr));
+                    tx = None;
+                }
+                None if before.len() < 64 => before.push(line),
+                None => {}
+            }
+        }
+        if let Some(t) = tx {
+            let _ = t.send(Err(before.join("\n")));
+        }
+    });
+    match rx.recv_timeout(Duration::from_secs(60)) {
+        Ok(Ok(mut addr)) => {
+            if addr.ip().is_unspecified() {
+                addr.set_ip(std::net::Ipv4Addr::LOCALHOST.into());
+            }
+            (child, addr)
+        }
+        Ok(Err(said)) => panic!("the server exited before it listened:\n{said}"),
+        Err(_) => panic!("the server did not say where it listens within 60 s"),
+    }
+}
+
+/// The address in a server's "learner listening on ADDR (run …)" or
+/// "serving … on ADDR" line.
+fn bound_addr(line: &str) -> Option<std::net::SocketAddr> {
+    let rest = if let Some(r) = line.strip_prefix("learner listening on ") {
+        r
+    } else if line.starts_with("serving ") {
+        line.rsplit_once(" on ")?.1
+    } else {
+        return None;
+    };
+    rest.split_whitespace().next()?.parse().ok()
 }
 
 /// A free port below the ephemeral range, for a server that is killed and
-/// started again on the same port: meanwhile no other test's `free_port`
-/// (the kernel picks from the ephemeral range) can take it.
+/// started again on the same port: meanwhile no other test's server on port
+/// 0 (the kernel picks from the ephemeral range) can take it.
 pub fn stable_port() -> u16 {
     static NEXT: std::sync::atomic::AtomicU16 = std::sync::atomic::AtomicU16::new(0);
     let base = 20_000 + (std::process::id() % 500) as u16 * 16;

@@ -1,27 +1,20 @@
 //! `sweep serve` and the Policy service from outside: answers, refusals,
 //! hot reload, Drive sessions, and a Python client of our protocol.
 
-use crate::{free_port, path_str, sweep_ok, wait};
+use crate::{Reaped, path_str, start_server, sweep_ok, wait};
 use proto::v1;
 use proto::v1::policy_client::PolicyClient;
 use shared::model::{Network, ObsLayout, PaperMlp, argmax, encode};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 use tonic::Code;
 use tonic::transport::Channel;
 
 /// A `sweep serve` process, stopped when dropped.
 struct Served {
-    child: Child,
+    child: Reaped,
     addr: String,
-}
-
-impl Drop for Served {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
 }
 
 fn write_checkpoint(dir: &Path, seed: u64, version: u64) {
@@ -71,22 +64,17 @@ fn write_bouncer(dir: &Path, version: u64) {
 }
 
 fn serve(checkpoint: &Path, extra: &[&str]) -> Served {
-    let addr = format!("127.0.0.1:{}", free_port());
-    let child = Command::new(env!("CARGO_BIN_EXE_sweep-under-test"))
-        .args([
-            "serve",
-            "--checkpoint",
-            path_str(checkpoint),
-            "--listen",
-            &addr,
-        ])
-        .args(["--reload-every", "0.05"])
-        .args(extra)
-        .env("RUST_LOG", "warn")
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    Served { child, addr }
+    let (child, addr) = start_server(
+        Command::new(env!("CARGO_BIN_EXE_sweep-under-test"))
+            .args(["serve", "--checkpoint", path_str(checkpoint)])
+            .args(["--listen", "127.0.0.1:0", "--reload-every", "0.05"])
+            .args(extra)
+            .env("RUST_LOG", "warn"),
+    );
+    Served {
+        child,
+        addr: addr.to_string(),
+    }
 }
 
 fn runtime() -> tokio::runtime::Runtime {

@@ -2,7 +2,7 @@
 //! shared token, unless `--insecure`; a missing or wrong token is
 //! UNAUTHENTICATED; actors and learners agree over TLS with a token.
 
-use crate::{Reaped, free_port, path_str, wait};
+use crate::{Reaped, path_str, start_server, wait};
 use proto::v1;
 use proto::v1::policy_client::PolicyClient;
 use std::io::{BufRead, BufReader};
@@ -48,9 +48,9 @@ fn stderr_shows(child: &mut Child, lines: &[&str], limit: Duration) -> String {
 fn a_learner_beyond_loopback_needs_tls_and_a_token_or_insecure() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let listen = format!("0.0.0.0:{}", free_port());
+    let listen = "0.0.0.0:0";
     let out = Command::new(exe())
-        .args(["learner", "--listen", &listen, "--episodes", "8"])
+        .args(["learner", "--listen", listen, "--episodes", "8"])
         .args(["--run-dir", path_str(&run)])
         .env_remove("SWEEP_TOKEN")
         .output()
@@ -72,7 +72,7 @@ fn a_learner_beyond_loopback_needs_tls_and_a_token_or_insecure() {
             .args([
                 "learner",
                 "--listen",
-                &listen,
+                listen,
                 "--episodes",
                 "8",
                 "--insecure",
@@ -183,13 +183,12 @@ fn tls_and_the_token_guard_serve_and_training() {
         ),
     )
     .unwrap();
-    let port = free_port();
     let mut cmd = Command::new(exe());
     cmd.args(["serve", "--checkpoint", path_str(&ckpt)])
-        .args(["--listen", &format!("0.0.0.0:{port}")])
-        .stderr(Stdio::null());
+        .args(["--listen", "0.0.0.0:0"]);
     tls_args(&mut cmd);
-    let serve = Reaped::new(cmd.spawn().unwrap());
+    let (serve, addr) = start_server(&mut cmd);
+    let port = addr.port();
     tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -238,24 +237,16 @@ fn tls_and_the_token_guard_serve_and_training() {
     // (which reaches it over loopback with the token) and with one from
     // outside (which must present the token and trust the certificate).
     let run = dir.path().join("run");
-    let port = free_port();
     let mut cmd = Command::new(exe());
-    // Episodes enough that the outside actor, backing off while the learner
-    // starts, joins before the run is over.
+    // Episodes enough that the outside actor joins before the run is over.
     cmd.args(["train", "--episodes", "48", "--seed", "2", "--actors", "1"])
-        .args([
-            "--transport",
-            "grpc",
-            "--listen",
-            &format!("0.0.0.0:{port}"),
-        ])
+        .args(["--transport", "grpc", "--listen", "0.0.0.0:0"])
         .args(["--run-dir", path_str(&run)])
         .env("RUST_LOG", "warn")
-        .stdout(Stdio::null())
-        .stderr(Stdio::null());
+        .stdout(Stdio::null());
     tls_args(&mut cmd);
-    let mut learner = Reaped::new(cmd.spawn().unwrap());
-    let url = format!("https://127.0.0.1:{port}");
+    let (mut learner, addr) = start_server(&mut cmd);
+    let url = format!("https://127.0.0.1:{}", addr.port());
     // Started first, beside the learner's own actor: were it to wait for the
     // refused one, the run could be over before it joined.
     let joined = Reaped::new(
