@@ -120,6 +120,42 @@ fn episodes_once(lines: &[Value], n: u64) {
     assert_eq!(unique, (0..n).collect(), "each episode once");
 }
 
+/// That a resumed run went on from its saved state rather than from the
+/// start: the file's first `at_least` episodes are still the lines written
+/// before the kill (`at_kill`), and the update count of its `train` lines
+/// only grows, past the kept ones' (a run begun again would count from 0).
+fn continued(at_kill: &str, run: &Path, at_least: usize) {
+    let after = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let kept = at_kill
+        .lines()
+        .zip(after.lines())
+        .take_while(|(a, b)| a == b)
+        .count();
+    let lines: Vec<Value> = after
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let kept_episodes = of_kind(&lines[..kept], "episode").len();
+    assert!(
+        kept_episodes >= at_least,
+        "{kept_episodes} episodes kept from before the kill"
+    );
+    let updates = |ls: &[Value]| -> Vec<u64> {
+        of_kind(ls, "train")
+            .iter()
+            .map(|t| t["updates"].as_u64().unwrap())
+            .collect()
+    };
+    let (before, resumed) = (updates(&lines[..kept]), updates(&lines[kept..]));
+    assert!(!before.is_empty(), "no training before the kill");
+    let all: Vec<u64> = before.iter().chain(&resumed).copied().collect();
+    assert!(
+        !resumed.is_empty() && all.windows(2).all(|w| w[0] < w[1]),
+        "updates before the kill {before:?}, then from {:?}",
+        &resumed[..resumed.len().min(4)]
+    );
+}
+
 /// The run's iceoryx2 prefix and root, as the learner names them.
 fn shm_names(run_id: &str) -> (String, PathBuf) {
     let root = actor::shm::root_for(run_id);
@@ -276,6 +312,7 @@ fn a_killed_learner_resumes_from_its_last_checkpoint_and_the_actor_rejoins() {
     );
     kill_at_the_first_periodic_state(&run, &mut first);
     assert!(episodes_logged(&run) >= 15);
+    let at_kill = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
 
     // Without a learner the actor waits, backing off: alive, and not spinning.
     std::thread::sleep(Duration::from_millis(500));
@@ -314,6 +351,7 @@ fn a_killed_learner_resumes_from_its_last_checkpoint_and_the_actor_rejoins() {
     let lines = metrics(&run);
     // Episodes logged after the checkpoint were dropped, then run again.
     episodes_once(&lines, 90);
+    continued(&at_kill, &run, 15);
     assert!(run.join("checkpoints/final/weights.sweepnet").exists());
 }
 
@@ -323,11 +361,12 @@ fn a_killed_run_with_its_actor_thread_resumes_from_its_last_checkpoint() {
     let run = dir.path().join("run");
     let config = dir.path().join("train.toml");
     // Eight environments on the thread; short episodes, so that the test is
-    // quick, and far more of them than it waits for.
+    // quick, and far more of them than it waits for; training and its
+    // lines from early on, so that the state saved at episode 16 has some.
     std::fs::write(
         &config,
         "episodes = 100000\nseed = 7\nenvs = 8\nmax_steps = 60\ncheckpoint_every = 16\n\
-         replay_capacity = 20000\nvalidation_rooms = 0\n",
+         replay_capacity = 20000\nvalidation_rooms = 0\nlearning_starts = 128\nlog_every = 4\n",
     )
     .unwrap();
     let mut first = Reaped::new(
@@ -342,6 +381,7 @@ fn a_killed_run_with_its_actor_thread_resumes_from_its_last_checkpoint() {
     );
     let state = kill_at_the_first_periodic_state(&run, &mut first);
     let saved = std::fs::read(&state).unwrap();
+    let at_kill = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
     // The periodic state held a stand-in for the thread's environments, so
     // the resume was refused ("does not fit the configuration").
     let out = crate::sweep(&[
@@ -367,6 +407,7 @@ fn a_killed_run_with_its_actor_thread_resumes_from_its_last_checkpoint() {
     assert!(n >= 200, "{n} episodes");
     // Episodes logged after the checkpoint were dropped, then run again.
     episodes_once(&lines, n);
+    continued(&at_kill, &run, 16);
 }
 
 /// A network namespace joined to this one by a veth pair; removed on drop.
