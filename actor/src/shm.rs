@@ -574,6 +574,61 @@ impl Sink for ShmSink {
 mod tests {
     use super::*;
 
+    /// A record that finds no room once the run is over is given up after
+    /// [`RUN_OVER_WAIT`]: the learner reads no more then, so an actor
+    /// waiting for room would wait for ever.
+    #[test]
+    fn a_record_without_room_after_the_run_is_over_is_given_up() {
+        let run = format!("test-run-over-{}", std::process::id());
+        let (prefix, root) = (prefix_for(&run), root_for(&run));
+        prepare_root(&root).unwrap();
+        let cfg = config(&prefix, &root).unwrap();
+        // The learner's side: a subscriber with room for one record that
+        // never takes it.
+        let learner = node(&cfg, "learner").unwrap();
+        let limits = Limits {
+            publishers: 1,
+            buffer: 1,
+        };
+        let services = Services::open(&learner, &root, limits).unwrap();
+        let _reader = services
+            .transitions
+            .subscriber_builder()
+            .buffer_size(1)
+            .create()
+            .unwrap();
+        let r = proto::v1::RegisterResponse {
+            actor_id: 1,
+            shm_prefix: prefix,
+            shm_root: root.clone(),
+            session_key: 7,
+            ..Default::default()
+        };
+        let policy = std::sync::Arc::new(crate::link::PolicyCell::default());
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let mut sink = ShmSink::open(&r, policy.clone(), stop.clone()).unwrap();
+        // Were the record never given up, the test fails rather than hangs.
+        std::thread::spawn(move || {
+            std::thread::sleep(RUN_OVER_WAIT + Duration::from_secs(20));
+            stop.store(true, std::sync::atomic::Ordering::SeqCst);
+        });
+        sink.publish().unwrap();
+        policy
+            .apply(&proto::v1::Weights {
+                run_over: true,
+                ..Default::default()
+            })
+            .unwrap();
+        let start = Instant::now();
+        let e = sink.publish().unwrap_err();
+        let waited = start.elapsed();
+        assert!(e.to_string().contains("the run is over"), "{e}");
+        // It waited for room first: the learner drains what is queued then.
+        assert!(waited >= RUN_OVER_WAIT, "gave up after {waited:?}");
+        drop((sink, _reader, services, learner));
+        let _ = std::fs::remove_dir_all(root.trim_end_matches('/'));
+    }
+
     #[test]
     fn names_are_per_user_and_run_and_clean() {
         let p = prefix_for("paper-1a2b/../x");
