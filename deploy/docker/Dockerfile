@@ -3,6 +3,10 @@
 #
 #   docker build -f deploy/docker/Dockerfile -t sweep .
 #   docker run --rm sweep train --preset paper --episodes 300 --run-dir /data/r1
+#   docker run --rm -w /usr/share/sweep sweep campaign deploy/campaigns/smoke.toml --out /data/smoke
+#
+# The campaign and training files of deploy/ (and the rooms the smoke campaign
+# reads) are in /usr/share/sweep, under the paths they have in the repository.
 #
 # The cache mounts keep the crates.io registry and the target directory
 # between builds, so a rebuild after a small change takes seconds, not the
@@ -29,6 +33,9 @@ RUN groupadd --system --gid 10001 sweep \
     && chown 10001:10001 /data
 COPY --from=build /usr/local/bin/sweep /usr/local/bin/sweep
 COPY deploy/docker/learner-entrypoint.sh /usr/local/bin/sweep-learner-entrypoint
+COPY deploy/campaigns /usr/share/sweep/deploy/campaigns
+COPY deploy/train /usr/share/sweep/deploy/train
+COPY shared/testdata/generated /usr/share/sweep/shared/testdata/generated
 USER 10001:10001
 WORKDIR /data
 ENV RUST_LOG=info

@@ -7,7 +7,8 @@
 #   deploy/local/actors.sh https://learner.example:50051 16 --tls-ca certs/ca.pem --token-file certs/token
 #
 # SWEEP (default: sweep on PATH, else target/release/sweep) picks the binary;
-# logs go to ${LOG_DIR:-actor-logs}/actor-K.log.
+# logs go to ${LOG_DIR:-actor-logs}/actor-K.log. Each actor is named
+# HOST-K, so the flags must not hold --name.
 set -euo pipefail
 if [ $# -lt 2 ]; then
     echo "usage: $0 URL N [sweep actor flags ...]" >&2
@@ -16,6 +17,14 @@ fi
 url=$1
 n=$2
 shift 2
+for a in "$@"; do
+    case $a in
+    --name | --name=*)
+        echo "$0: each actor is named HOST-K; leave out --name" >&2
+        exit 64
+        ;;
+    esac
+done
 here=$(cd "$(dirname "$0")/../.." && pwd)
 sweep=${SWEEP:-$(command -v sweep || echo "$here/target/release/sweep")}
 [ -x "$sweep" ] || { echo "$0: no sweep binary at $sweep (cargo build --release first)" >&2; exit 69; }
@@ -27,7 +36,8 @@ stop() {
     kill -TERM "${pids[@]}" 2>/dev/null || true
     wait "${pids[@]}" 2>/dev/null || true
 }
-trap 'stop; exit 130' INT TERM
+trap 'stop; exit 130' INT
+trap 'stop; exit 143' TERM
 for k in $(seq 1 "$n"); do
     "$sweep" actor --learner "$url" --name "$(hostname)-$k" "$@" \
         >"$log_dir/actor-$k.log" 2>&1 &

@@ -18,13 +18,16 @@ log=$(dirname "$run_dir")/soak.log
 NO_COLOR=1 RUST_LOG=warn "$sweep" train --preset paper --episodes 100000000 --actors "$actors" \
     --transport "$transport" --run-dir "$run_dir" 2>"$log" &
 pid=$!
+# Whatever ends this script, the learner it started stops with it.
+trap 'kill -INT "$pid" 2>/dev/null || true' EXIT
 peak=0
 start=$(date +%s)
 actor_peak=0
 while [ $(( $(date +%s) - start )) -lt "$secs" ] && kill -0 "$pid" 2>/dev/null; do
     hwm=$(awk '/VmHWM/ {print $2}' "/proc/$pid/status" 2>/dev/null || echo 0)
     [ "${hwm:-0}" -gt "$peak" ] && peak=$hwm
-    n=$(pgrep -P "$pid" | wc -l)
+    # pgrep fails while there is no actor yet: that is a count of 0.
+    n=$({ pgrep -P "$pid" || true; } | wc -l)
     [ "$n" -gt "$actor_peak" ] && actor_peak=$n
     sleep 2
 done

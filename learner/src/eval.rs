@@ -44,7 +44,8 @@ pub struct EvalArgs {
     /// For dqn agents: act randomly with this probability [default: 0, greedy].
     #[arg(long)]
     pub epsilon: Option<f64>,
-    /// Rooms: generated:N@SEED, a .room file, or a directory of them.
+    /// Rooms: generated:N@SEED, ood:N@SEED (out-of-distribution), a .room
+    /// file, or a directory of them.
     #[arg(long)]
     pub rooms: Option<String>,
     /// Step limit of an episode [default: 1800, one hour].

@@ -61,25 +61,35 @@ impl Sinusoidal {
     }
 
     /// Checks that the schedule can be used.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ScheduleError> {
         if !(0.0..=1.0).contains(&self.start) {
-            return Err(format!("epsilon start {} is outside 0..=1", self.start));
+            return Err(ScheduleError::Start(self.start));
         }
         if !(self.decay > 0.0 && self.decay <= 1.0) {
-            return Err(format!("epsilon decay {} is outside (0, 1]", self.decay));
+            return Err(ScheduleError::Decay(self.decay));
         }
         if self.periods == 0 || self.episodes == 0 {
-            return Err("epsilon periods and episodes must be at least 1".into());
+            return Err(ScheduleError::Empty);
         }
         // Each trough is a checkpoint, validated on its own rooms.
         if self.periods > MAX_PERIODS {
-            return Err(format!(
-                "epsilon periods: {}, at most {MAX_PERIODS} (each trough is a checkpoint)",
-                self.periods
-            ));
+            return Err(ScheduleError::Periods(self.periods));
         }
         Ok(())
     }
+}
+
+/// Why a schedule cannot be used.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ScheduleError {
+    #[error("epsilon start {0} is outside 0..=1")]
+    Start(f64),
+    #[error("epsilon decay {0} is outside (0, 1]")]
+    Decay(f64),
+    #[error("epsilon periods and episodes must be at least 1")]
+    Empty,
+    #[error("epsilon periods: {0}, at most {MAX_PERIODS} (each trough is a checkpoint)")]
+    Periods(u32),
 }
 
 #[cfg(test)]

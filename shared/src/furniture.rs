@@ -51,7 +51,7 @@ pub fn catalogue() -> &'static [Piece] {
 }
 
 /// Parses catalogue text: `[name]` blocks of `#`/`.` rows ended by a blank line.
-pub fn parse(text: &str) -> Result<Vec<Piece>, String> {
+pub(crate) fn parse(text: &str) -> Result<Vec<Piece>, String> {
     let mut pieces = Vec::new();
     let mut current: Option<(String, Vec<Vec<bool>>)> = None;
     let finish = |cur: Option<(String, Vec<Vec<bool>>)>, out: &mut Vec<Piece>| {

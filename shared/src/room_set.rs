@@ -1,4 +1,4 @@
-//! Sets of rooms named on the command line: `generated:N@SEED`, a `.room` file, or a directory.
+//! Sets of rooms named on the command line: `generated:N@SEED`, `ood:N@SEED`, a `.room` file, or a directory.
 
 use crate::generator::generate;
 use crate::room::Room;

@@ -74,7 +74,7 @@ pub struct Campaign {
     /// or `trained:NAME` (a checkpoint of the campaign's `[train]` run,
     /// globs allowed: `trained:e*`); `@ε` after a network makes it ε-greedy.
     pub agents: Vec<String>,
-    /// `generated:N@SEED`, a `.room` file, or a directory of them.
+    /// `generated:N@SEED`, `ood:N@SEED`, a `.room` file, or a directory of them.
     pub rooms: Vec<String>,
     #[serde(default = "max_steps")]
     pub max_steps: u32,

@@ -49,13 +49,14 @@ pub struct TrainArgs {
     /// Training episodes X (the ε schedule spans them) [paper: 10000].
     #[arg(long)]
     pub episodes: Option<u64>,
-    /// Actor processes to start [default: cores - 1, at least 1; 0 waits for
-    /// actors started elsewhere]. Given here, it also turns off a lock-step
-    /// preset's or file's `deterministic`.
+    /// Actor processes to start [default: cores - 1, at least 1; sweep
+    /// learner: 0]; 0 waits for actors started elsewhere. Given here, it
+    /// also turns off a lock-step preset's or file's `deterministic`.
     #[arg(long)]
     pub actors: Option<usize>,
     /// How actors send transitions: shm (iceoryx2, this host), grpc, or thread
-    /// (one actor thread inside this process) [default: shm].
+    /// (one actor thread inside this process) [default: shm; sweep learner:
+    /// grpc].
     #[arg(long)]
     pub transport: Option<Transport>,
     /// Environments each actor steps together, each running its own episodes [default: 8].
@@ -94,7 +95,7 @@ pub struct TrainArgs {
     #[arg(long)]
     pub stop_after: Option<u64>,
     /// Where the learner serves gRPC for its actors [default: 127.0.0.1 on a
-    /// free port].
+    /// free port; sweep learner: 127.0.0.1:50051].
     #[arg(long)]
     pub listen: Option<String>,
     #[command(flatten)]
@@ -389,7 +390,9 @@ impl TrainConfig {
         self.layout()
             .check()
             .map_err(|e| ConfigError::Value(e.to_string()))?;
-        self.epsilon.validate().map_err(ConfigError::Value)
+        self.epsilon
+            .validate()
+            .map_err(|e| ConfigError::Value(e.to_string()))
     }
 }
 
