@@ -3,9 +3,10 @@
 # resume state (the pod was restarted, or the node died), and otherwise
 # starting it from the configuration; a finished run's final policy is
 # served instead (`sweep serve`, same flags). The flags must be ones that
-# `learner` and `serve` share: --listen, --tls-cert, --tls-key, --token-file. A run that died before its first
-# periodic checkpoint left nothing to resume from: it is moved aside (kept,
-# for a look) and started again.
+# `learner` and `serve` share: --listen, --tls-cert, --tls-key, --token-file. A run that died before it saved its
+# first state (while it checked its untrained network) left nothing to resume
+# from: it is moved aside (kept, for a look) and started again. A second
+# learner on a run directory in use is refused (exit 75).
 #
 #   sweep-learner-entrypoint RUN_DIR CONFIG [sweep learner flags ...]
 set -eu

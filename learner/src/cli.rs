@@ -86,6 +86,9 @@ fn exit_code(err: &anyhow::Error) -> u8 {
             Some(_) => return EXIT_DATA,
             None => {}
         }
+        if cause.downcast_ref::<crate::train::RunBusy>().is_some() {
+            return EXIT_BUSY;
+        }
         if cause.downcast_ref::<crate::train::StateError>().is_some() {
             return EXIT_DATA;
         }

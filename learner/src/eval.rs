@@ -133,9 +133,13 @@ impl EvalArgs {
             Some(path) if !flag_given => format!("{}: {field}", path.display()),
             _ => flag.to_string(),
         };
-        if config.max_steps == 0 {
+        if !(1..=shared::env::MAX_STEPS).contains(&config.max_steps) {
             let what = origin(self.max_steps.is_some(), "--max-steps", "max_steps");
-            return Err(ConfigError::Value(format!("{what} must be at least 1")));
+            return Err(ConfigError::Value(format!(
+                "{what} must be 1 to {}, not {}",
+                shared::env::MAX_STEPS,
+                config.max_steps
+            )));
         }
         if !(1..=MAX_EPISODES_PER_ROOM).contains(&config.episodes_per_room) {
             let what = origin(
@@ -269,7 +273,10 @@ mod tests {
         )
         .unwrap();
         let e = args.resolve().unwrap_err().to_string();
-        assert!(e.contains("eval.toml: max_steps must be at least 1"), "{e}");
+        assert!(
+            e.contains("eval.toml: max_steps must be 1 to 1000000"),
+            "{e}"
+        );
         let e = EvalArgs {
             max_steps: Some(0),
             ..args.clone()

@@ -13,6 +13,10 @@ use thiserror::Error;
 
 /// The paper's step limit: one hour.
 pub const DEFAULT_MAX_STEPS: u32 = 1800;
+/// The longest episode any command runs: over 500 hours of robot time. A
+/// traced episode holds about 30 bytes a step, and nothing checks for a stop
+/// inside an episode, so the bound keeps both in reach.
+pub const MAX_STEPS: u32 = 1_000_000;
 /// The observation window's side.
 pub const WINDOW: usize = 9;
 /// Cells in the window.

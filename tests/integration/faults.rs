@@ -259,13 +259,27 @@ fn an_actor_killed_over_grpc_is_restarted_and_nothing_is_counted_twice() {
 }
 
 /// Waits for the run's first periodic resume state, then kills the learner
-/// with SIGKILL; returns the state's path.
+/// with SIGKILL; returns the state's path. (A fresh run saves one at episode
+/// 0 too: the periodic one is saved after its checkpoint, `ep-N`.)
 fn kill_at_the_first_periodic_state(run: &Path, learner: &mut Reaped) -> PathBuf {
     let state = run.join("checkpoints/resume.state");
+    let modified = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
+    let periodic = || {
+        let first = std::fs::read_dir(run.join("checkpoints"))
+            .ok()?
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| {
+                p.file_name()
+                    .is_some_and(|n| n.to_string_lossy().starts_with("ep-"))
+            })
+            .min()?;
+        Some(modified(&state)? >= modified(&first)?)
+    };
     wait_until(
-        "the first periodic checkpoint",
+        "the first periodic resume state",
         Duration::from_secs(120),
-        || state.exists(),
+        || periodic() == Some(true),
     );
     kill9(learner.id());
     let _ = learner.wait();
@@ -378,6 +392,16 @@ fn a_killed_run_with_its_actor_thread_resumes_from_its_last_checkpoint() {
             .stderr(Stdio::null())
             .spawn()
             .unwrap(),
+    );
+    // While it trains, a second process on the run is refused and touches
+    // nothing (the lines kept at the resume below are checked).
+    wait_until("the run's first state", Duration::from_secs(60), || {
+        run.join("checkpoints/resume.state").exists()
+    });
+    let err = crate::sweep_fails(&["train", "--resume", "--run-dir", path_str(&run)], 75);
+    assert!(
+        err.contains("another process is training this run"),
+        "{err}"
     );
     let state = kill_at_the_first_periodic_state(&run, &mut first);
     let saved = std::fs::read(&state).unwrap();

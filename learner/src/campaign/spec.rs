@@ -97,6 +97,10 @@ pub struct Campaign {
 /// Most points on a coverage-over-time curve.
 pub const MAX_CURVE_POINTS: u32 = 100_000;
 
+/// Most curve points a chunk's episodes hold together: a chunk is held, and
+/// written as one journal line, whole.
+pub const MAX_CHUNK_POINTS: u64 = 10_000_000;
+
 fn max_steps() -> u32 {
     DEFAULT_MAX_STEPS
 }
@@ -146,6 +150,13 @@ impl Campaign {
                 return Err(bad(format!("{field}: must be at least 1")));
             }
         }
+        if c.max_steps > shared::env::MAX_STEPS {
+            return Err(bad(format!(
+                "max_steps: {}, at most {}",
+                c.max_steps,
+                shared::env::MAX_STEPS
+            )));
+        }
         // Every episode holds its curve, and every journal line a chunk's.
         // In 64 bits: u32::MAX steps every step would wrap to 0 points.
         let points = u64::from(c.max_steps / c.curve_every) + 1;
@@ -156,6 +167,14 @@ impl Campaign {
                 c.curve_every,
                 c.max_steps,
                 c.max_steps.div_ceil(MAX_CURVE_POINTS - 1)
+            )));
+        }
+        if (c.chunk as u64).saturating_mul(points) > MAX_CHUNK_POINTS {
+            return Err(bad(format!(
+                "chunk: {} episodes of {points} curve points each, at most \
+                 {MAX_CHUNK_POINTS} points a chunk: make it at most {}",
+                c.chunk,
+                (MAX_CHUNK_POINTS / points).max(1)
             )));
         }
         if c.episodes_per_room > crate::eval::MAX_EPISODES_PER_ROOM {
@@ -620,9 +639,13 @@ mod tests {
         };
         let e = with("chunk = 0\n").unwrap_err();
         assert!(e.ends_with("chunk: must be at least 1"), "{e}");
-        let e = with("max_steps = 4000000000\ncurve_every = 1\n").unwrap_err();
-        assert!(e.contains("make it at least 40001"), "{e}");
-        with("max_steps = 4000000000\ncurve_every = 40001\n").unwrap();
+        let e = with("max_steps = 1000000\ncurve_every = 1\n").unwrap_err();
+        assert!(e.contains("gives 1000001 points"), "{e}");
+        assert!(e.contains("make it at least 11"), "{e}");
+        with("max_steps = 1000000\ncurve_every = 11\n").unwrap();
+        let e = with("max_steps = 1000000\ncurve_every = 20\nchunk = 1000\n").unwrap_err();
+        assert!(e.contains("make it at most 199"), "{e}");
+        with("max_steps = 1000000\ncurve_every = 20\nchunk = 199\n").unwrap();
         // A bad [train] is named with its file before anything is written.
         let e = with("[train]\nepisodes = 0\n").unwrap_err();
         assert!(
@@ -634,8 +657,8 @@ mod tests {
             e.contains("c.toml: [train]: unknown preset \"papr\""),
             "{e}"
         );
-        // The most steps of all, a point at each: not 0 points (wrapped).
+        // The most steps a u32 holds: refused by name, not wrapped.
         let e = with("max_steps = 4294967295\ncurve_every = 1\n").unwrap_err();
-        assert!(e.contains("gives 4294967296 points"), "{e}");
+        assert!(e.contains("max_steps: 4294967295, at most 1000000"), "{e}");
     }
 }

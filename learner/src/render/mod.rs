@@ -101,6 +101,13 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
         ),
         (None, None) => bail!("give --room FILE or --seed S"),
     };
+    if !(1..=shared::env::MAX_STEPS).contains(&args.max_steps) {
+        bail!(
+            "--max-steps: {}, not in 1..={}",
+            args.max_steps,
+            shared::env::MAX_STEPS
+        );
+    }
     let mut env = Env::new(&room, args.max_steps);
     let mut trace = Trace::default();
     let mut a = agent.build();

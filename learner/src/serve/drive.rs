@@ -22,7 +22,7 @@ use tonic::metadata::MetadataMap;
 use tonic::{Status, Streaming};
 
 /// The longest episode a session may ask for.
-pub const MAX_STEPS: u32 = 1_000_000;
+pub use shared::env::MAX_STEPS;
 
 /// The most cells a session's belief map may know: 256 x 256, a room 80 m
 /// a side at a robot's 32 cm. The map grows a cell a step at most, and a

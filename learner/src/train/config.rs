@@ -184,6 +184,18 @@ pub const MAX_ACTORS: usize = 1024;
 /// The largest replay buffer (17.6 GB of transitions when full).
 pub const MAX_REPLAY_CAPACITY: usize = 100_000_000;
 
+/// The largest training batch: a sample copies it out of the replay, as
+/// floats, twice (s and s′).
+pub const MAX_BATCH_SIZE: usize = 65_536;
+
+/// The most samples trained per inserted transition (Reverb's ratios are
+/// in the tens).
+pub const MAX_SAMPLES_PER_INSERT: f64 = 1024.0;
+
+/// The largest step penalty or hint bonus: rewards are ±1 a step, and an
+/// episode's return, summed in f32, must stay finite for the longest one.
+pub const MAX_SHAPING: f32 = 100.0;
+
 impl TrainConfig {
     /// The paper's setup: 82 → 64 → 3, Adam 2e-4, the sinusoidal ε over
     /// 10000 episodes. The paper is silent on the rest; these were measured
@@ -292,8 +304,12 @@ impl TrainConfig {
                 self.actors
             ));
         }
-        if self.max_steps == 0 {
-            return bad("max_steps must be at least 1".into());
+        if !(1..=shared::env::MAX_STEPS).contains(&self.max_steps) {
+            return bad(format!(
+                "max_steps must be 1 to {}, not {}",
+                shared::env::MAX_STEPS,
+                self.max_steps
+            ));
         }
         if self.validation_rooms > MAX_VALIDATION_ROOMS {
             return bad(format!(
@@ -317,8 +333,17 @@ impl TrainConfig {
                 self.transport.name()
             ));
         }
-        if self.batch_size == 0 || self.replay_capacity < self.batch_size {
-            return bad("the replay buffer must hold at least one batch".into());
+        if !(1..=MAX_BATCH_SIZE).contains(&self.batch_size) {
+            return bad(format!(
+                "batch_size must be 1 to {MAX_BATCH_SIZE}, not {}",
+                self.batch_size
+            ));
+        }
+        if self.replay_capacity < self.batch_size {
+            return bad(format!(
+                "replay_capacity ({}) must hold at least one batch (batch_size {})",
+                self.replay_capacity, self.batch_size
+            ));
         }
         if self.replay_capacity > MAX_REPLAY_CAPACITY {
             return bad(format!(
@@ -327,8 +352,13 @@ impl TrainConfig {
                 shared::transition::PACKED_SIZE
             ));
         }
-        if !(self.samples_per_insert > 0.0 && self.samples_per_insert.is_finite()) {
-            return bad("samples_per_insert must be positive".into());
+        // An insert trains on its whole credit before anything else runs (a
+        // stop included), so the credit of one message must stay in reach.
+        if !(self.samples_per_insert > 0.0 && self.samples_per_insert <= MAX_SAMPLES_PER_INSERT) {
+            return bad(format!(
+                "samples_per_insert must be above 0 and at most {MAX_SAMPLES_PER_INSERT}, not {}",
+                self.samples_per_insert
+            ));
         }
         if self.learning_starts > self.replay_capacity {
             return bad(format!(
@@ -356,8 +386,9 @@ impl TrainConfig {
             ("step_penalty", self.step_penalty),
             ("hint_bonus", self.hint_bonus),
         ] {
-            if !(v >= 0.0 && v.is_finite()) {
-                return bad(format!("{name} must be a number >= 0, not {v}"));
+            // An episode's return is summed in f32: it must stay finite.
+            if !(0.0..=MAX_SHAPING).contains(&v) {
+                return bad(format!("{name} must be 0 to {MAX_SHAPING}, not {v}"));
             }
         }
         if !(1..=shared::transition::Transition::MAX_STEPS).contains(&self.n_steps) {
@@ -1107,7 +1138,15 @@ mod tests {
             ("[dqn]\nlearning_rate = -1e-3\n", "dqn.learning_rate"),
             ("[dqn]\ntarget_sync = 0\n", "dqn.target_sync"),
             ("publish_every = 0\n", "publish_every"),
-            ("max_steps = 0\n", "max_steps must be at least 1"),
+            ("max_steps = 0\n", "max_steps must be 1 to 1000000, not 0"),
+            ("max_steps = 1000001\n", "max_steps must be 1 to 1000000"),
+            ("batch_size = 65537\n", "batch_size must be 1 to 65536"),
+            (
+                "batch_size = 512\nreplay_capacity = 500\n",
+                "replay_capacity (500) must hold at least one batch (batch_size 512)",
+            ),
+            ("samples_per_insert = 2e18\n", "samples_per_insert must be"),
+            ("step_penalty = 1e37\n", "step_penalty must be 0 to 100"),
             ("validation_rooms = 100001\n", "validation_rooms: 100001"),
             (
                 "episodes = 50\n[epsilon]\nepisodes = 60\n",

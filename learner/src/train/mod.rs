@@ -5,9 +5,10 @@
 //! transitions over a bounded channel, reading back the weights and ε the
 //! learner publishes; the learner trains the configured number of samples per
 //! inserted transition. A run directory holds
-//! `config.toml` (the resolved configuration), `metrics.jsonl` and
+//! `config.toml` (the resolved configuration), `metrics.jsonl`,
 //! `checkpoints/` (`initial`, `e1` … `en` at the ε troughs, periodic `ep-N`,
-//! `final`, and `resume.state` to continue with `--resume`).
+//! `best`, `final`, and `resume.state` to continue with `--resume`) and
+//! `run.lock`, which the process training the run holds locked.
 //!
 //! `--deterministic` steps one environment in lock-step with the updates, on
 //! one thread, so that every episode end is a point where the whole state can
@@ -48,6 +49,42 @@ use std::time::Instant;
 pub const CONFIG_FILE: &str = "config.toml";
 pub const METRICS_FILE: &str = "metrics.jsonl";
 pub const RESUME_FILE: &str = "resume.state";
+pub const LOCK_FILE: &str = "run.lock";
+
+/// Another process is training in the run directory.
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "{dir}: another process is training this run ({LOCK_FILE} is locked); wait for it to end, \
+     or choose another --run-dir"
+)]
+pub struct RunBusy {
+    pub dir: String,
+}
+
+/// Locks `dir` for this process's run, until the file is dropped: two
+/// learners in one directory would truncate each other's metrics and
+/// overwrite each other's states and checkpoints.
+fn lock_run_dir(dir: &Path) -> anyhow::Result<std::fs::File> {
+    std::fs::create_dir_all(dir)
+        .with_context(|| format!("{}: cannot create the run directory", dir.display()))?;
+    let path = dir.join(LOCK_FILE);
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .with_context(|| format!("{}: cannot open", path.display()))?;
+    match file.try_lock() {
+        Ok(()) => Ok(file),
+        Err(std::fs::TryLockError::WouldBlock) => Err(RunBusy {
+            dir: dir.display().to_string(),
+        }
+        .into()),
+        Err(std::fs::TryLockError::Error(e)) => {
+            Err(e).with_context(|| format!("{}: cannot lock", path.display()))
+        }
+    }
+}
 
 /// Writes a checkpoint directory: the network, its safetensors export, and a
 /// note. Returns the network's encoded weights, as written.
@@ -605,6 +642,12 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     // Before anything is written: a Ctrl-C during the first validation must
     // stop the run where it can be resumed, not kill it half-made.
     let stop = crate::signals::stop_flag();
+    // A resume of a directory that is not there is refused by name below.
+    let _lock = if fresh.is_some() || dir.is_dir() {
+        Some(lock_run_dir(&dir)?)
+    } else {
+        None
+    };
     let mut run = if let Some(config) = fresh {
         if dir.join(CONFIG_FILE).exists() {
             return Err(ConfigError::Value(format!(
@@ -616,6 +659,9 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         let mut run = Run::fresh(config, dir)?;
         // The untrained network, for comparison with what training made of it.
         run.checkpoint_validated("initial")?;
+        // A run that fails from here on (a busy port, a kill) can be resumed,
+        // as the refusal of a second fresh one says.
+        run.save_state()?;
         run
     } else {
         Run::resume(dir)?
@@ -1023,6 +1069,21 @@ pub fn check_resume_args(args: &TrainArgs) -> anyhow::Result<()> {
 #[cfg(test)]
 mod run_dir_tests {
     use super::*;
+
+    #[test]
+    fn a_run_directory_is_trained_by_one_process_at_a_time() {
+        let base = tempfile::tempdir().unwrap();
+        let dir = base.path().join("runs/a");
+        let held = lock_run_dir(&dir).unwrap();
+        // A lock is held per open file, so a second open here is refused as
+        // another process's would be.
+        let e = lock_run_dir(&dir).unwrap_err();
+        let busy = e.downcast_ref::<RunBusy>().expect("busy");
+        assert_eq!(busy.dir, dir.display().to_string());
+        assert!(e.to_string().contains("run.lock is locked"), "{e}");
+        drop(held);
+        lock_run_dir(&dir).unwrap();
+    }
 
     #[test]
     fn runs_without_a_run_dir_do_not_collide() {
