@@ -91,28 +91,40 @@ impl Pool<'_> {
         let next = AtomicUsize::new(0);
         let done = AtomicUsize::new(0);
         let threads = self.threads.clamp(1, jobs.len().max(1));
+        let work = || {
+            let mut agent = make_agent();
+            let mut env: Option<Env> = None;
+            let mut trace = Trace::default();
+            loop {
+                if cancel.load(Ordering::Relaxed) {
+                    break;
+                }
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                let Some(job) = jobs.get(i) else { break };
+                let room = &self.rooms[job.room];
+                let env = env.get_or_insert_with(|| Env::new(room, self.max_steps));
+                let tr = traced.then_some(&mut trace);
+                let stats = run_episode(env, room, self.max_steps, agent.as_mut(), job.seed, tr);
+                let r = record(stats, &trace);
+                *results[i].lock().unwrap_or_else(|e| e.into_inner()) = Some(r);
+                progress(done.fetch_add(1, Ordering::Relaxed) + 1);
+            }
+        };
         std::thread::scope(|scope| {
+            let mut spawned = 0;
             for _ in 0..threads {
-                scope.spawn(|| {
-                    let mut agent = make_agent();
-                    let mut env: Option<Env> = None;
-                    let mut trace = Trace::default();
-                    loop {
-                        if cancel.load(Ordering::Relaxed) {
-                            break;
-                        }
-                        let i = next.fetch_add(1, Ordering::Relaxed);
-                        let Some(job) = jobs.get(i) else { break };
-                        let room = &self.rooms[job.room];
-                        let env = env.get_or_insert_with(|| Env::new(room, self.max_steps));
-                        let tr = traced.then_some(&mut trace);
-                        let stats =
-                            run_episode(env, room, self.max_steps, agent.as_mut(), job.seed, tr);
-                        let r = record(stats, &trace);
-                        *results[i].lock().unwrap_or_else(|e| e.into_inner()) = Some(r);
-                        progress(done.fetch_add(1, Ordering::Relaxed) + 1);
+                // Fewer threads than asked (a process or memory limit) only
+                // take longer: the results do not depend on the count.
+                match std::thread::Builder::new().spawn_scoped(scope, work) {
+                    Ok(_) => spawned += 1,
+                    Err(e) => {
+                        tracing::warn!(asked = threads, spawned, error = %e, "fewer worker threads");
+                        break;
                     }
-                });
+                }
+            }
+            if spawned == 0 {
+                work();
             }
         });
         results

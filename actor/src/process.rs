@@ -375,7 +375,6 @@ fn session(
         );
         if transitions.len() >= batch {
             let out = OutBatch {
-                seq: summary.sent_batches,
                 weights_version: oldest,
                 transitions: &transitions,
                 episodes: &episodes,

@@ -19,7 +19,6 @@ pub enum SinkError {
 /// One batch as the rollout loop hands it over.
 #[derive(Debug)]
 pub struct OutBatch<'a> {
-    pub seq: u64,
     /// The oldest weights version that acted in the batch.
     pub weights_version: u64,
     pub transitions: &'a [Transition],
@@ -40,6 +39,12 @@ pub trait Sink {
 /// Batches in flight between the rollout thread and the stream.
 const IN_FLIGHT: usize = 4;
 
+/// Most transitions in one message (5.8 MB): many environments ending
+/// their episodes on one step flush more than the learner decodes at once.
+pub const MESSAGE_TRANSITIONS: usize = 1 << 15;
+/// Most episode reports in one message.
+pub const MESSAGE_EPISODES: usize = 1 << 14;
+
 /// The client-streamed `StreamTransitions` call.
 #[derive(Debug)]
 pub struct GrpcSink {
@@ -48,6 +53,8 @@ pub struct GrpcSink {
     handle: tokio::runtime::Handle,
     actor_id: u32,
     session_key: u64,
+    /// The next message's sequence number.
+    seq: u64,
     bytes: Vec<u8>,
 }
 
@@ -73,6 +80,7 @@ impl GrpcSink {
             handle: rt.handle().clone(),
             actor_id,
             session_key,
+            seq: 0,
             bytes: Vec::new(),
         }
     }
@@ -89,29 +97,53 @@ impl GrpcSink {
     }
 }
 
+/// A batch in messages the learner takes (at least one, empty or not): its
+/// episodes go with the last of their transitions, as shared memory splits
+/// a batch into records.
+fn messages<'a>(b: &OutBatch<'a>) -> Vec<(&'a [Transition], &'a [EpisodeReport])> {
+    let mut out: Vec<(&[Transition], &[EpisodeReport])> = b
+        .transitions
+        .chunks(MESSAGE_TRANSITIONS)
+        .map(|c| (c, &[][..]))
+        .collect();
+    let mut episodes = b.episodes.chunks(MESSAGE_EPISODES);
+    match out.last_mut() {
+        Some(last) => last.1 = episodes.next().unwrap_or(&[]),
+        None => out.push((&[], episodes.next().unwrap_or(&[]))),
+    }
+    out.extend(episodes.map(|e| (&[][..], e)));
+    out
+}
+
 impl Sink for GrpcSink {
     fn send(&mut self, b: &OutBatch<'_>) -> Result<(), SinkError> {
-        let mut bytes = std::mem::take(&mut self.bytes);
-        bytes.clear();
-        bytes.reserve(b.transitions.len() * PACKED_SIZE);
-        for t in b.transitions {
-            t.pack_into(&mut bytes);
+        for (chunk, reports) in messages(b) {
+            let mut bytes = std::mem::take(&mut self.bytes);
+            bytes.clear();
+            bytes.reserve(chunk.len() * PACKED_SIZE);
+            for t in chunk {
+                t.pack_into(&mut bytes);
+            }
+            let msg = v1::TransitionBatch {
+                actor_id: self.actor_id,
+                seq: self.seq,
+                layout_version: LAYOUT_VERSION,
+                count: chunk.len() as u32,
+                transitions: bytes.into(),
+                weights_version: b.weights_version,
+                episodes: reports.iter().map(episode_to_wire).collect(),
+                session_key: self.session_key,
+            };
+            let sent = match &self.tx {
+                Some(tx) => tx.blocking_send(msg).is_ok(),
+                None => false,
+            };
+            if !sent {
+                return Err(self.failure());
+            }
+            self.seq += 1;
         }
-        let msg = v1::TransitionBatch {
-            actor_id: self.actor_id,
-            seq: b.seq,
-            layout_version: LAYOUT_VERSION,
-            count: b.transitions.len() as u32,
-            transitions: bytes.into(),
-            weights_version: b.weights_version,
-            episodes: b.episodes.iter().map(episode_to_wire).collect(),
-            session_key: self.session_key,
-        };
-        let sent = match &self.tx {
-            Some(tx) => tx.blocking_send(msg).is_ok(),
-            None => false,
-        };
-        if sent { Ok(()) } else { Err(self.failure()) }
+        Ok(())
     }
 
     fn finish(mut self: Box<Self>) -> Result<(), SinkError> {
@@ -121,5 +153,55 @@ impl Sink for GrpcSink {
             Ok(Err(s)) => Err(SinkError::Gone(format!("{:?}: {}", s.code(), s.message()))),
             Err(e) => Err(SinkError::Gone(e.to_string())),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_large_batch_goes_in_messages_the_learner_takes() {
+        let ts = vec![crate::shm::EMPTY; 2 * MESSAGE_TRANSITIONS + 5];
+        let e = EpisodeReport {
+            free: 10,
+            covered: 5,
+            collisions: 0,
+            steps: 1800,
+            complete: false,
+            epsilon: 0.5,
+            weights_version: 1,
+            reward: 5.0,
+        };
+        let es = vec![e; MESSAGE_EPISODES + 3];
+        let b = OutBatch {
+            weights_version: 1,
+            transitions: &ts,
+            episodes: &es,
+        };
+        let m = messages(&b);
+        let sizes: Vec<(usize, usize)> = m.iter().map(|(t, e)| (t.len(), e.len())).collect();
+        assert_eq!(
+            sizes,
+            [
+                (MESSAGE_TRANSITIONS, 0),
+                (MESSAGE_TRANSITIONS, 0),
+                (5, MESSAGE_EPISODES),
+                (0, 3)
+            ]
+        );
+        // A small batch is one message, and an empty one is one too.
+        let small = OutBatch {
+            transitions: &ts[..3],
+            episodes: &es[..2],
+            ..b
+        };
+        assert_eq!(messages(&small).len(), 1);
+        let empty = OutBatch {
+            transitions: &[],
+            episodes: &[],
+            ..b
+        };
+        assert_eq!(messages(&empty), [(&[][..], &[][..])]);
     }
 }

@@ -63,17 +63,14 @@ fn warm_replay() -> Replay {
 /// Plays an actor: sends all of `data`, in batches of 256, each time it is
 /// told to go; returns when told to stop.
 fn send_on_request(sink: &mut dyn Sink, data: &[Transition], go: &std::sync::mpsc::Receiver<bool>) {
-    let mut seq = 0;
     while go.recv().unwrap_or(false) {
         for chunk in data.chunks(256) {
             let batch = OutBatch {
-                seq,
                 weights_version: 1,
                 transitions: chunk,
                 episodes: &[],
             };
             sink.send(&batch).unwrap();
-            seq += 1;
         }
     }
 }
