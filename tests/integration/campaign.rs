@@ -115,6 +115,27 @@ fn an_interrupted_campaign_resumes_to_the_same_results() {
     let meta: serde_json::Value = serde_json::from_str(&read(&whole.join("meta.json"))).unwrap();
     assert_eq!(meta["episodes_this_run"], 20);
 
+    // A line that parses but is not what the campaign runs (hand-edited or
+    // damaged) is refused by its line, and nothing is rewritten.
+    let whole_journal = read(&journal);
+    let lines: Vec<String> = whole_journal.lines().map(String::from).collect();
+    for (field, value, says) in [
+        ("chunk", serde_json::json!(999), "chunk 999 of"),
+        ("curve", serde_json::json!([0.5]), "a curve of 1 points"),
+    ] {
+        let mut damaged = lines.clone();
+        let mut chunk: serde_json::Value = serde_json::from_str(&damaged[2]).unwrap();
+        chunk[field] = value;
+        damaged[2] = chunk.to_string();
+        std::fs::write(&journal, damaged.join("\n") + "\n").unwrap();
+        let o = campaign(&file, &whole).wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(65), "{err}");
+        assert!(err.contains("journal.jsonl:3: ") && err.contains(says), "{err}");
+        assert_eq!(read(&whole.join("results.csv")), csv);
+    }
+    std::fs::write(&journal, &whole_journal).unwrap();
+
     // Another campaign into the same directory is refused, and harms nothing.
     std::fs::write(&file, CAMPAIGN.replace("seed = 3", "seed = 4")).unwrap();
     let o = campaign(&file, &whole).wait_with_output().unwrap();

@@ -118,6 +118,8 @@ pub struct Journal {
     file: File,
     /// Finished chunks by (agent, rooms, chunk).
     pub done: BTreeMap<(String, String, usize), Chunk>,
+    /// The line each chunk read from the file is on.
+    lines: BTreeMap<(String, String, usize), usize>,
 }
 
 fn io(path: &Path, e: impl std::fmt::Display) -> JournalError {
@@ -134,6 +136,7 @@ impl Journal {
     pub fn open(dir: &Path, fingerprint: &Fingerprint) -> Result<Journal, JournalError> {
         let path = dir.join(JOURNAL_FILE);
         let mut done = BTreeMap::new();
+        let mut lines = BTreeMap::new();
         let mut keep = 0u64;
         let corrupt = |line: usize, message: String| JournalError::Corrupt {
             path: path.display().to_string(),
@@ -198,7 +201,9 @@ impl Journal {
                 } else {
                     let c: Chunk =
                         serde_json::from_str(line).map_err(|e| corrupt(i + 1, e.to_string()))?;
-                    done.insert((c.agent.clone(), c.rooms.clone(), c.chunk), c);
+                    let key = (c.agent.clone(), c.rooms.clone(), c.chunk);
+                    lines.insert(key.clone(), i + 1);
+                    done.insert(key, c);
                 }
                 keep += n as u64;
             }
@@ -219,7 +224,28 @@ impl Journal {
                 .and_then(|()| file.sync_data())
                 .map_err(|e| io(&path, e))?;
         }
-        Ok(Journal { path, file, done })
+        Ok(Journal {
+            path,
+            file,
+            done,
+            lines,
+        })
+    }
+
+    /// Checks every chunk read from the file with `fits` (what the campaign
+    /// would have run), naming the line of the first that does not fit: a
+    /// hand-edited or damaged line that still parses.
+    pub fn check(&self, fits: impl Fn(&Chunk) -> Result<(), String>) -> Result<(), JournalError> {
+        for (key, c) in &self.done {
+            if let Err(message) = fits(c) {
+                return Err(JournalError::Corrupt {
+                    path: self.path.display().to_string(),
+                    line: self.lines.get(key).copied().unwrap_or(0),
+                    message,
+                });
+            }
+        }
+        Ok(())
     }
 
     pub fn has(&self, agent: &str, rooms: &str, chunk: usize) -> bool {

@@ -316,6 +316,48 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
         .iter()
         .map(|a| read_once(&mut loaded, &a.spec).cloned())
         .collect::<Result<Vec<_>, _>>()?;
+    let points = (campaign.max_steps / campaign.curve_every + 1) as usize;
+    journal.check(|c| {
+        if !agents.iter().any(|a| a.label == c.agent) {
+            return Err(format!(
+                "a chunk of {:?}, an agent this campaign does not run",
+                c.agent
+            ));
+        }
+        let Some(set) = sets.iter().find(|s| s.spec == c.rooms) else {
+            return Err(format!(
+                "a chunk on {:?}, rooms this campaign does not use",
+                c.rooms
+            ));
+        };
+        let Some(jobs) = set.jobs.chunks(campaign.chunk).nth(c.chunk) else {
+            return Err(format!(
+                "chunk {} of {:?}, which has fewer",
+                c.chunk, c.rooms
+            ));
+        };
+        let same = c.episodes.len() == jobs.len()
+            && c.episodes.iter().zip(jobs).all(|(e, j)| {
+                e.room == j.room
+                    && e.episode == j.episode
+                    && e.free as usize == set.rooms[j.room].room.free_cells()
+                    && e.covered <= e.free
+            });
+        if !same {
+            return Err(format!(
+                "chunk {} of {:?}: not the episodes it runs",
+                c.chunk, c.rooms
+            ));
+        }
+        if c.curve.len() != points || c.curve.iter().any(|v| !v.is_finite()) {
+            return Err(format!(
+                "chunk {}: a curve of {} points, not {points}",
+                c.chunk,
+                c.curve.len()
+            ));
+        }
+        Ok(())
+    })?;
     let total: usize = sets.iter().map(|s| s.jobs.len()).sum::<usize>() * agents.len();
     let done_before: usize = journal.done.values().map(|c| c.episodes.len()).sum();
     let threads = args.threads.unwrap_or_else(crate::eval::default_threads);
