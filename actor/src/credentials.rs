@@ -33,14 +33,14 @@ pub enum CredentialsError {
     Read { path: String, reason: String },
     #[error("{path}: the token file is empty")]
     Empty { path: String },
-    #[error("the token must be at least 16 printable characters, without spaces")]
-    Weak,
+    #[error("{origin}: the token must be at least 16 printable characters, without spaces")]
+    Weak { origin: String },
 }
 
 static TOKEN: OnceLock<Option<Arc<str>>> = OnceLock::new();
 static CA: OnceLock<Option<Vec<u8>>> = OnceLock::new();
 
-/// The shared token: the file's first line, or `SWEEP_TOKEN`.
+/// The shared token: the file's first non-blank line, or `SWEEP_TOKEN`.
 pub fn read_token(file: Option<&Path>) -> Result<Option<Arc<str>>, CredentialsError> {
     let token = match file {
         Some(path) => {
@@ -48,7 +48,14 @@ pub fn read_token(file: Option<&Path>) -> Result<Option<Arc<str>>, CredentialsEr
                 path: path.display().to_string(),
                 reason: e.to_string(),
             })?;
-            let t = text.lines().next().unwrap_or("").trim().to_string();
+            // The first line that holds anything: an editor's leading blank
+            // line is not an empty token.
+            let t = text
+                .lines()
+                .map(str::trim)
+                .find(|l| !l.is_empty())
+                .unwrap_or("")
+                .to_string();
             if t.is_empty() {
                 return Err(CredentialsError::Empty {
                     path: path.display().to_string(),
@@ -64,7 +71,9 @@ pub fn read_token(file: Option<&Path>) -> Result<Option<Arc<str>>, CredentialsEr
     if let Some(t) = &token
         && (t.len() < 16 || !t.bytes().all(|b| b.is_ascii_graphic()))
     {
-        return Err(CredentialsError::Weak);
+        return Err(CredentialsError::Weak {
+            origin: file.map_or(TOKEN_ENV.to_string(), |p| p.display().to_string()),
+        });
     }
     Ok(token.map(Arc::from))
 }

@@ -244,7 +244,7 @@ impl VecRollout {
         let mut r = VecRollout::new(config);
         r.rng = SweepRng::from_state(rng);
         for (i, (slot, &e)) in r.slots.iter_mut().zip(episodes).enumerate() {
-            slot.episodes = e + 1;
+            slot.episodes = e.checked_add(1)?;
             slot.start(room_for(config.seed, i, e), config.max_steps);
         }
         Some(r)

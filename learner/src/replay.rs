@@ -63,7 +63,8 @@ struct Priorities {
     /// its leaves and a rebuilt one samples the same.
     tree: Vec<f64>,
     leaves: usize,
-    /// The largest priority `p` seen.
+    /// The largest priority `p` seen, from 1 before any (Schaul et al.'s
+    /// start: a new transition is drawn at least as often as any other).
     max: f64,
 }
 
@@ -291,9 +292,9 @@ impl Replay {
         self.inserted += 1;
     }
 
-    /// Fills `batch` with `size` transitions drawn uniformly (with
-    /// replacement) using `rng`, laid out in `layout`. The buffer must not
-    /// be empty.
+    /// Fills `batch` with `size` transitions drawn with replacement using
+    /// `rng` (uniformly, or by priority with its importance weights), laid
+    /// out in `layout`. The buffer must not be empty.
     pub fn sample(&self, size: usize, layout: &ObsLayout, rng: &mut SweepRng, batch: &mut Batch) {
         assert!(!self.items.is_empty(), "sampling an empty replay buffer");
         let n = layout.inputs();

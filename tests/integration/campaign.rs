@@ -131,7 +131,10 @@ fn an_interrupted_campaign_resumes_to_the_same_results() {
         let o = campaign(&file, &whole).wait_with_output().unwrap();
         let err = String::from_utf8_lossy(&o.stderr);
         assert_eq!(o.status.code(), Some(65), "{err}");
-        assert!(err.contains("journal.jsonl:3: ") && err.contains(says), "{err}");
+        assert!(
+            err.contains("journal.jsonl:3: ") && err.contains(says),
+            "{err}"
+        );
         assert_eq!(read(&whole.join("results.csv")), csv);
     }
     std::fs::write(&journal, &whole_journal).unwrap();

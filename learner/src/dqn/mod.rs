@@ -384,7 +384,8 @@ impl Dqn {
     pub fn update(&mut self, batch: &Batch) -> UpdateStats {
         let n = batch.len();
         let c = self.config;
-        // Targets y = r + γ · (not terminal) · Q_target(s', a'), without autodiff.
+        // Targets y = r + γ^steps · (not terminal) · Q_target(s', a'), where
+        // steps is how many rewards r sums (n-step returns), without autodiff.
         self.q_next.resize(n * ACTIONS, 0.0);
         self.target.q_batch(&batch.next_obs, &mut self.q_next);
         // Double DQN: the online network picks the next action (one batched
@@ -501,9 +502,10 @@ impl Dqn {
     /// The learner saved by [`Dqn::save_state`], with `config`.
     pub fn load_state(config: DqnConfig, bytes: &[u8]) -> Result<Dqn, DqnStateError> {
         let bad = |what: &str| DqnStateError::Damaged(what.to_string());
-        let mut at = 0;
+        let mut at = 0usize;
         let mut take = |n: usize| -> Result<&[u8], DqnStateError> {
-            let s = bytes.get(at..at + n).ok_or_else(|| bad("truncated"))?;
+            let end = at.checked_add(n).ok_or_else(|| bad("truncated"))?;
+            let s = bytes.get(at..end).ok_or_else(|| bad("truncated"))?;
             at += n;
             Ok(s)
         };

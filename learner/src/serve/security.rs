@@ -49,7 +49,7 @@ impl std::fmt::Debug for Security {
     }
 }
 
-/// The shared token: the file's first line, or `SWEEP_TOKEN`.
+/// The shared token: the file's first non-blank line, or `SWEEP_TOKEN`.
 pub fn read_token(file: Option<&PathBuf>) -> Result<Option<Arc<str>>, ConfigError> {
     actor::credentials::read_token(file.map(PathBuf::as_path))
         .map_err(|e| ConfigError::Value(e.to_string()))

@@ -760,7 +760,13 @@ impl TrainArgs {
         }
         // The schedule spans the run: X is the episode count.
         c.epsilon.episodes = c.episodes;
-        c.validate()?;
+        // Named with the file it most likely came from.
+        c.validate().map_err(|e| match (&self.config, e) {
+            (Some(path), ConfigError::Value(why)) => {
+                ConfigError::Value(format!("{} (or a flag): {why}", path.display()))
+            }
+            (_, e) => e,
+        })?;
         Ok(c)
     }
 }
@@ -1158,6 +1164,12 @@ mod tests {
                 .to_string();
             assert!(e.contains(says), "{text}: {e}");
         }
+        // A value refused once resolved names the file.
+        let e = with_file("batch_size = 65537\n", TrainArgs::default()).unwrap_err();
+        assert!(
+            e.to_string().contains("t.toml (or a flag): batch_size"),
+            "{e}"
+        );
         // The schedule's X may be written when it agrees.
         let c = with_file(
             "episodes = 50\n[epsilon]\nepisodes = 50\n",

@@ -225,8 +225,11 @@ impl Run {
         )
         .with_context(|| {
             format!(
-                "{}: the saved rollout does not fit the configuration",
-                path.display()
+                "{}: the saved rollout does not fit the configuration (it steps {} \
+                 environments, config.toml says envs = {})",
+                path.display(),
+                s.rollout_episodes.len(),
+                config.envs
             )
         })?;
         let saved_priority = s.replay.sampling();

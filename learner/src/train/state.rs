@@ -220,6 +220,10 @@ impl RunState {
         let dqn = Dqn::load_state(dqn, take(len)?).map_err(|e| damaged(&e.to_string()))?;
         let len = u64::from_le_bytes(take(8)?.try_into().expect("8")) as usize;
         let (header, published) = decode(take(len)?).map_err(|e| damaged(&e.to_string()))?;
+        // The actors act with it: it must read the learner's observations.
+        if header.layout != dqn.layout() || published.describe() != dqn.params().describe() {
+            return Err(damaged("the published network is not the learner's"));
+        }
         let capacity = u64::from_le_bytes(take(8)?.try_into().expect("8")) as usize;
         let inserted = u64::from_le_bytes(take(8)?.try_into().expect("8"));
         let stored = u64::from_le_bytes(take(8)?.try_into().expect("8")) as usize;
