@@ -11,6 +11,7 @@ pub mod cli;
 pub mod config;
 pub mod dqn;
 pub mod eval;
+pub mod histogram;
 pub mod load;
 pub mod perf;
 pub mod plot;

@@ -1,6 +1,7 @@
 //! `sweep load-test`: drives a Policy server with concurrent clients and
 //! reports throughput and latency percentiles.
 
+use crate::histogram::Histogram;
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use proto::v1;
@@ -119,7 +120,7 @@ async fn client(
     until: Instant,
 ) -> Calls {
     let mut calls = Calls {
-        latencies: Vec::with_capacity(1 << 16),
+        latencies: Histogram::default(),
         errors: 0,
         first_error: None,
     };
@@ -155,7 +156,7 @@ async fn client(
         match failed {
             None if t0 >= from => calls
                 .latencies
-                .push(t0.elapsed().as_nanos().min(u128::from(u64::MAX)) as u64),
+                .record(t0.elapsed().as_nanos().min(u128::from(u64::MAX)) as u64),
             None => {}
             Some(status) => {
                 // As the latencies: the warm-up does not count.
@@ -174,9 +175,9 @@ async fn client(
 
 /// What one client's calls came to.
 struct Calls {
-    /// Of the calls that succeeded, in nanoseconds.
-    /// Nanoseconds: 64 bits, or a call over 4.3 s would be counted as 4.3 s.
-    latencies: Vec<u64>,
+    /// Of the calls that succeeded, in nanoseconds (64 bits: a call over
+    /// 4.3 s is not 4.3 s), in a histogram: a day's calls would not fit.
+    latencies: Histogram,
     errors: u64,
     /// The status of the client's first call that failed after the warm-up.
     first_error: Option<String>,
@@ -187,12 +188,9 @@ const MAX_SECONDS: f64 = 86_400.0;
 /// Observations all clients hold together (about 1.4 GB).
 const MAX_OBSERVATIONS: usize = 1 << 22;
 
-fn percentile(sorted: &[u64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
-    sorted[i] as f64 / 1e3
+/// The latency at `p`, in µs (NaN with none).
+fn percentile(h: &Histogram, p: f64) -> f64 {
+    h.quantile(p).map_or(f64::NAN, |ns| ns / 1e3)
 }
 
 impl LoadReport {
@@ -278,17 +276,16 @@ pub async fn measure(args: &LoadArgs) -> anyhow::Result<LoadReport> {
             tokio::spawn(client(c, args.rpc, args.packed, obs, from, until))
         })
         .collect();
-    let mut all = Vec::new();
+    let mut all = Histogram::default();
     let (mut errors, mut first_error) = (0, None);
     for t in tasks {
         let calls = t.await?;
-        all.extend(calls.latencies);
+        all.merge(&calls.latencies);
         errors += calls.errors;
         first_error = first_error.or(calls.first_error);
     }
     drop(spinner);
-    all.sort_unstable();
-    let requests = all.len() as u64;
+    let requests = all.len();
     let obs_per_call = match args.rpc {
         Rpc::Act => 1,
         Rpc::ActBatch => args.batch,
@@ -311,7 +308,11 @@ pub async fn measure(args: &LoadArgs) -> anyhow::Result<LoadReport> {
         p90_us: percentile(&all, 0.9),
         p99_us: percentile(&all, 0.99),
         p999_us: percentile(&all, 0.999),
-        max_us: all.last().map_or(f64::NAN, |&m| m as f64 / 1e3),
+        max_us: if all.is_empty() {
+            f64::NAN
+        } else {
+            all.max() as f64 / 1e3
+        },
     })
 }
 
@@ -357,12 +358,14 @@ mod tests {
     use super::*;
 
     #[test]
-    fn percentiles_pick_the_ranked_sample() {
-        let v: Vec<u64> = (1..=1000).map(|i| i * 1000).collect();
-        assert_eq!(percentile(&v, 0.5), 501.0);
-        assert_eq!(percentile(&v, 0.99), 990.0);
-        assert_eq!(percentile(&v, 0.0), 1.0);
-        assert!(percentile(&[], 0.5).is_nan());
+    fn percentiles_are_in_microseconds() {
+        let mut h = Histogram::default();
+        for v in [100, 110, 120] {
+            h.record(v * 1000);
+        }
+        let p50 = percentile(&h, 0.5);
+        assert!((p50 - 110.0).abs() < 0.5, "{p50}");
+        assert!(percentile(&Histogram::default(), 0.5).is_nan());
     }
 
     #[test]

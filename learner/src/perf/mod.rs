@@ -42,21 +42,22 @@ pub struct Figure {
 }
 
 /// Runs `f` repeatedly for `seconds` (after a tenth of that as warm-up);
-/// returns the median of the per-call times, in seconds.
+/// returns the median of the per-call times, in seconds (to within 0.4 %).
 fn median_time(seconds: f64, mut f: impl FnMut()) -> f64 {
     let warm = Instant::now();
     while warm.elapsed().as_secs_f64() < seconds / 10.0 {
         f();
     }
-    let mut times = Vec::new();
+    // A histogram, not every time: a fast call runs billions of times in
+    // the longest measurement.
+    let mut times = crate::histogram::Histogram::default();
     let start = Instant::now();
     while times.is_empty() || start.elapsed().as_secs_f64() < seconds {
         let t = Instant::now();
         f();
-        times.push(t.elapsed().as_secs_f64());
+        times.record(t.elapsed().as_nanos().min(u128::from(u64::MAX)) as u64);
     }
-    times.sort_by(f64::total_cmp);
-    times[times.len() / 2]
+    times.quantile(0.5).expect("one call at least") / 1e9
 }
 
 fn env_steps_per_s(seconds: f64) -> f64 {
