@@ -11,6 +11,7 @@ pub mod pool;
 pub mod process;
 pub mod rollout;
 pub mod shm;
+pub mod signals;
 pub mod sink;
 pub mod wire;
 

@@ -68,7 +68,7 @@ pub struct ActorArgs {
 pub fn stop_signals(args: &ActorArgs) -> Arc<AtomicBool> {
     let stop = Arc::new(AtomicBool::new(false));
     let s = stop.clone();
-    if let Err(e) = ctrlc::set_handler(move || s.store(true, Ordering::SeqCst)) {
+    if let Err(e) = crate::signals::on_signals(s) {
         tracing::warn!("cannot catch SIGINT/SIGTERM: {e}");
     }
     if args.exit_with_stdin {

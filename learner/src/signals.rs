@@ -17,10 +17,7 @@ pub fn stop_flag() -> Arc<AtomicBool> {
     FLAG.get_or_init(|| {
         let flag = Arc::new(AtomicBool::new(false));
         let f = flag.clone();
-        // A second signal while saving is ignored; saves are atomic anyway.
-        if let Err(e) =
-            ctrlc::set_handler(move || f.store(true, std::sync::atomic::Ordering::SeqCst))
-        {
+        if let Err(e) = actor::signals::on_signals(f) {
             tracing::warn!("cannot catch SIGINT/SIGTERM: {e}");
         }
         flag

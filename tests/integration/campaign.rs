@@ -168,3 +168,37 @@ fn the_bench_suite_measures_every_figure() {
         assert!(out.contains(f["name"].as_str().unwrap()), "{out}");
     }
 }
+
+/// The first SIGINT lets the figure being measured finish; the second quits
+/// at once, for one that would take long.
+#[test]
+fn a_second_signal_quits_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut suite = crate::Reaped::new(
+        Command::new(env!("CARGO_BIN_EXE_sweep-under-test"))
+            .args(["bench-suite", "--seconds", "120", "--out"])
+            .arg(dir.path())
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let int = |pid: u32| {
+        let sent = Command::new("kill")
+            .args(["-INT", &pid.to_string()])
+            .status()
+            .unwrap();
+        assert!(sent.success());
+    };
+    std::thread::sleep(Duration::from_millis(500));
+    int(suite.id());
+    std::thread::sleep(Duration::from_millis(1000));
+    assert!(
+        suite.try_wait().unwrap().is_none(),
+        "the first signal waits for the figure (of 120 s) to end"
+    );
+    int(suite.id());
+    let status = wait(&mut suite, Duration::from_secs(20));
+    assert_eq!(status.code(), Some(130));
+}
