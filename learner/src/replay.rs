@@ -254,7 +254,9 @@ impl Replay {
     /// run would train on other batches.
     pub fn from_parts(capacity: usize, oldest_first: Vec<Transition>, inserted: u64) -> Replay {
         let len = oldest_first.len().min(capacity);
-        let mut items = oldest_first[oldest_first.len() - len..].to_vec();
+        // The newest `len`, in the vector given (no copy of a large replay).
+        let mut items = oldest_first;
+        items.drain(..items.len() - len);
         let next = if len == capacity {
             let next = (inserted % capacity as u64) as usize;
             items.rotate_right(next);

@@ -61,6 +61,39 @@ pub struct RunBusy {
     pub dir: String,
 }
 
+/// Removes what a killed process of this run left half-written in
+/// `checkpoints/` (`.NAME.tmpPID` files, `.NAME.newPID` directories; the
+/// resume state's can be as large as the replay): with the run locked, no
+/// other process is writing them.
+fn remove_stale_temporaries(checkpoints: &Path) {
+    let Ok(entries) = std::fs::read_dir(checkpoints) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Some(rest) = name.strip_prefix('.') else {
+            continue;
+        };
+        let temporary = [".tmp", ".new"].iter().any(|tag| {
+            rest.rsplit_once(tag)
+                .is_some_and(|(_, pid)| !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()))
+        });
+        if !temporary {
+            continue;
+        }
+        let path = e.path();
+        let removed = if path.is_dir() {
+            std::fs::remove_dir_all(&path)
+        } else {
+            std::fs::remove_file(&path)
+        };
+        match removed {
+            Ok(()) => tracing::info!(path = %path.display(), "removed a half-written file"),
+            Err(why) => tracing::warn!(path = %path.display(), %why, "cannot remove"),
+        }
+    }
+}
+
 /// Locks `dir` for this process's run, until the file is dropped: two
 /// learners in one directory would truncate each other's metrics and
 /// overwrite each other's states and checkpoints.
@@ -75,7 +108,10 @@ fn lock_run_dir(dir: &Path) -> anyhow::Result<std::fs::File> {
         .open(&path)
         .with_context(|| format!("{}: cannot open", path.display()))?;
     match file.try_lock() {
-        Ok(()) => Ok(file),
+        Ok(()) => {
+            remove_stale_temporaries(&dir.join("checkpoints"));
+            Ok(file)
+        }
         Err(std::fs::TryLockError::WouldBlock) => Err(RunBusy {
             dir: dir.display().to_string(),
         }
@@ -399,11 +435,13 @@ impl Run {
             window: self.window,
             best: self.best.as_ref(),
         };
-        write_atomic(
-            &self.dir.join("checkpoints").join(RESUME_FILE),
-            &state.encode()?,
-        )?;
-        Ok(())
+        let path = self.dir.join("checkpoints").join(RESUME_FILE);
+        // The write's own error names the file (and is an I/O error, for
+        // the exit status).
+        state.save(&path).map_err(|e| match e {
+            state::SaveError::Io(e) => anyhow::Error::from(e),
+            state::SaveError::Dqn(e) => e.into(),
+        })
     }
 
     /// The run's identity for actors: stable across `--resume`.
@@ -1072,6 +1110,26 @@ pub fn check_resume_args(args: &TrainArgs) -> anyhow::Result<()> {
 #[cfg(test)]
 mod run_dir_tests {
     use super::*;
+
+    #[test]
+    fn a_locked_run_loses_what_killed_processes_left_half_written() {
+        let base = tempfile::tempdir().unwrap();
+        let cp = base.path().join("checkpoints");
+        for d in [".e1.new45", ".e2.old", "e1"] {
+            std::fs::create_dir_all(cp.join(d)).unwrap();
+            std::fs::write(cp.join(d).join("weights.sweepnet"), "w").unwrap();
+        }
+        for f in [".resume.state.tmp123", ".x.tmp", ".hidden", "resume.state"] {
+            std::fs::write(cp.join(f), "s").unwrap();
+        }
+        let _lock = lock_run_dir(base.path()).unwrap();
+        let mut left: Vec<String> = std::fs::read_dir(&cp)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        left.sort();
+        assert_eq!(left, [".e2.old", ".hidden", ".x.tmp", "e1", "resume.state"]);
+    }
 
     #[test]
     fn a_run_directory_is_trained_by_one_process_at_a_time() {

@@ -111,8 +111,59 @@ pub struct StateRef<'a> {
     pub best: Option<&'a Best>,
 }
 
+/// A writer that sums what passes through it.
+struct Summed<'a> {
+    w: &'a mut dyn std::io::Write,
+    crc: crc32fast::Hasher,
+}
+
+impl std::io::Write for Summed<'_> {
+    fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+        let n = self.w.write(b)?;
+        self.crc.update(&b[..n]);
+        Ok(n)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.w.flush()
+    }
+}
+
+/// Transitions (or priorities) packed for one write: the replay goes out a
+/// part at a time, never whole in a second copy.
+const PART: usize = 4096;
+
+/// Why a state could not be saved.
+#[derive(Debug, Error)]
+pub enum SaveError {
+    #[error(transparent)]
+    Dqn(#[from] crate::dqn::DqnStateError),
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+}
+
 impl StateRef<'_> {
-    pub fn encode(&self) -> Result<Vec<u8>, crate::dqn::DqnStateError> {
+    /// The state as bytes (what [`StateRef::save`] writes).
+    pub fn encode(&self) -> Result<Vec<u8>, SaveError> {
+        let dqn = self.dqn.save_state()?;
+        let mut out = Vec::new();
+        self.write(&dqn, &mut out)?;
+        Ok(out)
+    }
+
+    /// Writes the state as the file `path`, whole or not at all.
+    pub fn save(&self, path: &std::path::Path) -> Result<(), SaveError> {
+        let dqn = self.dqn.save_state()?;
+        crate::atomic::write_atomic_with(path, |w| self.write(&dqn, w))?;
+        Ok(())
+    }
+
+    fn write(&self, dqn: &[u8], w: &mut dyn std::io::Write) -> std::io::Result<()> {
+        use std::io::Write;
+        let mut sink = Summed {
+            w,
+            crc: crc32fast::Hasher::new(),
+        };
         let mut out = Vec::new();
         out.extend_from_slice(MAGIC);
         out.extend_from_slice(&VERSION.to_le_bytes());
@@ -127,7 +178,7 @@ impl StateRef<'_> {
         for e in self.rollout_episodes {
             out.extend_from_slice(&e.to_le_bytes());
         }
-        put_bytes(&mut out, &self.dqn.save_state()?);
+        put_bytes(&mut out, dqn);
         put_bytes(
             &mut out,
             &encode(self.published, self.dqn.layout(), self.published_version),
@@ -135,8 +186,16 @@ impl StateRef<'_> {
         out.extend_from_slice(&(self.replay.capacity() as u64).to_le_bytes());
         out.extend_from_slice(&self.replay.inserted().to_le_bytes());
         out.extend_from_slice(&(self.replay.len() as u64).to_le_bytes());
-        for t in self.replay.oldest_first() {
+        let mut flush = |out: &mut Vec<u8>| -> std::io::Result<()> {
+            sink.write_all(out)?;
+            out.clear();
+            Ok(())
+        };
+        for (k, t) in self.replay.oldest_first().enumerate() {
             t.pack_into(&mut out);
+            if k % PART == PART - 1 {
+                flush(&mut out)?;
+            }
         }
         match self.replay.priorities() {
             None => out.push(0),
@@ -145,8 +204,12 @@ impl StateRef<'_> {
                     crate::replay::Initial::Max => 1,
                     crate::replay::Initial::Actor => 2,
                 });
-                for v in [config.alpha, config.beta, max].into_iter().chain(values) {
+                let all = [config.alpha, config.beta, max].into_iter().chain(values);
+                for (k, v) in all.enumerate() {
                     out.extend_from_slice(&v.to_le_bytes());
+                    if k % PART == PART - 1 {
+                        flush(&mut out)?;
+                    }
                 }
             }
         }
@@ -166,9 +229,9 @@ impl StateRef<'_> {
                 put_bytes(&mut out, b.note.as_bytes());
             }
         }
-        let crc = crc32fast::hash(&out);
-        out.extend_from_slice(&crc.to_le_bytes());
-        Ok(out)
+        flush(&mut out)?;
+        let Summed { w, crc } = sink;
+        w.write_all(&crc.finalize().to_le_bytes())
     }
 }
 
