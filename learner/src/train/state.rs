@@ -14,7 +14,10 @@ use thiserror::Error;
 const MAGIC: &[u8; 8] = b"SWEEPRUN";
 const VERSION: u32 = 4;
 /// Version 3 lacks the metrics window and the best checkpoint; it is still
-/// read, so that a run of an earlier build can be resumed.
+/// read, so that a run of an earlier build can be resumed, but only with
+/// this build's 176-byte transitions: the builds of 2026-12-13 between
+/// `0345818` and `c5d2542` wrote version 3 with 188-byte ones, and their
+/// states are refused as damaged.
 const LEGACY: u32 = 3;
 
 #[derive(Debug, Error)]
