@@ -353,6 +353,11 @@ fn a_resume_whose_configuration_no_longer_fits_the_saved_network_is_refused() {
             ],
         ),
         (
+            "dueling = false",
+            "dueling = true",
+            ["does not fit the configuration", "dqn.dueling"],
+        ),
+        (
             "replay_capacity = 500000",
             "replay_capacity = 400000",
             [

@@ -285,6 +285,9 @@ pub struct UpdateStats {
 pub enum DqnStateError {
     #[error("the saved training state is damaged: {0}")]
     Damaged(String),
+    /// Sound, but not the network the configuration describes.
+    #[error("{0}")]
+    Mismatch(String),
 }
 
 /// The learner's networks and optimizer.
@@ -525,13 +528,16 @@ impl Dqn {
             ModuleRecord::from_bytes(Bytes::from_bytes_vec(parts[0].clone()))
                 .map_err(|e| DqnStateError::Damaged(e.to_string()))
         };
+        // The record read (the state's CRC held): one that does not load is
+        // of another network than the configuration's.
         let loaded = |e: burn::store::RecordError| {
-            DqnStateError::Damaged(format!(
-                "{e} (dqn.dueling, the model or the layout changed?)"
+            DqnStateError::Mismatch(format!(
+                "its networks do not load as the configuration's: {e} (dqn.dueling, the \
+                 model or the layout changed?)"
             ))
         };
         let mismatch = |got: String, want: String| {
-            DqnStateError::Damaged(format!(
+            DqnStateError::Mismatch(format!(
                 "its online network is {got}, the configuration's {want} (dqn.dueling \
                  or the layout changed?)"
             ))

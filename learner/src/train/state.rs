@@ -283,7 +283,13 @@ impl RunState {
             rollout_episodes.push(u64::from_le_bytes(take(8)?.try_into().expect("8")));
         }
         let len = u64::from_le_bytes(take(8)?.try_into().expect("8")) as usize;
-        let dqn = Dqn::load_state(dqn, take(len)?).map_err(|e| damaged(&e.to_string()))?;
+        let dqn = Dqn::load_state(dqn, take(len)?).map_err(|e| match e {
+            crate::dqn::DqnStateError::Mismatch(what) => StateError::Mismatch {
+                path: path.to_string(),
+                what,
+            },
+            e => damaged(&e.to_string()),
+        })?;
         let len = u64::from_le_bytes(take(8)?.try_into().expect("8")) as usize;
         let (header, published) = decode(take(len)?).map_err(|e| damaged(&e.to_string()))?;
         // The actors act with it: it must read the learner's observations.
