@@ -100,8 +100,8 @@ pub enum ActorError {
 /// line on stdout when it ends, so that a supervisor (and tests) can check
 /// the learner's counts. They match for a session that ends with the run; for
 /// a session cut off mid-way they may differ by the batches in flight: queued
-/// (gRPC) but never arrived, or published in part (shared memory, records of
-/// a batch that failed midway: not counted here, received there).
+/// (gRPC) but never arrived, or sent in part (the messages or records of a
+/// batch that failed midway: not counted here, received there).
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct SessionSummary {
     pub actor_id: u32,

@@ -537,25 +537,18 @@ pub const EMPTY: Transition = Transition {
 impl Sink for ShmSink {
     fn send(&mut self, b: &OutBatch<'_>) -> Result<(), SinkError> {
         self.poll_weights();
-        let mut episodes = b.episodes.iter();
-        let mut chunks = b.transitions.chunks(RECORD_TRANSITIONS).peekable();
-        loop {
-            let chunk = chunks.next().unwrap_or(&[]);
+        for (chunk, reports) in crate::sink::parts(b, RECORD_TRANSITIONS, RECORD_EPISODES) {
             self.record.count = chunk.len() as u32;
             self.record.transitions[..chunk.len()].copy_from_slice(chunk);
             self.record.weights_version = b.weights_version;
             self.record.flags = 0;
-            let mut n = 0;
-            for (slot, e) in self.record.episodes.iter_mut().zip(episodes.by_ref()) {
+            for (slot, e) in self.record.episodes.iter_mut().zip(reports) {
                 *slot = ShmEpisode::of(e);
-                n += 1;
             }
-            self.record.episode_count = n;
+            self.record.episode_count = reports.len() as u32;
             self.publish()?;
-            if chunks.peek().is_none() && episodes.len() == 0 {
-                return Ok(());
-            }
         }
+        Ok(())
     }
 
     fn poll(&mut self) {

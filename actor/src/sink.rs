@@ -97,16 +97,27 @@ impl GrpcSink {
     }
 }
 
-/// A batch in messages the learner takes (at least one, empty or not): its
-/// episodes go with the last of their transitions, as shared memory splits
-/// a batch into records.
+/// A batch in messages the learner takes (at least one, empty or not).
 fn messages<'a>(b: &OutBatch<'a>) -> Vec<(&'a [Transition], &'a [EpisodeReport])> {
+    parts(b, MESSAGE_TRANSITIONS, MESSAGE_EPISODES)
+}
+
+/// A batch in parts of at most `transitions` and `episodes` each (at least
+/// one part, empty or not). The episode reports go with the last of the
+/// transitions and after them, never before: a learner that counts an
+/// episode has its transitions, whatever it does next (end the run, save
+/// its state).
+pub fn parts<'a>(
+    b: &OutBatch<'a>,
+    transitions: usize,
+    episodes: usize,
+) -> Vec<(&'a [Transition], &'a [EpisodeReport])> {
     let mut out: Vec<(&[Transition], &[EpisodeReport])> = b
         .transitions
-        .chunks(MESSAGE_TRANSITIONS)
+        .chunks(transitions)
         .map(|c| (c, &[][..]))
         .collect();
-    let mut episodes = b.episodes.chunks(MESSAGE_EPISODES);
+    let mut episodes = b.episodes.chunks(episodes);
     match out.last_mut() {
         Some(last) => last.1 = episodes.next().unwrap_or(&[]),
         None => out.push((&[], episodes.next().unwrap_or(&[]))),

@@ -23,6 +23,12 @@ if [ -f "$run_dir/checkpoints/resume.state" ]; then
     exec sweep learner --resume --run-dir "$run_dir" "$@"
 fi
 if [ -f "$run_dir/config.toml" ]; then
+    # Not while a learner still trains it (it holds run.lock): moved from
+    # under it, the run would be two.
+    if ! flock -n "$run_dir/run.lock" true; then
+        echo "sweep-learner-entrypoint: $run_dir is in use by another learner" >&2
+        exit 75
+    fi
     aside="$run_dir.unresumable-$(date +%Y%m%dT%H%M%S)"
     echo "sweep-learner-entrypoint: $run_dir has no resume state; moving it to $aside" >&2
     mv "$run_dir" "$aside"

@@ -32,6 +32,12 @@ if [ -f "$run_dir/checkpoints/resume.state" ]; then
     exec "$sweep" learner --resume --run-dir "$run_dir" "${tls[@]}"
 fi
 if [ -f "$run_dir/config.toml" ]; then
+    # Not while a learner still trains it (it holds run.lock): moved from
+    # under it, the run would be two.
+    if command -v flock >/dev/null && ! flock -n "$run_dir/run.lock" true; then
+        echo "$0: $run_dir is in use by another learner" >&2
+        exit 75
+    fi
     aside="$run_dir.unresumable-$(date +%Y%m%dT%H%M%S)"
     echo "$0: $run_dir has no resume state; moving it to $aside" >&2
     mv "$run_dir" "$aside"

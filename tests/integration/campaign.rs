@@ -169,8 +169,9 @@ fn the_bench_suite_measures_every_figure() {
     }
 }
 
-/// The first SIGINT lets the figure being measured finish; the second quits
-/// at once, for one that would take long.
+/// The first SIGINT lets the figure being measured finish (and one straight
+/// after it, as a script forwarding Ctrl-C to its group sends, counts as the
+/// same); a second one later quits at once, for a figure that would take long.
 #[test]
 fn a_second_signal_quits_at_once() {
     let dir = tempfile::tempdir().unwrap();
@@ -184,21 +185,22 @@ fn a_second_signal_quits_at_once() {
             .spawn()
             .unwrap(),
     );
-    let int = |pid: u32| {
+    let signal = |pid: u32, sig: &str| {
         let sent = Command::new("kill")
-            .args(["-INT", &pid.to_string()])
+            .args([sig, &pid.to_string()])
             .status()
             .unwrap();
         assert!(sent.success());
     };
-    std::thread::sleep(Duration::from_millis(500));
-    int(suite.id());
-    std::thread::sleep(Duration::from_millis(1000));
+    crate::catches_sigint(suite.id());
+    signal(suite.id(), "-INT");
+    signal(suite.id(), "-TERM");
+    std::thread::sleep(Duration::from_millis(1500));
     assert!(
         suite.try_wait().unwrap().is_none(),
         "the first signal waits for the figure (of 120 s) to end"
     );
-    int(suite.id());
+    signal(suite.id(), "-INT");
     let status = wait(&mut suite, Duration::from_secs(20));
     assert_eq!(status.code(), Some(130));
 }

@@ -258,28 +258,27 @@ fn an_actor_killed_over_grpc_is_restarted_and_nothing_is_counted_twice() {
     actor_killed_mid_stream("grpc");
 }
 
-/// Waits for the run's first periodic resume state, then kills the learner
-/// with SIGKILL; returns the state's path. (A fresh run saves one at episode
-/// 0 too: the periodic one is saved after its checkpoint, `ep-N`.)
+/// The episodes a resume state was saved after: the u64 after its magic
+/// `SWEEPRUN` and version (the state is replaced whole, never seen in part).
+fn state_episodes(state: &Path) -> Option<u64> {
+    use std::io::Read;
+    let mut head = [0u8; 20];
+    std::fs::File::open(state)
+        .ok()?
+        .read_exact(&mut head)
+        .ok()?;
+    Some(u64::from_le_bytes(head[12..20].try_into().unwrap()))
+}
+
+/// Waits for the run's first periodic resume state (a fresh run saves one
+/// at episode 0 too), then kills the learner with SIGKILL; returns the
+/// state's path.
 fn kill_at_the_first_periodic_state(run: &Path, learner: &mut Reaped) -> PathBuf {
     let state = run.join("checkpoints/resume.state");
-    let modified = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
-    let periodic = || {
-        let first = std::fs::read_dir(run.join("checkpoints"))
-            .ok()?
-            .flatten()
-            .map(|e| e.path())
-            .filter(|p| {
-                p.file_name()
-                    .is_some_and(|n| n.to_string_lossy().starts_with("ep-"))
-            })
-            .min()?;
-        Some(modified(&state)? >= modified(&first)?)
-    };
     wait_until(
         "the first periodic resume state",
         Duration::from_secs(120),
-        || periodic() == Some(true),
+        || state_episodes(&state).is_some_and(|e| e > 0),
     );
     kill9(learner.id());
     let _ = learner.wait();

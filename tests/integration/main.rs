@@ -117,7 +117,7 @@ pub fn of_kind<'a>(lines: &'a [serde_json::Value], k: &str) -> Vec<&'a serde_jso
 /// kernel picks the port as the server binds it, so no other test can take
 /// it in between, as it could one picked beforehand and bound later.
 pub fn start_server(cmd: &mut Command) -> (Reaped, std::net::SocketAddr) {
-    use std::io::{BufRead, BufReader};
+    use std::io::BufRead;
     let mut child = Reaped::new(
         cmd.stderr(Stdio::piped())
             .spawn()
@@ -125,18 +125,28 @@ pub fn start_server(cmd: &mut Command) -> (Reaped, std::net::SocketAddr) {
     );
     let err = child.stderr.take().expect("stderr is piped");
     let (tx, rx) = std::sync::mpsc::channel();
-    // Reads to the end: a server that cannot write its stderr would fail.
+    // Reads to the end, whatever the bytes: a server that cannot write its
+    // stderr would fail.
     std::thread::spawn(move || {
         let mut tx = Some(tx);
         let mut before = Vec::new();
-        for line in BufReader::new(err).lines().map_while(Result::ok) {
+        let mut reader = std::io::BufReader::new(err);
+        let mut buf = Vec::new();
+        loop {
+            buf.clear();
+            match reader.read_until(b'\n', &mut buf) {
+                Ok(0) | Err(_) => break,
+                Ok(_) => {}
+            }
+            let line = String::from_utf8_lossy(&buf);
+            let line = line.trim_end();
             let Some(t) = &tx else { continue };
-            match bound_addr(&line) {
+            match bound_addr(line) {
                 Some(addr) => {
                     let _ = t.send(Ok(addr));
                     tx = None;
                 }
-                None if before.len() < 64 => before.push(line),
+                None if before.len() < 64 => before.push(line.to_string()),
                 None => {}
             }
         }
@@ -180,6 +190,29 @@ pub fn stable_port() -> u16 {
         if std::net::TcpListener::bind(("0.0.0.0", port)).is_ok() {
             return port;
         }
+    }
+}
+
+/// Waits until process `pid` catches SIGINT (its handler is installed), so
+/// that a signal sent next is the program's to handle.
+pub fn catches_sigint(pid: u32) {
+    let start = Instant::now();
+    loop {
+        let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+        let caught = status
+            .lines()
+            .find_map(|l| l.strip_prefix("SigCgt:"))
+            .and_then(|m| u64::from_str_radix(m.trim(), 16).ok())
+            .unwrap_or(0);
+        // SIGINT is signal 2: bit 1.
+        if caught & 2 != 0 {
+            return;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "process {pid} does not catch SIGINT"
+        );
+        std::thread::sleep(Duration::from_millis(10));
     }
 }
 

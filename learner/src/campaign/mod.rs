@@ -96,6 +96,8 @@ fn train_step(t: &TrainSpec, dir: &Path, stop: &AtomicBool) -> anyhow::Result<()
             "training: {} has no state to continue from; starting it again",
             dir.display()
         );
+        // Unless a process is still at it (its lock says so).
+        let _held = crate::train::lock_run_dir(dir)?;
         std::fs::remove_dir_all(dir)?;
     }
     let args = if resume {

@@ -97,7 +97,7 @@ fn remove_stale_temporaries(checkpoints: &Path) {
 /// Locks `dir` for this process's run, until the file is dropped: two
 /// learners in one directory would truncate each other's metrics and
 /// overwrite each other's states and checkpoints.
-fn lock_run_dir(dir: &Path) -> anyhow::Result<std::fs::File> {
+pub fn lock_run_dir(dir: &Path) -> anyhow::Result<std::fs::File> {
     std::fs::create_dir_all(dir)
         .with_context(|| format!("{}: cannot create the run directory", dir.display()))?;
     let path = dir.join(LOCK_FILE);
