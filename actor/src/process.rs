@@ -138,9 +138,26 @@ enum Ended {
     Mismatch(String),
 }
 
+/// A process started from `/proc/self/exe` (as the learner starts its
+/// actors, so that a rebuilt binary does not replace them) is named `exe`:
+/// it takes its `argv[0]` as its name, so that `pgrep sweep`, `top` and `ps
+/// -C sweep` find it.
+fn name_from_arg0() {
+    let comm = std::path::Path::new("/proc/self/comm");
+    if std::fs::read_to_string(comm).is_ok_and(|c| c.trim_end() == "exe")
+        && let Some(arg0) = std::env::args_os().next()
+        && let Some(name) = std::path::Path::new(&arg0).file_name()
+    {
+        // The kernel keeps 15 bytes of it.
+        let name: Vec<u8> = name.as_encoded_bytes().iter().copied().take(15).collect();
+        let _ = std::fs::write(comm, name);
+    }
+}
+
 /// Runs the actor until the run is over or `stop` is set; reconnects when
 /// the learner goes away, and gives up after `--retry-for` without one.
 pub fn run(args: &ActorArgs, stop: &Arc<AtomicBool>) -> Result<(), ActorError> {
+    name_from_arg0();
     args.credentials.apply()?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)

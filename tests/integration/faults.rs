@@ -217,6 +217,11 @@ fn actor_killed_mid_stream(transport: &str) {
     });
     let actors = children(learner.id());
     assert_eq!(actors.len(), 2, "two actor processes: {actors:?}");
+    // Started from /proc/self/exe, they are named as pgrep looks for them.
+    for a in &actors {
+        let comm = std::fs::read_to_string(format!("/proc/{a}/comm")).unwrap();
+        assert_eq!(comm.trim_end(), "sweep", "actor {a}");
+    }
     if transport == "shm" {
         shared_memory_is_private(&std::fs::read_to_string(&log).unwrap());
     }
