@@ -124,12 +124,15 @@ fn chart(title: &str, xlabel: &str, ylabel: &str, s: &Series) -> String {
         (top + h - bottom) / 2.0,
         (top + h - bottom) / 2.0
     );
-    // At most ~1500 points: thin long runs evenly.
+    // At most ~1500 points: thin long runs evenly, always to the last one.
     let stride = (s.xs.len() / 1500).max(1);
+    let last = s.xs.len().saturating_sub(1);
     let mut pts = String::new();
-    for (x, y) in s.xs.iter().zip(&s.ys).step_by(stride) {
-        if y.is_finite() {
+    let mut drawn = 0;
+    for (k, (x, y)) in s.xs.iter().zip(&s.ys).enumerate() {
+        if (k % stride == 0 || k == last) && y.is_finite() {
             let _ = write!(pts, "{:.1},{:.1} ", px(*x), py(*y));
+            drawn += 1;
         }
     }
     let _ = writeln!(
@@ -137,26 +140,48 @@ fn chart(title: &str, xlabel: &str, ylabel: &str, s: &Series) -> String {
         r##"<polyline points="{}" fill="none" stroke="#1f6feb" stroke-width="1.5"/>"##,
         pts.trim_end()
     );
+    // A line of one point draws nothing: mark it.
+    if drawn == 1
+        && let Some((x, y)) = pts.trim_end().split_once(',')
+    {
+        let _ = writeln!(svg, r##"<circle cx="{x}" cy="{y}" r="3" fill="#1f6feb"/>"##);
+    }
     svg.push_str("</svg>\n");
     svg
 }
 
 pub fn run(args: &PlotArgs) -> anyhow::Result<()> {
+    use std::io::BufRead;
     let path = args.run_dir.join(METRICS_FILE);
-    let text = std::fs::read_to_string(&path)
-        .with_context(|| format!("{}: cannot read the run's metrics", path.display()))?;
+    let cannot = || format!("{}: cannot read the run's metrics", path.display());
+    // A line at a time: a long run's file (its accounting lines above all)
+    // can be far larger than what the figures need.
+    let mut reader = std::io::BufReader::new(std::fs::File::open(&path).with_context(cannot)?);
     let (mut ep, mut coverage, mut collisions, mut epsilon) = (vec![], vec![], vec![], vec![]);
     let (mut updates, mut loss) = (vec![], vec![]);
-    let lines: Vec<&str> = text.lines().collect();
-    for (i, line) in lines.iter().enumerate() {
-        if line.trim().is_empty() {
+    let mut buf = Vec::new();
+    for i in 0.. {
+        buf.clear();
+        if reader.read_until(b'\n', &mut buf).with_context(cannot)? == 0 {
+            break;
+        }
+        let whole = buf.last() == Some(&b'\n');
+        let line = buf.strip_suffix(b"\n").unwrap_or(&buf);
+        if line.trim_ascii().is_empty() {
             continue;
         }
-        let v: serde_json::Value = match serde_json::from_str(line) {
+        // Only the kinds drawn are parsed; the others need only look like
+        // a JSON object.
+        let wanted = |kind: &[u8]| line.windows(kind.len()).any(|w| w == kind);
+        let object = line.trim_ascii().starts_with(b"{") && line.trim_ascii().ends_with(b"}");
+        if whole && object && !wanted(br#""kind":"episode""#) && !wanted(br#""kind":"train""#) {
+            continue;
+        }
+        let v: serde_json::Value = match serde_json::from_slice(line) {
             Ok(v) => v,
             // A run still writing, or killed mid-line, ends in a partial
             // line: the figures are of what was written in full.
-            Err(_) if i + 1 == lines.len() && !text.ends_with('\n') => {
+            Err(_) if !whole => {
                 tracing::warn!(
                     line = i + 1,
                     "{}: skipping the unfinished last line",
@@ -281,6 +306,49 @@ mod tests {
             },
         );
         assert!(svg.contains("<polyline") && svg.ends_with("</svg>\n"));
+        // A long run is thinned, but its last point is drawn; a run of one
+        // point gets a mark.
+        let n = 10_001;
+        let long = Series {
+            xs: (0..n).map(f64::from).collect(),
+            ys: (0..n).map(f64::from).collect(),
+        };
+        let svg = chart("t", "x", "y", &long);
+        let points = svg
+            .split("points=\"")
+            .nth(1)
+            .unwrap()
+            .split('"')
+            .next()
+            .unwrap();
+        let last = chart(
+            "t",
+            "x",
+            "y",
+            &Series {
+                xs: vec![0.0, 10_000.0],
+                ys: vec![0.0, 10_000.0],
+            },
+        );
+        let end = last
+            .split("points=\"")
+            .nth(1)
+            .unwrap()
+            .split('"')
+            .next()
+            .unwrap();
+        assert_eq!(points.split(' ').next_back(), end.split(' ').next_back());
+        assert!(!svg.contains("<circle"));
+        let one = chart(
+            "t",
+            "x",
+            "y",
+            &Series {
+                xs: vec![3.0],
+                ys: vec![0.5],
+            },
+        );
+        assert!(one.contains("<circle"), "{one}");
     }
 
     fn plot(dir: &std::path::Path) -> anyhow::Result<()> {

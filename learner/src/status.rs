@@ -94,11 +94,15 @@ pub fn run(args: &StatusArgs) -> anyhow::Result<()> {
         .enable_all()
         .build()?;
     rt.block_on(async {
-        let channel = actor::link::endpoint(&args.learner)?
+        let channel = actor::link::endpoint(&args.learner)
+            .map_err(|e| crate::config::ConfigError::Value(format!("{}: {e}", args.learner)))?
             .connect()
             .await
             .with_context(|| format!("cannot reach the learner at {}", args.learner))?;
-        let mut client = LearnerClient::new(channel);
+        // A long run's accounts (every registration it had) outgrow tonic's
+        // 4 MiB default; the learner sends up to its own limit.
+        let mut client =
+            LearnerClient::new(channel).max_decoding_message_size(crate::serve::grpc::MAX_MESSAGE);
         loop {
             let s = client
                 .stats(actor::credentials::request(v1::StatsRequest {}))

@@ -1,6 +1,6 @@
 //! `sweep render` end to end.
 
-use crate::{path_str, sweep, sweep_ok};
+use crate::{path_str, sweep_ok};
 
 #[test]
 fn render_writes_svg_png_and_gif() {
@@ -45,9 +45,17 @@ fn render_draws_in_the_terminal_and_refuses_unknown_formats() {
     ]);
     assert!(text.contains("50 steps"), "{text}");
     assert!(text.lines().any(|l| l.starts_with("##")));
-    let out = sweep(&[
-        "render", "--agent", "roomba", "--seed", "4", "--out", "x.bmp",
-    ]);
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("x.bmp: unknown picture format"));
+    // Bad flags are usage errors, as the README's exit statuses say.
+    let err = crate::sweep_fails(
+        &[
+            "render", "--agent", "roomba", "--seed", "4", "--out", "x.bmp",
+        ],
+        64,
+    );
+    assert!(err.contains("x.bmp: unknown picture format"), "{err}");
+    let err = crate::sweep_fails(
+        &["render", "--agent", "romba", "--seed", "4", "--out", "-"],
+        64,
+    );
+    assert!(err.contains("--agent: "), "{err}");
 }

@@ -5,7 +5,6 @@ mod svg;
 mod terminal;
 
 use crate::atomic::write_atomic;
-use anyhow::bail;
 use clap::Args;
 use shared::agents::ClassicalAgent;
 use shared::env::{DEFAULT_MAX_STEPS, Env};
@@ -92,22 +91,38 @@ impl Scene {
 }
 
 pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
-    let agent: ClassicalAgent = args.agent.parse().map_err(anyhow::Error::msg)?;
+    // Bad flags are usage errors (exit 64), found before the episode runs.
+    let usage = |why: String| anyhow::Error::from(crate::config::ConfigError::Value(why));
+    let agent: ClassicalAgent = args
+        .agent
+        .parse()
+        .map_err(|e: String| usage(format!("--agent: {e}")))?;
+    if !(1..=shared::env::MAX_STEPS).contains(&args.max_steps) {
+        return Err(usage(format!(
+            "--max-steps: {}, not in 1..={}",
+            args.max_steps,
+            shared::env::MAX_STEPS
+        )));
+    }
+    let path = PathBuf::from(&args.out);
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase);
+    if args.out != "-" && !matches!(ext.as_deref(), Some("svg" | "png" | "gif")) {
+        return Err(usage(format!(
+            "{}: unknown picture format: the name must end in .svg, .png or .gif (or use --out -)",
+            args.out
+        )));
+    }
     let (room, where_) = match (&args.room, args.seed) {
         (Some(path), _) => (room_file::read(path)?, path.display().to_string()),
         (None, Some(seed)) => (
             generate(seed, args.index).room,
             format!("generated:{seed}/{}", args.index),
         ),
-        (None, None) => bail!("give --room FILE or --seed S"),
+        (None, None) => return Err(usage("give --room FILE or --seed S".into())),
     };
-    if !(1..=shared::env::MAX_STEPS).contains(&args.max_steps) {
-        bail!(
-            "--max-steps: {}, not in 1..={}",
-            args.max_steps,
-            shared::env::MAX_STEPS
-        );
-    }
     let mut env = Env::new(&room, args.max_steps);
     let mut trace = Trace::default();
     let mut a = agent.build();
@@ -121,22 +136,17 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
     );
     let scene = Scene::new(format!("{agent} in {where_}"), room, trace, stats);
     if args.out == "-" {
-        print!("{}", terminal::draw(&scene, terminal::colour_wanted()));
-        return Ok(());
+        let drawn = terminal::draw(&scene, terminal::colour_wanted());
+        // A reader that went away (`| head`) is not an error.
+        return match std::io::Write::write_all(&mut std::io::stdout().lock(), drawn.as_bytes()) {
+            Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(e.into()),
+            _ => Ok(()),
+        };
     }
-    let path = PathBuf::from(&args.out);
-    let ext = path
-        .extension()
-        .and_then(|e| e.to_str())
-        .map(str::to_ascii_lowercase);
     let bytes = match ext.as_deref() {
         Some("svg") => svg::draw(&scene).into_bytes(),
         Some("png") => raster::png(&scene)?,
-        Some("gif") => raster::gif(&scene)?,
-        _ => bail!(
-            "{}: unknown picture format: the name must end in .svg, .png or .gif (or use --out -)",
-            args.out
-        ),
+        _ => raster::gif(&scene)?,
     };
     // The error names the file.
     write_atomic(&path, &bytes)?;

@@ -21,6 +21,9 @@ pub struct Remote {
 
 /// Transitions per gRPC message: large enough to amortise the per-message
 /// cost, small enough to keep the actors' policy fresh.
+/// How often metrics.jsonl gets the actors' accounts while a run goes on
+/// (and once at its end).
+const ACCOUNTING_EVERY: Duration = Duration::from_secs(10);
 const GRPC_BATCH: u32 = 256;
 
 /// How long actors get to finish after the run is over.
@@ -169,12 +172,13 @@ pub(super) fn with_actor_processes(
                 hub.publish(published(run, Some(&last)));
             }
             // `sweep status` reads the progress live, next to the actors'
-            // counters; metrics.jsonl gets the accounting less often.
+            // counters; metrics.jsonl gets the accounting less often (a line
+            // holds every account the run has had: hundreds of bytes each).
             if last_progress.elapsed() > Duration::from_millis(100) {
                 hub.set_progress(progress(run));
                 last_progress = Instant::now();
             }
-            if last_accounting.elapsed() > Duration::from_secs(2) {
+            if last_accounting.elapsed() > ACCOUNTING_EVERY {
                 write_accounting(run, &hub)?;
                 last_accounting = Instant::now();
             }
