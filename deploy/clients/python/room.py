@@ -34,8 +34,20 @@ class Room:
 
     @staticmethod
     def read(path):
-        with open(path, encoding="utf-8") as f:
-            return Room.parse(f.read(), str(path))
+        # Bytes, not text mode: universal newlines would make a lone "\r" a
+        # line break, where the spec makes it a bad character.
+        with open(path, "rb") as f:
+            data = f.read()
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError as e:
+            good = data[: e.start]
+            line = good.count(b"\n") + 1
+            col = len(good[good.rfind(b"\n") + 1 :].decode("utf-8")) + 1
+            raise RoomError(
+                f"{path}:{line}:{col}: not UTF-8 text: a room file is plain text"
+            ) from None
+        return Room.parse(text, str(path))
 
     @staticmethod
     def parse(text, name):

@@ -25,6 +25,9 @@ def load_stubs(proto_root):
     )
     if rc != 0:
         sys.exit(f"error: cannot compile the stubs from {proto_root}")
+    # Regular packages, so that another `sweep` on the path cannot shadow them.
+    for package in (os.path.join(out, "sweep"), os.path.join(out, "sweep", "v1")):
+        open(os.path.join(package, "__init__.py"), "a").close()
     sys.path.insert(0, out)
     pb = importlib.import_module("sweep.v1.policy_pb2")
     rpc = importlib.import_module("sweep.v1.policy_pb2_grpc")
@@ -36,8 +39,11 @@ def open_channel(server, tls_ca=None):
     import grpc
 
     if tls_ca:
-        with open(tls_ca, "rb") as f:
-            creds = grpc.ssl_channel_credentials(root_certificates=f.read())
+        try:
+            with open(tls_ca, "rb") as f:
+                creds = grpc.ssl_channel_credentials(root_certificates=f.read())
+        except OSError as e:
+            sys.exit(f"error: {tls_ca}: {e.strerror}")
         return grpc.secure_channel(server, creds)
     return grpc.insecure_channel(server)
 
@@ -46,8 +52,12 @@ def token_metadata(token_file=None):
     """The `authorization` metadata for the shared token, if there is one."""
     token = None
     if token_file:
-        with open(token_file, encoding="utf-8") as f:
-            token = f.readline().strip()
+        # The first line that holds anything, as sweep reads it.
+        try:
+            with open(token_file, encoding="utf-8") as f:
+                token = next((l.strip() for l in f if l.strip()), None)
+        except (OSError, UnicodeDecodeError) as e:
+            sys.exit(f"error: {token_file}: {getattr(e, 'strerror', None) or e}")
     else:
         token = os.environ.get("SWEEP_TOKEN", "").strip() or None
     return [("authorization", f"Bearer {token}")] if token else []

@@ -84,8 +84,21 @@ def main():
         except grpc.RpcError as e:
             sys.exit(f"error: {args.server}: {e.code().name}: {e.details()}")
 
-    server = (end.steps, end.visited_cells, end.collisions)
-    mine = (robot.steps, len(robot.visited), robot.collisions)
+    # What the server counted from the reports, against the simulator here.
+    server = (
+        end.steps,
+        end.visited_cells,
+        end.collisions,
+        end.reason == pb.END_REASON_COMPLETE,
+        round(end.coverage_percent, 6),
+    )
+    mine = (
+        robot.steps,
+        len(robot.visited),
+        robot.collisions,
+        robot.complete,
+        round(robot.coverage_percent, 6),
+    )
     result = {
         "room": room.name,
         "free_cells": room.free_cells,
