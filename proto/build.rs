@@ -17,6 +17,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let out = PathBuf::from(std::env::var("OUT_DIR")?);
     std::fs::write(out.join("sweep_descriptor.bin"), fds.encode_to_vec())?;
     tonic_prost_build::configure()
+        // Ordered maps: `sweep status` and the metrics list the drop
+        // reasons in the same order every time.
+        .btree_map(".")
         .bytes(".sweep.v1.TransitionBatch.transitions")
         .bytes(".sweep.v1.Weights.weights")
         .bytes(".sweep.v1.PackedObservations.cells")
