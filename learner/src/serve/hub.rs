@@ -42,9 +42,14 @@ impl DropReason {
 /// all of them, so that made-up ids cannot grow the books (real ids start
 /// at 1).
 pub const UNREGISTERED: u32 = 0;
-/// Registrations a run takes; actors restart with new ids, but not this
-/// many times.
+/// Accounts a run holds. Actors restart and reconnect with new ids: when the
+/// books are full, the accounts of actors long gone are folded into one,
+/// [`RETIRED`]; only this many actors at once are refused.
 pub const MAX_ACTORS: usize = 1 << 16;
+/// The account that the counts of retired actors are added to.
+pub const RETIRED: u32 = u32::MAX;
+/// An actor that never sent a batch is taken for gone after this long.
+const SILENT_FOR: std::time::Duration = std::time::Duration::from_secs(60);
 /// The longest `actor_name` a registration may give, in bytes.
 pub const MAX_NAME: usize = 256;
 
@@ -53,7 +58,7 @@ pub const MAX_NAME: usize = 256;
 pub enum RegisterError {
     #[error("actor_name: {0} bytes, at most {MAX_NAME}")]
     NameTooLong(usize),
-    #[error("this run has taken {MAX_ACTORS} registrations, as many as it takes")]
+    #[error("this run has {MAX_ACTORS} actors at once, as many as it takes")]
     Full,
     #[error("the operating system gave no random bytes for a session key")]
     NoRandomness,
@@ -126,12 +131,64 @@ pub struct Account {
     /// The sequence number expected next, to notice lost batches.
     pub next_seq: u64,
     pub lost_batches: u64,
+    /// When it registered (none for the books' own accounts).
+    pub registered_at: Option<std::time::Instant>,
 }
 
 impl Account {
     pub fn dropped_total(&self) -> u64 {
         self.dropped.values().sum()
     }
+
+    /// Whether the actor is gone for good: no stream open and none to come
+    /// (its session ended, or it never sent a batch in [`SILENT_FOR`]).
+    fn gone(&self) -> bool {
+        let silent = self.received == 0
+            && self
+                .registered_at
+                .is_some_and(|at| at.elapsed() >= SILENT_FOR);
+        self.registered && !self.connected && self.streams == 0 && (self.received > 0 || silent)
+    }
+
+    /// Adds `other`'s counts to this account's.
+    fn absorb(&mut self, other: &Account) {
+        self.received += other.received;
+        self.inserted += other.inserted;
+        for (reason, n) in &other.dropped {
+            *self.dropped.entry(*reason).or_default() += n;
+        }
+        self.staleness_sum += other.staleness_sum;
+        self.staleness_max = self.staleness_max.max(other.staleness_max);
+        self.episodes += other.episodes;
+        self.lost_batches += other.lost_batches;
+    }
+}
+
+/// Folds the accounts of gone actors, a quarter of the books at most and
+/// the oldest first, into [`RETIRED`]; returns how many.
+fn retire(accounts: &mut BTreeMap<u32, Account>) -> usize {
+    let gone: Vec<u32> = accounts
+        .iter()
+        .filter(|&(&id, a)| id != RETIRED && a.gone())
+        .map(|(&id, _)| id)
+        .take(MAX_ACTORS / 4)
+        .collect();
+    if gone.is_empty() {
+        return 0;
+    }
+    let mut retired = accounts.remove(&RETIRED).unwrap_or_else(|| Account {
+        name: "(retired actors)".into(),
+        transport: "retired",
+        ended: true,
+        ..Account::default()
+    });
+    for id in &gone {
+        if let Some(a) = accounts.remove(id) {
+            retired.absorb(&a);
+        }
+    }
+    accounts.insert(RETIRED, retired);
+    gone.len()
 }
 
 /// Transitions on their way to the replay buffer.
@@ -244,7 +301,7 @@ impl Hub {
         }
         let key = SessionKey::new()?;
         let mut accounts = self.accounts();
-        if accounts.len() >= MAX_ACTORS {
+        if accounts.len() >= MAX_ACTORS && retire(&mut accounts) == 0 {
             return Err(RegisterError::Full);
         }
         let id = self.next_actor.fetch_add(1, Ordering::SeqCst);
@@ -255,6 +312,7 @@ impl Hub {
                 registered: true,
                 name: name.into(),
                 transport,
+                registered_at: Some(std::time::Instant::now()),
                 ..Account::default()
             },
         );
@@ -633,6 +691,32 @@ mod tests {
             hub.register("one more", "grpc").map(|s| s.actor_id),
             Err(RegisterError::Full)
         );
+    }
+
+    #[test]
+    fn full_books_retire_the_accounts_of_actors_gone() {
+        let hub = hub();
+        let gone = hub.register("gone", "grpc").unwrap().actor_id;
+        received(&hub, gone, 0, 5).unwrap();
+        hub.stream_opened(gone);
+        hub.stream_closed(gone);
+        let live = hub.register("live", "grpc").unwrap().actor_id;
+        received(&hub, live, 0, 3).unwrap();
+        hub.stream_opened(live);
+        for _ in hub.snapshot().len()..MAX_ACTORS {
+            hub.register("new", "grpc").unwrap();
+        }
+        // Full: the gone actor's account is folded into the retired one,
+        // counts and all; the live one and those just registered stay.
+        let next = hub.register("one more", "grpc").unwrap().actor_id;
+        let books = hub.snapshot();
+        assert!(!books.contains_key(&gone));
+        assert!(books.contains_key(&live) && books.contains_key(&next));
+        assert_eq!(books[&RETIRED].received, 5);
+        assert_eq!(books.values().map(|a| a.received).sum::<u64>(), 8);
+        // What the gone actor still sends is a stranger's.
+        assert_eq!(received(&hub, gone, 1, 1), Err(DropReason::UnknownActor));
+        assert_eq!(hub.snapshot()[&RETIRED].received, 5);
     }
 
     #[test]
