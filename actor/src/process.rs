@@ -64,8 +64,10 @@ pub struct ActorArgs {
     pub exit_with_stdin: bool,
 }
 
-/// Sets `stop` on SIGINT/SIGTERM and, if asked, when stdin closes.
+/// Sets `stop` on SIGINT/SIGTERM and, if asked, when stdin closes; names
+/// the process first, so that the threads it starts take the name.
 pub fn stop_signals(args: &ActorArgs) -> Arc<AtomicBool> {
+    name_from_arg0();
     let stop = Arc::new(AtomicBool::new(false));
     let s = stop.clone();
     if let Err(e) = crate::signals::on_signals(s) {
@@ -157,7 +159,6 @@ fn name_from_arg0() {
 /// Runs the actor until the run is over or `stop` is set; reconnects when
 /// the learner goes away, and gives up after `--retry-for` without one.
 pub fn run(args: &ActorArgs, stop: &Arc<AtomicBool>) -> Result<(), ActorError> {
-    name_from_arg0();
     args.credentials.apply()?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)

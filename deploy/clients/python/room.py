@@ -149,4 +149,5 @@ class Robot:
 
     @property
     def coverage_percent(self):
-        return 100.0 * len(self.visited) / self.room.free_cells
+        # As the server computes it, to the bit.
+        return 100.0 * (len(self.visited) / self.room.free_cells)

@@ -58,6 +58,8 @@ def token_metadata(token_file=None):
                 token = next((l.strip() for l in f if l.strip()), None)
         except (OSError, UnicodeDecodeError) as e:
             sys.exit(f"error: {token_file}: {getattr(e, 'strerror', None) or e}")
+        if token is None:
+            sys.exit(f"error: {token_file}: the token file is empty")
     else:
         token = os.environ.get("SWEEP_TOKEN", "").strip() or None
     return [("authorization", f"Bearer {token}")] if token else []

@@ -121,7 +121,7 @@ def main():
         print(f"steps       {robot.steps} ({'complete' if robot.complete else 'not complete'}, "
               f"{result['end_reason']})")
         print(f"weights     version {end.weights_version}")
-        print(f"server      {'agrees' if server == mine else f'DISAGREES: steps, cells, collisions = {server}'}")
+        print(f"server      {'agrees' if server == mine else f'DISAGREES: steps, cells, collisions, complete, coverage = {server}'}")
     if server != mine:
         sys.exit(2)
 

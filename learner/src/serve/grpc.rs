@@ -353,7 +353,11 @@ impl Learner for LearnerService {
         let (have, control_only) = (r.have_version, r.control_only);
         let mut stopping = self.stopping.clone();
         let (hub, actor_id) = (self.hub.clone(), r.actor_id);
+        hub.weights_stream_opened(actor_id);
+        // Counted closed however the stream ends (or is dropped).
+        let open = WeightsStreamOpen(hub.clone(), actor_id);
         let stream = async_stream(move |tx| async move {
+            let _open = open;
             let mut first = true;
             loop {
                 let p = rx.borrow_and_update().clone();
@@ -401,6 +405,15 @@ impl Learner for LearnerService {
         _request: Request<v1::StatsRequest>,
     ) -> Result<Response<v1::StatsResponse>, Status> {
         Ok(Response::new(self.hub.stats()))
+    }
+}
+
+/// An open weights stream of an actor, as its account counts it.
+struct WeightsStreamOpen(Arc<Hub>, u32);
+
+impl Drop for WeightsStreamOpen {
+    fn drop(&mut self) {
+        self.0.weights_stream_closed(self.1);
     }
 }
 

@@ -119,6 +119,9 @@ pub struct Account {
     /// Open gRPC transition streams that have named this actor: it is
     /// disconnected when the last of them ends, not the first.
     pub streams: u32,
+    /// Open weights streams of its session (every transport's actor holds
+    /// one for as long as it lives).
+    pub weights_streams: u32,
     /// Its shared-memory session has ended (its last record came, or its
     /// control stream died): records still queued do not bring it back.
     pub ended: bool,
@@ -140,14 +143,19 @@ impl Account {
         self.dropped.values().sum()
     }
 
-    /// Whether the actor is gone for good: no stream open and none to come
-    /// (its session ended, or it never sent a batch in [`SILENT_FOR`]).
+    /// Whether the actor is gone for good: no stream of its open, and
+    /// either it sent batches, or it never opened a stream in [`SILENT_FOR`]
+    /// (a registration whose reply was lost).
     fn gone(&self) -> bool {
         let silent = self.received == 0
             && self
                 .registered_at
                 .is_some_and(|at| at.elapsed() >= SILENT_FOR);
-        self.registered && !self.connected && self.streams == 0 && (self.received > 0 || silent)
+        self.registered
+            && !self.connected
+            && self.streams == 0
+            && self.weights_streams == 0
+            && (self.received > 0 || silent)
     }
 
     /// Adds `other`'s counts to this account's.
@@ -265,6 +273,9 @@ pub struct Hub {
     pub info: RunInfo,
     next_actor: AtomicU32,
     accounts: Mutex<BTreeMap<u32, Account>>,
+    /// When retiring last found no one gone: full books are not searched
+    /// again, under the lock every batch takes, for a second.
+    none_gone_at: Mutex<Option<std::time::Instant>>,
     pub ingress: mpsc::Sender<Ingress>,
     pub weights: watch::Sender<Published>,
     progress: Mutex<Progress>,
@@ -281,6 +292,7 @@ impl Hub {
             info,
             next_actor: AtomicU32::new(1),
             accounts: Mutex::new(BTreeMap::new()),
+            none_gone_at: Mutex::new(None),
             ingress: tx,
             weights,
             progress: Mutex::new(Progress::default()),
@@ -301,10 +313,23 @@ impl Hub {
         }
         let key = SessionKey::new()?;
         let mut accounts = self.accounts();
-        if accounts.len() >= MAX_ACTORS && retire(&mut accounts) == 0 {
-            return Err(RegisterError::Full);
+        if accounts.len() >= MAX_ACTORS {
+            let mut none_gone = self.none_gone_at.lock().unwrap_or_else(|e| e.into_inner());
+            if none_gone.is_some_and(|at| at.elapsed() < std::time::Duration::from_secs(1)) {
+                return Err(RegisterError::Full);
+            }
+            if retire(&mut accounts) == 0 {
+                *none_gone = Some(std::time::Instant::now());
+                return Err(RegisterError::Full);
+            }
         }
-        let id = self.next_actor.fetch_add(1, Ordering::SeqCst);
+        // Ids are never given twice, and never the books' own (0, RETIRED).
+        let id = self
+            .next_actor
+            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| {
+                (n < RETIRED - 1).then_some(n + 1)
+            })
+            .map_err(|_| RegisterError::Full)?;
         accounts.insert(
             id,
             Account {
@@ -328,10 +353,17 @@ impl Hub {
         }
     }
 
-    /// The account `actor_id`'s batches go to.
-    fn key(accounts: &BTreeMap<u32, Account>, actor_id: u32) -> u32 {
+    /// The account `actor_id`'s batches go to: its own, or for an actor
+    /// retired since its batch was received, the retired actors'.
+    fn key(&self, accounts: &BTreeMap<u32, Account>, actor_id: u32) -> u32 {
         if accounts.get(&actor_id).is_some_and(|a| a.registered) {
             actor_id
+        } else if actor_id != UNREGISTERED
+            && actor_id < self.next_actor.load(Ordering::SeqCst)
+            && !accounts.contains_key(&actor_id)
+            && accounts.contains_key(&RETIRED)
+        {
+            RETIRED
         } else {
             UNREGISTERED
         }
@@ -404,7 +436,7 @@ impl Hub {
             return;
         }
         let mut accounts = self.accounts();
-        let key = Self::key(&accounts, actor_id);
+        let key = self.key(&accounts, actor_id);
         let a = accounts.entry(key).or_default();
         *a.dropped.entry(reason).or_default() += n;
     }
@@ -420,7 +452,7 @@ impl Hub {
         learner_version: u64,
     ) {
         let mut accounts = self.accounts();
-        let key = Self::key(&accounts, actor_id);
+        let key = self.key(&accounts, actor_id);
         let a = accounts.entry(key).or_default();
         let stale = learner_version.saturating_sub(version);
         a.inserted += n;
@@ -456,6 +488,18 @@ impl Hub {
             if a.streams == 0 {
                 a.connected = false;
             }
+        });
+    }
+
+    /// An actor's weights stream has opened (its session lives while it does).
+    pub fn weights_stream_opened(&self, actor_id: u32) {
+        self.update_registered(actor_id, |a| a.weights_streams += 1);
+    }
+
+    /// A stream [`Hub::weights_stream_opened`] counted has ended.
+    pub fn weights_stream_closed(&self, actor_id: u32) {
+        self.update_registered(actor_id, |a| {
+            a.weights_streams = a.weights_streams.saturating_sub(1);
         });
     }
 
@@ -703,6 +747,13 @@ mod tests {
         let live = hub.register("live", "grpc").unwrap().actor_id;
         received(&hub, live, 0, 3).unwrap();
         hub.stream_opened(live);
+        // Between its transition streams, but its session (its weights
+        // stream) lives.
+        let between = hub.register("between", "grpc").unwrap().actor_id;
+        received(&hub, between, 0, 2).unwrap();
+        hub.weights_stream_opened(between);
+        hub.stream_opened(between);
+        hub.stream_closed(between);
         for _ in hub.snapshot().len()..MAX_ACTORS {
             hub.register("new", "grpc").unwrap();
         }
@@ -711,9 +762,15 @@ mod tests {
         let next = hub.register("one more", "grpc").unwrap().actor_id;
         let books = hub.snapshot();
         assert!(!books.contains_key(&gone));
-        assert!(books.contains_key(&live) && books.contains_key(&next));
+        for id in [live, between, next] {
+            assert!(books.contains_key(&id), "{id}");
+        }
         assert_eq!(books[&RETIRED].received, 5);
-        assert_eq!(books.values().map(|a| a.received).sum::<u64>(), 8);
+        assert_eq!(books.values().map(|a| a.received).sum::<u64>(), 10);
+        // Its batches received before and inserted after go to the same
+        // account.
+        hub.inserted(gone, 5, 1, 0, 0);
+        assert_eq!(hub.snapshot()[&RETIRED].inserted, 5);
         // What the gone actor still sends is a stranger's.
         assert_eq!(received(&hub, gone, 1, 1), Err(DropReason::UnknownActor));
         assert_eq!(hub.snapshot()[&RETIRED].received, 5);

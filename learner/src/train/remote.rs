@@ -19,11 +19,11 @@ pub struct Remote {
     pub security: crate::serve::security::Security,
 }
 
-/// Transitions per gRPC message: large enough to amortise the per-message
-/// cost, small enough to keep the actors' policy fresh.
 /// How often metrics.jsonl gets the actors' accounts while a run goes on
 /// (and once at its end).
 const ACCOUNTING_EVERY: Duration = Duration::from_secs(10);
+/// Transitions per gRPC message: large enough to amortise the per-message
+/// cost, small enough to keep the actors' policy fresh.
 const GRPC_BATCH: u32 = 256;
 
 /// How long actors get to finish after the run is over.
