@@ -48,6 +48,10 @@ pub const UNREGISTERED: u32 = 0;
 pub const MAX_ACTORS: usize = 1 << 16;
 /// The account that the counts of retired actors are added to.
 pub const RETIRED: u32 = u32::MAX;
+/// Accounts past which those of actors gone are folded into [`RETIRED`] as
+/// the learner writes its accounting: each line holds every account, and a
+/// run whose actors restart often would write ever longer ones.
+pub const TIDY_ABOVE: usize = 1024;
 /// An actor that never sent a batch is taken for gone after this long.
 const SILENT_FOR: std::time::Duration = std::time::Duration::from_secs(60);
 /// The longest `actor_name` a registration may give, in bytes.
@@ -342,6 +346,15 @@ impl Hub {
             },
         );
         Ok(Session { actor_id: id, key })
+    }
+
+    /// Folds the accounts of actors gone into [`RETIRED`] once the books
+    /// hold more than [`TIDY_ABOVE`].
+    pub fn tidy(&self) {
+        let mut accounts = self.accounts();
+        if accounts.len() > TIDY_ABOVE {
+            retire(&mut accounts);
+        }
     }
 
     /// Whether `key` proves the registration of `actor_id`.
@@ -774,6 +787,33 @@ mod tests {
         // What the gone actor still sends is a stranger's.
         assert_eq!(received(&hub, gone, 1, 1), Err(DropReason::UnknownActor));
         assert_eq!(hub.snapshot()[&RETIRED].received, 5);
+    }
+
+    #[test]
+    fn tidying_folds_gone_accounts_only_past_its_threshold() {
+        let hub = hub();
+        let gone = |hub: &Hub| {
+            let id = hub.register("gone", "grpc").unwrap().actor_id;
+            received(hub, id, 0, 1).unwrap();
+            hub.stream_opened(id);
+            hub.stream_closed(id);
+            id
+        };
+        let first = gone(&hub);
+        hub.tidy();
+        assert!(
+            hub.snapshot().contains_key(&first),
+            "small books stay as they are"
+        );
+        for _ in hub.snapshot().len()..TIDY_ABOVE {
+            hub.register("new", "grpc").unwrap();
+        }
+        let second = gone(&hub);
+        hub.tidy();
+        let books = hub.snapshot();
+        assert!(!books.contains_key(&first) && !books.contains_key(&second));
+        assert_eq!(books[&RETIRED].received, 2);
+        assert_eq!(books.len(), TIDY_ABOVE);
     }
 
     #[test]

@@ -285,6 +285,7 @@ fn progress(run: &Run) -> Progress {
 }
 
 fn write_accounting(run: &mut Run, hub: &Hub) -> anyhow::Result<()> {
+    hub.tidy();
     let line = crate::serve::hub::accounting_json(&hub.stats());
     run.log(&line)?;
     Ok(())
