@@ -290,64 +290,39 @@ pub fn run(args: &PlotArgs) -> anyhow::Result<()> {
 mod tests {
     use super::*;
 
+    /// A chart of the points `xs`, `ys`.
+    fn drawn(xs: Vec<f64>, ys: Vec<f64>) -> String {
+        chart("t", "x", "y", &Series { xs, ys })
+    }
+
+    /// The last point of a chart's line, as drawn.
+    fn last_point(svg: &str) -> &str {
+        let points = svg.split("points=\"").nth(1).unwrap();
+        points
+            .split('"')
+            .next()
+            .unwrap()
+            .rsplit(' ')
+            .next()
+            .unwrap()
+    }
+
     #[test]
     fn running_mean_is_over_the_last_window() {
         assert_eq!(
             running_mean(&[1.0, 3.0, 5.0, 7.0], 2),
             vec![1.0, 2.0, 4.0, 6.0]
         );
-        let svg = chart(
-            "t",
-            "x",
-            "y",
-            &Series {
-                xs: vec![0.0, 1.0],
-                ys: vec![1.0, 2.0],
-            },
-        );
+        let svg = drawn(vec![0.0, 1.0], vec![1.0, 2.0]);
         assert!(svg.contains("<polyline") && svg.ends_with("</svg>\n"));
         // A long run is thinned, but its last point is drawn; a run of one
         // point gets a mark.
-        let n = 10_001;
-        let long = Series {
-            xs: (0..n).map(f64::from).collect(),
-            ys: (0..n).map(f64::from).collect(),
-        };
-        let svg = chart("t", "x", "y", &long);
-        let points = svg
-            .split("points=\"")
-            .nth(1)
-            .unwrap()
-            .split('"')
-            .next()
-            .unwrap();
-        let last = chart(
-            "t",
-            "x",
-            "y",
-            &Series {
-                xs: vec![0.0, 10_000.0],
-                ys: vec![0.0, 10_000.0],
-            },
-        );
-        let end = last
-            .split("points=\"")
-            .nth(1)
-            .unwrap()
-            .split('"')
-            .next()
-            .unwrap();
-        assert_eq!(points.split(' ').next_back(), end.split(' ').next_back());
-        assert!(!svg.contains("<circle"));
-        let one = chart(
-            "t",
-            "x",
-            "y",
-            &Series {
-                xs: vec![3.0],
-                ys: vec![0.5],
-            },
-        );
+        let all: Vec<f64> = (0..10_001).map(f64::from).collect();
+        let long = drawn(all.clone(), all);
+        let ends = drawn(vec![0.0, 10_000.0], vec![0.0, 10_000.0]);
+        assert_eq!(last_point(&long), last_point(&ends));
+        assert!(!long.contains("<circle"));
+        let one = drawn(vec![3.0], vec![0.5]);
         assert!(one.contains("<circle"), "{one}");
     }
 
