@@ -592,7 +592,7 @@ mod tests {
             .unwrap();
         let r = proto::v1::RegisterResponse {
             actor_id: 1,
-            shm_prefix: prefix,
+            shm_prefix: prefix.clone(),
             shm_root: root.clone(),
             session_key: 7,
             ..Default::default()
@@ -620,6 +620,16 @@ mod tests {
         assert!(waited >= RUN_OVER_WAIT, "gave up after {waited:?}");
         drop((sink, _reader, services, learner));
         let _ = std::fs::remove_dir_all(root.trim_end_matches('/'));
+        // What iceoryx2 leaves in /dev/shm of a run (its management file).
+        for e in std::fs::read_dir("/dev/shm")
+            .into_iter()
+            .flatten()
+            .flatten()
+        {
+            if e.file_name().to_string_lossy().starts_with(&prefix) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
     }
 
     #[test]
