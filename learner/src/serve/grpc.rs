@@ -387,6 +387,14 @@ impl Learner for LearnerService {
                             return;
                         }
                     }
+                    // The client went away: seen now, not at the next
+                    // publication (which may be long in coming).
+                    () = tx.closed() => {
+                        if control_only {
+                            hub.session_ended(actor_id);
+                        }
+                        return;
+                    }
                     () = super::stopped(&mut stopping) => {
                         // The actor reconnects, to a resumed run if one comes.
                         let _ = tx

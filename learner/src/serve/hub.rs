@@ -52,7 +52,9 @@ pub const RETIRED: u32 = u32::MAX;
 /// the learner writes its accounting: each line holds every account, and a
 /// run whose actors restart often would write ever longer ones.
 pub const TIDY_ABOVE: usize = 1024;
-/// An actor that never sent a batch is taken for gone after this long.
+/// How long an actor with nothing open must have been quiet to be taken for
+/// gone: its records can still wait in the shared-memory queue a while
+/// after it left, and a registration whose reply was lost opens nothing.
 const SILENT_FOR: std::time::Duration = std::time::Duration::from_secs(60);
 /// The longest `actor_name` a registration may give, in bytes.
 pub const MAX_NAME: usize = 256;
@@ -138,8 +140,10 @@ pub struct Account {
     /// The sequence number expected next, to notice lost batches.
     pub next_seq: u64,
     pub lost_batches: u64,
-    /// When it registered (none for the books' own accounts).
+    /// When it registered, and when it was last heard from (a batch, a
+    /// stream that ended); none for the books' own accounts.
     pub registered_at: Option<std::time::Instant>,
+    pub last_seen: Option<std::time::Instant>,
 }
 
 impl Account {
@@ -147,19 +151,18 @@ impl Account {
         self.dropped.values().sum()
     }
 
-    /// Whether the actor is gone for good: no stream of its open, and
-    /// either it sent batches, or it never opened a stream in [`SILENT_FOR`]
-    /// (a registration whose reply was lost).
+    /// Whether the actor is gone for good: no stream of its session open,
+    /// and nothing heard from it for [`SILENT_FOR`].
     fn gone(&self) -> bool {
-        let silent = self.received == 0
-            && self
-                .registered_at
-                .is_some_and(|at| at.elapsed() >= SILENT_FOR);
+        let quiet = self
+            .last_seen
+            .or(self.registered_at)
+            .is_some_and(|at| at.elapsed() >= SILENT_FOR);
         self.registered
             && !self.connected
             && self.streams == 0
             && self.weights_streams == 0
-            && (self.received > 0 || silent)
+            && quiet
     }
 
     /// Adds `other`'s counts to this account's.
@@ -426,6 +429,7 @@ impl Hub {
         if !a.registered {
             return Err(DropReason::UnknownActor);
         }
+        a.last_seen = Some(std::time::Instant::now());
         // No actor sends that many batches, and nothing could follow it:
         // a resend would look new.
         if seq == u64::MAX {
@@ -486,6 +490,7 @@ impl Hub {
         self.update_registered(actor_id, |a| {
             a.connected = false;
             a.ended = true;
+            a.last_seen = Some(std::time::Instant::now());
         });
     }
 
@@ -501,6 +506,7 @@ impl Hub {
             if a.streams == 0 {
                 a.connected = false;
             }
+            a.last_seen = Some(std::time::Instant::now());
         });
     }
 
@@ -513,6 +519,7 @@ impl Hub {
     pub fn weights_stream_closed(&self, actor_id: u32) {
         self.update_registered(actor_id, |a| {
             a.weights_streams = a.weights_streams.saturating_sub(1);
+            a.last_seen = Some(std::time::Instant::now());
         });
     }
 
@@ -614,6 +621,18 @@ mod tests {
     use super::*;
 
     /// What the transports do with a batch of `id`, shown with its key.
+    /// Moves `id`'s clock back by `by`, as if that much time had passed.
+    fn age(hub: &Hub, id: u32, by: std::time::Duration) {
+        let mut books = hub.accounts();
+        let a = books.get_mut(&id).unwrap();
+        for t in [&mut a.registered_at, &mut a.last_seen]
+            .into_iter()
+            .flatten()
+        {
+            *t = t.checked_sub(by).unwrap();
+        }
+    }
+
     fn received(hub: &Hub, id: u32, seq: u64, n: u64) -> Result<(), DropReason> {
         let key = hub.snapshot().get(&id).map_or(0, |a| a.session_key.0);
         hub.received(id, key, seq, n).1
@@ -767,6 +786,14 @@ mod tests {
         hub.weights_stream_opened(between);
         hub.stream_opened(between);
         hub.stream_closed(between);
+        // Left a moment ago: its last records may still be queued.
+        let just_left = hub.register("just left", "shm").unwrap().actor_id;
+        received(&hub, just_left, 0, 1).unwrap();
+        hub.session_ended(just_left);
+        let minute = SILENT_FOR + std::time::Duration::from_secs(1);
+        for id in [gone, live, between] {
+            age(&hub, id, minute);
+        }
         for _ in hub.snapshot().len()..MAX_ACTORS {
             hub.register("new", "grpc").unwrap();
         }
@@ -775,11 +802,11 @@ mod tests {
         let next = hub.register("one more", "grpc").unwrap().actor_id;
         let books = hub.snapshot();
         assert!(!books.contains_key(&gone));
-        for id in [live, between, next] {
+        for id in [live, between, just_left, next] {
             assert!(books.contains_key(&id), "{id}");
         }
         assert_eq!(books[&RETIRED].received, 5);
-        assert_eq!(books.values().map(|a| a.received).sum::<u64>(), 10);
+        assert_eq!(books.values().map(|a| a.received).sum::<u64>(), 11);
         // Its batches received before and inserted after go to the same
         // account.
         hub.inserted(gone, 5, 1, 0, 0);
@@ -797,6 +824,7 @@ mod tests {
             received(hub, id, 0, 1).unwrap();
             hub.stream_opened(id);
             hub.stream_closed(id);
+            age(hub, id, SILENT_FOR + std::time::Duration::from_secs(1));
             id
         };
         let first = gone(&hub);
