@@ -218,6 +218,19 @@ pub fn root_for(run_id: &str) -> String {
     format!("/tmp/sweep-iox2-{}/{}/", uid(), clean(run_id))
 }
 
+/// Removes what iceoryx2 left of a run named by `prefix` and `root` (its
+/// files in /dev/shm and the root directory), once nothing of it is open.
+pub fn remove_run_files(prefix: &str, root: &str) {
+    let _ = std::fs::remove_dir_all(root.trim_end_matches('/'));
+    if let Ok(dir) = std::fs::read_dir("/dev/shm") {
+        for e in dir.flatten() {
+            if e.file_name().to_string_lossy().starts_with(prefix) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+}
+
 /// An iceoryx2 configuration under `prefix` and `root`.
 pub fn config(prefix: &str, root: &str) -> Result<Config, ShmError> {
     let mut cfg = Config::default();
@@ -619,17 +632,7 @@ mod tests {
         // It waited for room first: the learner drains what is queued then.
         assert!(waited >= RUN_OVER_WAIT, "gave up after {waited:?}");
         drop((sink, _reader, services, learner));
-        let _ = std::fs::remove_dir_all(root.trim_end_matches('/'));
-        // What iceoryx2 leaves in /dev/shm of a run (its management file).
-        for e in std::fs::read_dir("/dev/shm")
-            .into_iter()
-            .flatten()
-            .flatten()
-        {
-            if e.file_name().to_string_lossy().starts_with(&prefix) {
-                let _ = std::fs::remove_file(e.path());
-            }
-        }
+        remove_run_files(&prefix, &root);
     }
 
     #[test]

@@ -55,7 +55,6 @@ pub struct GrpcSink {
     session_key: u64,
     /// The next message's sequence number.
     seq: u64,
-    bytes: Vec<u8>,
 }
 
 impl GrpcSink {
@@ -81,7 +80,6 @@ impl GrpcSink {
             actor_id,
             session_key,
             seq: 0,
-            bytes: Vec::new(),
         }
     }
 
@@ -129,9 +127,8 @@ pub fn parts<'a>(
 impl Sink for GrpcSink {
     fn send(&mut self, b: &OutBatch<'_>) -> Result<(), SinkError> {
         for (chunk, reports) in messages(b) {
-            let mut bytes = std::mem::take(&mut self.bytes);
-            bytes.clear();
-            bytes.reserve(chunk.len() * PACKED_SIZE);
+            // Moved into the message: a fresh vector each time.
+            let mut bytes = Vec::with_capacity(chunk.len() * PACKED_SIZE);
             for t in chunk {
                 t.pack_into(&mut bytes);
             }

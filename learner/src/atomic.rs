@@ -4,6 +4,17 @@
 use std::io::Write;
 use std::path::Path;
 
+/// Whether `name` is one of the temporaries this module writes (`.NAME.tmpPID`
+/// files, `.NAME.newPID` directories), which a killed process leaves behind.
+pub fn is_temporary(name: &str) -> bool {
+    name.strip_prefix('.').is_some_and(|rest| {
+        [".tmp", ".new"].iter().any(|tag| {
+            rest.rsplit_once(tag)
+                .is_some_and(|(_, pid)| !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()))
+        })
+    })
+}
+
 /// The directory `path` is in and its name: where its temporary twin goes.
 fn beside(path: &Path) -> (&Path, String) {
     let dir = path
@@ -22,7 +33,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
 }
 
 /// As [`write_atomic`], with the contents written by `write` a part at a
-/// time (through a buffer), for a file too large to hold twice.
+/// time, for a file too large to hold twice (the caller sizes its parts).
 pub fn write_atomic_with(
     path: &Path,
     write: impl FnOnce(&mut dyn Write) -> std::io::Result<()>,
@@ -30,11 +41,8 @@ pub fn write_atomic_with(
     let (dir, name) = beside(path);
     let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
     let result = (|| {
-        let mut w = std::io::BufWriter::with_capacity(1 << 20, std::fs::File::create(&tmp)?);
-        write(&mut w)?;
-        let f = w
-            .into_inner()
-            .map_err(std::io::IntoInnerError::into_error)?;
+        let mut f = std::fs::File::create(&tmp)?;
+        write(&mut f)?;
         f.sync_all()?;
         std::fs::rename(&tmp, path)?;
         // The rename itself is durable once the directory is synced.

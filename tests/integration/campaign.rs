@@ -91,11 +91,7 @@ fn an_interrupted_campaign_resumes_to_the_same_results() {
         );
         std::thread::sleep(Duration::from_millis(10));
     }
-    let kill = Command::new("kill")
-        .args(["-INT", &child.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(kill.success());
+    crate::signal(child.id(), "-INT");
     let status = wait(&mut child, Duration::from_secs(60));
     assert_eq!(status.code(), Some(130), "interrupted, and says so");
     assert!(!parts.join("results.csv").exists());
@@ -185,22 +181,15 @@ fn a_second_signal_quits_at_once() {
             .spawn()
             .unwrap(),
     );
-    let signal = |pid: u32, sig: &str| {
-        let sent = Command::new("kill")
-            .args([sig, &pid.to_string()])
-            .status()
-            .unwrap();
-        assert!(sent.success());
-    };
     crate::catches_sigint(suite.id());
-    signal(suite.id(), "-INT");
-    signal(suite.id(), "-TERM");
+    crate::signal(suite.id(), "-INT");
+    crate::signal(suite.id(), "-TERM");
     std::thread::sleep(Duration::from_millis(1500));
     assert!(
         suite.try_wait().unwrap().is_none(),
         "the first signal waits for the figure (of 120 s) to end"
     );
-    signal(suite.id(), "-INT");
+    crate::signal(suite.id(), "-INT");
     let status = wait(&mut suite, Duration::from_secs(20));
     assert_eq!(status.code(), Some(130));
 }

@@ -163,11 +163,7 @@ fn bad_arguments_are_ex_usage_and_a_stopped_eval_prints_nothing() {
         child.try_wait().unwrap().is_none(),
         "finished before the signal"
     );
-    let kill = std::process::Command::new("kill")
-        .args(["-TERM", &child.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(kill.success());
+    crate::signal(child.id(), "-TERM");
     // `wait` fails the test (and kills it) past 30 s.
     let status = wait(&mut child, std::time::Duration::from_secs(30));
     let out = child.wait_with_output().unwrap();

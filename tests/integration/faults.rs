@@ -59,12 +59,7 @@ fn cpu_ticks(pid: u32) -> u64 {
 }
 
 fn kill9(pid: u32) {
-    let ok = Command::new("kill")
-        .args(["-9", &pid.to_string()])
-        .status()
-        .unwrap()
-        .success();
-    assert!(ok, "kill -9 {pid}");
+    crate::signal(pid, "-9");
 }
 
 /// Each account's numbers add up, nothing was malformed or counted twice,
@@ -131,10 +126,7 @@ fn continued(at_kill: &str, run: &Path, at_least: usize) {
         .zip(after.lines())
         .take_while(|(a, b)| a == b)
         .count();
-    let lines: Vec<Value> = after
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let lines = metrics(run);
     let kept_episodes = of_kind(&lines[..kept], "episode").len();
     assert!(
         kept_episodes >= at_least,
@@ -818,15 +810,7 @@ fn stop_with_an_outside_actor(transport: &str) {
     wait_until("training", Duration::from_secs(60), || {
         episodes_logged(&run) >= 5
     });
-    let int = |pid: u32| {
-        assert!(
-            Command::new("kill")
-                .args(["-INT", &pid.to_string()])
-                .status()
-                .unwrap()
-                .success()
-        );
-    };
+    let int = |pid: u32| crate::signal(pid, "-INT");
     int(learner.id());
     let status = wait(&mut learner, Duration::from_secs(30));
     assert!(

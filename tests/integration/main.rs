@@ -117,6 +117,13 @@ pub fn of_kind<'a>(lines: &'a [serde_json::Value], k: &str) -> Vec<&'a serde_jso
 /// kernel picks the port as the server binds it, so no other test can take
 /// it in between, as it could one picked beforehand and bound later.
 pub fn start_server(cmd: &mut Command) -> (Reaped, std::net::SocketAddr) {
+    let (child, addr, _) = start_server_saying(cmd);
+    (child, addr)
+}
+
+/// As [`start_server`], and what the server wrote on stderr before it said
+/// where it listens.
+pub fn start_server_saying(cmd: &mut Command) -> (Reaped, std::net::SocketAddr, String) {
     use std::io::BufRead;
     let mut child = Reaped::new(
         cmd.stderr(Stdio::piped())
@@ -143,7 +150,7 @@ pub fn start_server(cmd: &mut Command) -> (Reaped, std::net::SocketAddr) {
             let Some(t) = &tx else { continue };
             match bound_addr(line) {
                 Some(addr) => {
-                    let _ = t.send(Ok(addr));
+                    let _ = t.send(Ok((addr, before.join("\n"))));
                     tx = None;
                 }
                 None if before.len() < 64 => before.push(line.to_string()),
@@ -155,11 +162,11 @@ pub fn start_server(cmd: &mut Command) -> (Reaped, std::net::SocketAddr) {
         }
     });
     match rx.recv_timeout(Duration::from_secs(60)) {
-        Ok(Ok(mut addr)) => {
+        Ok(Ok((mut addr, said))) => {
             if addr.ip().is_unspecified() {
                 addr.set_ip(std::net::Ipv4Addr::LOCALHOST.into());
             }
-            (child, addr)
+            (child, addr, said)
         }
         Ok(Err(said)) => panic!("the server exited before it listened:\n{said}"),
         Err(_) => panic!("the server did not say where it listens within 60 s"),
@@ -191,6 +198,15 @@ pub fn stable_port() -> u16 {
             return port;
         }
     }
+}
+
+/// Sends `signal` (`-INT`, `-TERM`, `-9`) to process `pid`.
+pub fn signal(pid: u32, signal: &str) {
+    let sent = Command::new("kill")
+        .args([signal, &pid.to_string()])
+        .status()
+        .expect("kill runs");
+    assert!(sent.success(), "kill {signal} {pid}");
 }
 
 /// Waits until process `pid` catches SIGINT (its handler is installed), so

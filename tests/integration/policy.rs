@@ -319,11 +319,7 @@ fn serve_answers_refuses_bad_input_and_reloads() {
         assert_eq!(act(&mut c, o).await.unwrap().weights_version, 42);
     });
     // SIGTERM: a clean exit.
-    let kill = Command::new("kill")
-        .args(["-TERM", &server.child.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(kill.success());
+    crate::signal(server.child.id(), "-TERM");
     assert!(wait(&mut server.child, Duration::from_secs(10)).success());
 }
 
@@ -377,11 +373,7 @@ fn a_watcher_of_health_does_not_hold_a_stopping_server_open() {
         assert_eq!(first.status, ServingStatus::Serving as i32);
         w
     });
-    let kill = Command::new("kill")
-        .args(["-TERM", &server.child.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(kill.success());
+    crate::signal(server.child.id(), "-TERM");
     // The watcher hears that it is stopping, and the stream is cut off after
     // the grace (5 s) rather than holding the process.
     let heard = rt.block_on(async {

@@ -2,12 +2,11 @@
 //! shared token, unless `--insecure`; a missing or wrong token is
 //! UNAUTHENTICATED; actors and learners agree over TLS with a token.
 
-use crate::{Reaped, path_str, start_server, wait};
+use crate::{Reaped, path_str, start_server, start_server_saying, wait};
 use proto::v1;
 use proto::v1::policy_client::PolicyClient;
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 use tonic::Code;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig};
@@ -16,32 +15,6 @@ const TOKEN: &str = "test-token-0123456789abcdef";
 
 fn exe() -> &'static str {
     env!("CARGO_BIN_EXE_sweep-under-test")
-}
-
-/// Waits until the child's stderr has shown every one of `lines`; returns what it read.
-fn stderr_shows(child: &mut Child, lines: &[&str], limit: Duration) -> String {
-    let err = child.stderr.take().expect("stderr is piped");
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(err).lines().map_while(Result::ok) {
-            if tx.send(line).is_err() {
-                return;
-            }
-        }
-    });
-    let start = Instant::now();
-    let mut seen = String::new();
-    while !lines.iter().all(|l| seen.contains(l)) {
-        let left = limit.saturating_sub(start.elapsed());
-        match rx.recv_timeout(left) {
-            Ok(line) => {
-                seen.push_str(&line);
-                seen.push('\n');
-            }
-            Err(_) => panic!("stderr did not show {lines:?} in {limit:?}:\n{seen}"),
-        }
-    }
-    seen
 }
 
 #[test]
@@ -67,7 +40,7 @@ fn a_learner_beyond_loopback_needs_tls_and_a_token_or_insecure() {
 
     // Reaped: killed when the test lets go of it, even if an assertion fails
     // (with no actors it would wait for them for ever).
-    let mut learner = Reaped::new(
+    let (_learner, _, said) = start_server_saying(
         Command::new(exe())
             .args([
                 "learner",
@@ -80,17 +53,12 @@ fn a_learner_beyond_loopback_needs_tls_and_a_token_or_insecure() {
             .args(["--run-dir", path_str(&run)])
             .env_remove("SWEEP_TOKEN")
             .env("RUST_LOG", "warn")
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap(),
+            .stdout(Stdio::null()),
     );
-    let seen = stderr_shows(
-        &mut learner,
-        &["warning: serving", "learner listening on"],
-        Duration::from_secs(30),
+    assert!(
+        said.contains("warning: serving") && said.contains("--insecure"),
+        "{said}"
     );
-    assert!(seen.contains("--insecure"), "{seen}");
 }
 
 /// TLS material from the project's own script (a CA and a server

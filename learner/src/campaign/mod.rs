@@ -318,7 +318,7 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
         .iter()
         .map(|a| read_once(&mut loaded, &a.spec).cloned())
         .collect::<Result<Vec<_>, _>>()?;
-    let points = (campaign.max_steps / campaign.curve_every + 1) as usize;
+    let points = campaign.curve_points();
     journal.check(|c| {
         if !agents.iter().any(|a| a.label == c.agent) {
             return Err(format!(
@@ -405,8 +405,7 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
                 if results.iter().any(Option::is_none) {
                     break 'cells;
                 }
-                let mut curve_sum =
-                    vec![0.0; (campaign.max_steps / campaign.curve_every + 1) as usize];
+                let mut curve_sum = vec![0.0; campaign.curve_points()];
                 let episodes = jobs
                     .iter()
                     .zip(results.into_iter().flatten())

@@ -94,6 +94,14 @@ pub struct Campaign {
     pub train: Option<TrainSpec>,
 }
 
+impl Campaign {
+    /// Points on each coverage-over-time curve: steps 0, curve_every, …
+    /// up to max_steps.
+    pub fn curve_points(&self) -> usize {
+        (self.max_steps / self.curve_every) as usize + 1
+    }
+}
+
 /// Most points on a coverage-over-time curve.
 pub const MAX_CURVE_POINTS: u32 = 100_000;
 
@@ -157,9 +165,9 @@ impl Campaign {
                 shared::env::MAX_STEPS
             )));
         }
-        // Every episode holds its curve, and every journal line a chunk's.
-        // In 64 bits: u32::MAX steps every step would wrap to 0 points.
-        let points = u64::from(c.max_steps / c.curve_every) + 1;
+        // Every episode holds its curve, and every journal line a chunk's
+        // (max_steps is bounded above, so the count cannot wrap).
+        let points = c.curve_points() as u64;
         if points > u64::from(MAX_CURVE_POINTS) {
             return Err(bad(format!(
                 "curve_every: {} gives {points} points over max_steps {}, at most \

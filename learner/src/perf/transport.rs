@@ -86,14 +86,7 @@ pub fn names(tag: &str) -> ShmNames {
 
 /// Removes what iceoryx2 left of `names` (its files in /dev/shm and the root).
 pub fn cleanup(names: &ShmNames) {
-    let _ = std::fs::remove_dir_all(&names.root);
-    if let Ok(dir) = std::fs::read_dir("/dev/shm") {
-        for e in dir.flatten() {
-            if e.file_name().to_string_lossy().starts_with(&names.prefix) {
-                let _ = std::fs::remove_file(e.path());
-            }
-        }
-    }
+    shm::remove_run_files(&names.prefix, &names.root);
 }
 
 /// An actor thread and the learner's end of one transport.

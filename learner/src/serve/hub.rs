@@ -140,9 +140,8 @@ pub struct Account {
     /// The sequence number expected next, to notice lost batches.
     pub next_seq: u64,
     pub lost_batches: u64,
-    /// When it registered, and when it was last heard from (a batch, a
-    /// stream that ended); none for the books' own accounts.
-    pub registered_at: Option<std::time::Instant>,
+    /// When it was last heard from (its registration, a batch, a stream
+    /// that ended); none for the books' own accounts.
     pub last_seen: Option<std::time::Instant>,
 }
 
@@ -153,11 +152,10 @@ impl Account {
 
     /// Whether the actor is gone for good: no stream of its session open,
     /// and nothing heard from it for [`SILENT_FOR`].
-    fn gone(&self) -> bool {
+    fn gone(&self, now: std::time::Instant) -> bool {
         let quiet = self
             .last_seen
-            .or(self.registered_at)
-            .is_some_and(|at| at.elapsed() >= SILENT_FOR);
+            .is_some_and(|at| now.saturating_duration_since(at) >= SILENT_FOR);
         self.registered
             && !self.connected
             && self.streams == 0
@@ -182,9 +180,10 @@ impl Account {
 /// Folds the accounts of gone actors, a quarter of the books at most and
 /// the oldest first, into [`RETIRED`]; returns how many.
 fn retire(accounts: &mut BTreeMap<u32, Account>) -> usize {
+    let now = std::time::Instant::now();
     let gone: Vec<u32> = accounts
         .iter()
-        .filter(|&(&id, a)| id != RETIRED && a.gone())
+        .filter(|&(&id, a)| id != RETIRED && a.gone(now))
         .map(|(&id, _)| id)
         .take(MAX_ACTORS / 4)
         .collect();
@@ -344,7 +343,7 @@ impl Hub {
                 registered: true,
                 name: name.into(),
                 transport,
-                registered_at: Some(std::time::Instant::now()),
+                last_seen: Some(std::time::Instant::now()),
                 ..Account::default()
             },
         );
@@ -372,16 +371,15 @@ impl Hub {
     /// The account `actor_id`'s batches go to: its own, or for an actor
     /// retired since its batch was received, the retired actors'.
     fn key(&self, accounts: &BTreeMap<u32, Account>, actor_id: u32) -> u32 {
-        if accounts.get(&actor_id).is_some_and(|a| a.registered) {
-            actor_id
-        } else if actor_id != UNREGISTERED
-            && actor_id < self.next_actor.load(Ordering::SeqCst)
-            && !accounts.contains_key(&actor_id)
-            && accounts.contains_key(&RETIRED)
-        {
-            RETIRED
-        } else {
-            UNREGISTERED
+        match accounts.get(&actor_id) {
+            Some(a) if a.registered => actor_id,
+            None if actor_id != UNREGISTERED
+                && actor_id < self.next_actor.load(Ordering::SeqCst)
+                && accounts.contains_key(&RETIRED) =>
+            {
+                RETIRED
+            }
+            _ => UNREGISTERED,
         }
     }
 
@@ -620,19 +618,14 @@ pub fn accounting_json(stats: &v1::StatsResponse) -> serde_json::Value {
 mod tests {
     use super::*;
 
-    /// What the transports do with a batch of `id`, shown with its key.
     /// Moves `id`'s clock back by `by`, as if that much time had passed.
     fn age(hub: &Hub, id: u32, by: std::time::Duration) {
         let mut books = hub.accounts();
-        let a = books.get_mut(&id).unwrap();
-        for t in [&mut a.registered_at, &mut a.last_seen]
-            .into_iter()
-            .flatten()
-        {
-            *t = t.checked_sub(by).unwrap();
-        }
+        let seen = books.get_mut(&id).unwrap().last_seen.as_mut().unwrap();
+        *seen = seen.checked_sub(by).unwrap();
     }
 
+    /// What the transports do with a batch of `id`, shown with its key.
     fn received(hub: &Hub, id: u32, seq: u64, n: u64) -> Result<(), DropReason> {
         let key = hub.snapshot().get(&id).map_or(0, |a| a.session_key.0);
         hub.received(id, key, seq, n).1

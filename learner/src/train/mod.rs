@@ -70,15 +70,7 @@ fn remove_stale_temporaries(checkpoints: &Path) {
         return;
     };
     for e in entries.flatten() {
-        let name = e.file_name().to_string_lossy().into_owned();
-        let Some(rest) = name.strip_prefix('.') else {
-            continue;
-        };
-        let temporary = [".tmp", ".new"].iter().any(|tag| {
-            rest.rsplit_once(tag)
-                .is_some_and(|(_, pid)| !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()))
-        });
-        if !temporary {
+        if !crate::atomic::is_temporary(&e.file_name().to_string_lossy()) {
             continue;
         }
         let path = e.path();
@@ -108,10 +100,7 @@ pub fn lock_run_dir(dir: &Path) -> anyhow::Result<std::fs::File> {
         .open(&path)
         .with_context(|| format!("{}: cannot open", path.display()))?;
     match file.try_lock() {
-        Ok(()) => {
-            remove_stale_temporaries(&dir.join("checkpoints"));
-            Ok(file)
-        }
+        Ok(()) => Ok(file),
         Err(std::fs::TryLockError::WouldBlock) => Err(RunBusy {
             dir: dir.display().to_string(),
         }
@@ -685,7 +674,9 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     let stop = crate::signals::stop_flag();
     // A resume of a directory that is not there is refused by name below.
     let _lock = if fresh.is_some() || dir.is_dir() {
-        Some(lock_run_dir(&dir)?)
+        let lock = lock_run_dir(&dir)?;
+        remove_stale_temporaries(&dir.join("checkpoints"));
+        Some(lock)
     } else {
         None
     };
@@ -1123,6 +1114,7 @@ mod run_dir_tests {
             std::fs::write(cp.join(f), "s").unwrap();
         }
         let _lock = lock_run_dir(base.path()).unwrap();
+        remove_stale_temporaries(&cp);
         let mut left: Vec<String> = std::fs::read_dir(&cp)
             .unwrap()
             .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
