@@ -5,7 +5,7 @@
 use crate::replay::Batch;
 use burn::module::{Module, Param};
 use burn::nn::{Linear, LinearConfig};
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::store::ModuleRecord;
 use burn::tensor::activation::relu;
 use burn::tensor::{Bytes, Device, Tensor, TensorData};
@@ -14,8 +14,10 @@ use shared::model::{ACTIONS, Network, ObsLayout, PaperMlp};
 use shared::observation::choose;
 use thiserror::Error;
 
+mod adam;
 mod cnn;
 
+use adam::FusedAdam;
 use cnn::CnnNet;
 
 /// The paper's network as a burn module: 82 → 64 ReLU → 3.
@@ -330,7 +332,7 @@ fn training_device() -> Device {
 }
 
 fn optimizer(config: &DqnConfig) -> ModuleOptimizer {
-    AdamConfig::new().with_epsilon(config.adam_epsilon).init()
+    FusedAdam::init(config.adam_epsilon)
 }
 
 impl Dqn {
