@@ -139,6 +139,8 @@ fn exit_code(err: &anyhow::Error) -> u8 {
                 | K::FileTooLarge
                 | K::WriteZero
                 | K::DirectoryNotEmpty
+                // A run or output directory whose path is a file.
+                | K::AlreadyExists
         )
     };
     if err.chain().any(|c| {
@@ -148,6 +150,26 @@ fn exit_code(err: &anyhow::Error) -> u8 {
         return EXIT_IO;
     }
     1
+}
+
+/// `err` and its causes, joined by ": ", each said once: some errors
+/// (hyper's) repeat their source in their own text, which `{:#}` would print
+/// twice ("tcp connect error: tcp connect error: Connection refused").
+fn chain_text(err: &anyhow::Error) -> String {
+    let mut text = String::new();
+    let mut last = String::new();
+    for cause in err.chain() {
+        let said = cause.to_string();
+        if said.is_empty() || last.contains(&said) {
+            continue;
+        }
+        if !text.is_empty() {
+            text.push_str(": ");
+        }
+        text.push_str(&said);
+        last = said;
+    }
+    text
 }
 
 /// Runs `sweep` with the process's arguments.
@@ -188,8 +210,48 @@ pub fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {
-            eprintln!("error: {err:#}");
+            eprintln!("error: {}", chain_text(&err));
             ExitCode::from(exit_code(&err))
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("tcp connect error")]
+    struct Connect(#[source] std::io::Error);
+
+    /// hyper's way: its own text, then a cause whose text is the same.
+    #[derive(Debug, thiserror::Error)]
+    #[error("tcp connect error")]
+    struct Repeats(#[source] Connect);
+
+    #[test]
+    fn each_cause_is_said_once() {
+        let refused = std::io::Error::new(std::io::ErrorKind::ConnectionRefused, "refused");
+        let err = anyhow::Error::new(Repeats(Connect(refused))).context("cannot reach it");
+        assert_eq!(
+            chain_text(&err),
+            "cannot reach it: tcp connect error: refused"
+        );
+        let plain = anyhow::anyhow!("a: cannot create the run directory").context("train");
+        assert_eq!(
+            chain_text(&plain),
+            "train: a: cannot create the run directory"
+        );
+    }
+
+    #[test]
+    fn a_directory_path_that_is_a_file_is_an_io_error() {
+        let dir = std::env::temp_dir().join(format!("sweep-cli-{}", std::process::id()));
+        std::fs::write(&dir, b"").expect("writes");
+        let err = std::fs::create_dir_all(&dir)
+            .map_err(anyhow::Error::from)
+            .expect_err("a file is in the way");
+        std::fs::remove_file(&dir).expect("removes");
+        assert_eq!(exit_code(&err.context("x: cannot create")), EXIT_IO);
     }
 }

@@ -280,6 +280,23 @@ fn hybrid_actor_processes_take_the_layout_and_reward_from_the_learner() {
     let before = coverage(&run.join("checkpoints/initial"), rooms);
     let after = coverage(&run.join("checkpoints/best"), rooms);
     assert!(after > before + 50.0, "{before:.1} % -> {after:.1} %");
+    // Resuming the finished run says so, starts no actor and changes nothing
+    // (it used to cut the metrics back to its last state and write them again).
+    let files = [
+        "metrics.jsonl",
+        "checkpoints/resume.state",
+        "checkpoints/final/weights.sweepnet",
+    ];
+    let read = |f: &str| std::fs::read(run.join(f)).unwrap();
+    let before: Vec<Vec<u8>> = files.iter().map(|f| read(f)).collect();
+    let out = crate::sweep(&["train", "--resume", "--run-dir", path_str(&run)]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("already finished: 120 episodes"), "{err}");
+    assert!(!err.contains("listening"), "{err}");
+    for (f, was) in files.iter().zip(&before) {
+        assert!(read(f) == *was, "{f} changed");
+    }
 }
 
 #[test]
@@ -443,4 +460,31 @@ fn resume_and_configuration_errors_exit_as_the_readme_says() {
     std::fs::remove_file(run.join("checkpoints/resume.state")).unwrap();
     let err = crate::sweep_fails(&["train", "--resume", "--run-dir", path_str(&run)], 74);
     assert!(err.contains("resume.state"), "{err}");
+    // A run directory whose path is a file: 74, naming it.
+    let file = dir.path().join("a-file");
+    std::fs::write(&file, b"").unwrap();
+    let err = crate::sweep_fails(&["train", "--run-dir", path_str(&file)], 74);
+    assert!(
+        err.contains("a-file: cannot create the run directory"),
+        "{err}"
+    );
+    // A busy port fails before the run is made, so the same command on
+    // another port starts it afresh (it used to need --resume).
+    let busy = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = busy.local_addr().unwrap().to_string();
+    let fresh = dir.path().join("fresh");
+    let err = crate::sweep_fails(
+        &[
+            "train",
+            "--episodes",
+            "1",
+            "--listen",
+            &port,
+            "--run-dir",
+            path_str(&fresh),
+        ],
+        1,
+    );
+    assert!(err.contains(&format!("cannot listen on {port}")), "{err}");
+    assert!(!fresh.exists(), "the run was made");
 }

@@ -61,6 +61,19 @@ pub struct RunBusy {
     pub dir: String,
 }
 
+/// What resuming a run that has trained all its episodes and written its
+/// final checkpoint says, having changed nothing.
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "the run is already finished: {episodes} episodes ({updates} updates); checkpoints in {}",
+    checkpoints.display()
+)]
+pub struct Finished {
+    episodes: u64,
+    updates: u64,
+    checkpoints: PathBuf,
+}
+
 /// Removes what a killed process of this run left half-written in
 /// `checkpoints/` (`.NAME.tmpPID` files, `.NAME.newPID` directories; the
 /// resume state's can be as large as the replay): with the run locked, no
@@ -302,6 +315,19 @@ impl Run {
             return Err(StateError::Mismatch {
                 path: path.display().to_string(),
                 what: format!("its network is {have}, config.toml says {want}"),
+            }
+            .into());
+        }
+        let checkpoints = dir.join("checkpoints");
+        if s.counters.episodes >= config.episodes
+            && checkpoints.join("final").join(WEIGHTS_FILE).exists()
+        {
+            // Going on would start actors for nothing, and cut and write
+            // again the metrics the run wrote after its last state.
+            return Err(Finished {
+                episodes: s.counters.episodes,
+                updates: s.dqn.updates(),
+                checkpoints,
             }
             .into());
         }
@@ -673,12 +699,30 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     // stop the run where it can be resumed, not kill it half-made.
     let stop = crate::signals::stop_flag();
     // A resume of a directory that is not there is refused by name below.
+    let made_dir = !dir.exists();
     let _lock = if fresh.is_some() || dir.is_dir() {
         let lock = lock_run_dir(&dir)?;
         remove_stale_temporaries(&dir.join("checkpoints"));
         Some(lock)
     } else {
         None
+    };
+    // Before the run is made: a busy port leaves no half-made run (a resumed
+    // run's transport is in its files, so it binds later).
+    let bound = match &fresh {
+        Some(c) if !c.deterministic && c.transport != Transport::Thread => {
+            match std::net::TcpListener::bind(&listen) {
+                Ok(l) => Some(l),
+                Err(e) => {
+                    if made_dir {
+                        // Only its lock file is in it.
+                        let _ = std::fs::remove_dir_all(&dir);
+                    }
+                    return Err(e).with_context(|| format!("cannot listen on {listen}"));
+                }
+            }
+        }
+        _ => None,
     };
     let mut run = if let Some(config) = fresh {
         if dir.join(CONFIG_FILE).exists() {
@@ -696,10 +740,17 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         run.save_state()?;
         run
     } else {
-        Run::resume(dir)?
+        match Run::resume(dir) {
+            Err(e) if e.downcast_ref::<Finished>().is_some() => {
+                eprintln!("{e}");
+                return Ok(());
+            }
+            resumed => resumed?,
+        }
     };
     let remote = remote::Remote {
         listen,
+        bound,
         spawn: run.config.actors,
         security,
     };

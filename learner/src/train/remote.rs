@@ -12,11 +12,32 @@ use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
 /// Where the learner listens and how many actors it starts.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct Remote {
     pub listen: String,
+    /// `listen`, already bound (a fresh run binds before it writes anything).
+    pub bound: Option<std::net::TcpListener>,
     pub spawn: usize,
     pub security: crate::serve::security::Security,
+}
+
+impl Remote {
+    /// The listener on `listen`: the one bound before the run was made, or
+    /// a new one.
+    fn listener(&self, rt: &tokio::runtime::Runtime) -> anyhow::Result<tokio::net::TcpListener> {
+        let cannot = || format!("cannot listen on {}", self.listen);
+        match &self.bound {
+            Some(l) => {
+                let l = l.try_clone().with_context(cannot)?;
+                l.set_nonblocking(true).with_context(cannot)?;
+                let _runtime = rt.enter();
+                tokio::net::TcpListener::from_std(l).with_context(cannot)
+            }
+            None => rt
+                .block_on(tokio::net::TcpListener::bind(&self.listen))
+                .with_context(cannot),
+        }
+    }
 }
 
 /// How often metrics.jsonl gets the actors' accounts while a run goes on
@@ -57,9 +78,7 @@ pub(super) fn with_actor_processes(
         .thread_name("learner-io")
         .enable_all()
         .build()?;
-    let listener = rt
-        .block_on(tokio::net::TcpListener::bind(&remote.listen))
-        .with_context(|| format!("cannot listen on {}", remote.listen))?;
+    let listener = remote.listener(&rt)?;
     let addr = listener.local_addr()?;
     let run_id = run.run_id();
     let shm = (run.config.transport == Transport::Shm).then(|| ShmNames {
