@@ -22,10 +22,10 @@ pub enum LinkError {
         code: tonic::Code,
         message: String,
     },
-    #[error("no learner at {addr} after trying for {secs} s: {last}")]
+    #[error("no learner at {addr} after trying for {secs:.1} s: {last}")]
     GaveUp {
         addr: String,
-        secs: u64,
+        secs: f64,
         last: String,
     },
     #[error("the learner sent unusable weights: {0}")]
@@ -139,12 +139,12 @@ pub async fn register(
                     }
                 }
             }
-            Err(e) => format!("{e}: {}", source_chain(&e)),
+            Err(e) => shared::error_text::chain(&e),
         };
         if start.elapsed() >= retry_for || stop() {
             return Err(LinkError::GaveUp {
                 addr: addr.into(),
-                secs: start.elapsed().as_secs(),
+                secs: start.elapsed().as_secs_f64(),
                 last,
             });
         }
@@ -154,7 +154,8 @@ pub async fn register(
         } else {
             tracing::debug!(%addr, %last, ?delay, "learner not reachable, retrying");
         }
-        tokio::time::sleep(delay).await;
+        // Not past the deadline: `--retry-for 2` gives up after 2 s, not 3.
+        tokio::time::sleep(delay.min(retry_for.saturating_sub(start.elapsed()))).await;
         delay = (delay * 2).min(Duration::from_secs(2));
     }
 }
@@ -173,16 +174,6 @@ fn retryable(code: tonic::Code) -> bool {
             | Code::DeadlineExceeded
             | Code::Aborted
     )
-}
-
-fn source_chain(e: &dyn std::error::Error) -> String {
-    let mut out = Vec::new();
-    let mut cur = e.source();
-    while let Some(s) = cur {
-        out.push(s.to_string());
-        cur = s.source();
-    }
-    out.join(": ")
 }
 
 /// The newest policy the learner published, as the rollout loop reads it.

@@ -28,6 +28,8 @@ pub enum AgentSpec {
 pub enum AgentSpecError {
     #[error("{0}; or dqn:PATH for a trained checkpoint")]
     Unknown(String),
+    #[error("dqn: needs a path, e.g. dqn:runs/paper/checkpoints/e3")]
+    NoPath,
     #[error("{path}: cannot read the checkpoint: {reason}")]
     Read { path: String, reason: String },
     // The decode error is in the message, not a `source`: `{:#}` would
@@ -95,6 +97,9 @@ impl AgentSpec {
     /// Parses `NAME` or `dqn:PATH` (a checkpoint directory or its weights file).
     pub fn parse(s: &str) -> Result<AgentSpec, AgentSpecError> {
         if let Some(path) = s.strip_prefix("dqn:") {
+            if path.is_empty() {
+                return Err(AgentSpecError::NoPath);
+            }
             return Self::load_dqn(Path::new(path));
         }
         s.parse()

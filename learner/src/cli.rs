@@ -117,7 +117,7 @@ fn exit_code(err: &anyhow::Error) -> u8 {
             None => {}
         }
         match cause.downcast_ref::<AgentSpecError>() {
-            Some(AgentSpecError::Unknown(_)) => return EXIT_USAGE,
+            Some(AgentSpecError::Unknown(_) | AgentSpecError::NoPath) => return EXIT_USAGE,
             Some(AgentSpecError::Read { .. }) => return EXIT_IO,
             Some(_) => return EXIT_DATA,
             None => {}
@@ -150,26 +150,6 @@ fn exit_code(err: &anyhow::Error) -> u8 {
         return EXIT_IO;
     }
     1
-}
-
-/// `err` and its causes, joined by ": ", each said once: some errors
-/// (hyper's) repeat their source in their own text, which `{:#}` would print
-/// twice ("tcp connect error: tcp connect error: Connection refused").
-fn chain_text(err: &anyhow::Error) -> String {
-    let mut text = String::new();
-    let mut last = String::new();
-    for cause in err.chain() {
-        let said = cause.to_string();
-        if said.is_empty() || last.contains(&said) {
-            continue;
-        }
-        if !text.is_empty() {
-            text.push_str(": ");
-        }
-        text.push_str(&said);
-        last = said;
-    }
-    text
 }
 
 /// Runs `sweep` with the process's arguments.
@@ -210,7 +190,8 @@ pub fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {
-            eprintln!("error: {}", chain_text(&err));
+            // Each cause once: hyper repeats its source in its own text.
+            eprintln!("error: {}", shared::error_text::chain(err.as_ref()));
             ExitCode::from(exit_code(&err))
         }
     }
@@ -219,30 +200,6 @@ pub fn main() -> ExitCode {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[derive(Debug, thiserror::Error)]
-    #[error("tcp connect error")]
-    struct Connect(#[source] std::io::Error);
-
-    /// hyper's way: its own text, then a cause whose text is the same.
-    #[derive(Debug, thiserror::Error)]
-    #[error("tcp connect error")]
-    struct Repeats(#[source] Connect);
-
-    #[test]
-    fn each_cause_is_said_once() {
-        let refused = std::io::Error::new(std::io::ErrorKind::ConnectionRefused, "refused");
-        let err = anyhow::Error::new(Repeats(Connect(refused))).context("cannot reach it");
-        assert_eq!(
-            chain_text(&err),
-            "cannot reach it: tcp connect error: refused"
-        );
-        let plain = anyhow::anyhow!("a: cannot create the run directory").context("train");
-        assert_eq!(
-            chain_text(&plain),
-            "train: a: cannot create the run directory"
-        );
-    }
 
     #[test]
     fn a_directory_path_that_is_a_file_is_an_io_error() {

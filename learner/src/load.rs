@@ -341,6 +341,10 @@ pub fn run(args: &LoadArgs) -> anyhow::Result<()> {
             "{} x {} clients on {} connections, {} s: {} calls, {} errors",
             r.rpc, r.clients, r.connections, r.seconds, r.requests, r.errors
         );
+    }
+    // With no call that succeeded there is no throughput or latency to show
+    // (NaN), only the error below.
+    if !args.json && r.requests > 0 {
         println!(
             "throughput  {:.0} calls/s, {:.0} observations/s",
             r.requests_per_s, r.observations_per_s

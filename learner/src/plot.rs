@@ -152,6 +152,12 @@ fn chart(title: &str, xlabel: &str, ylabel: &str, s: &Series) -> String {
 
 pub fn run(args: &PlotArgs) -> anyhow::Result<()> {
     use std::io::BufRead;
+    if args.window == 0 {
+        return Err(crate::config::ConfigError::Value(
+            "--window: 0 episodes; a running mean needs 1 or more".into(),
+        )
+        .into());
+    }
     let path = args.run_dir.join(METRICS_FILE);
     let cannot = || format!("{}: cannot read the run's metrics", path.display());
     // A line at a time: a long run's file (its accounting lines above all)
@@ -227,12 +233,17 @@ pub fn run(args: &PlotArgs) -> anyhow::Result<()> {
         .clone()
         .unwrap_or_else(|| args.run_dir.join("plots"));
     std::fs::create_dir_all(&out).with_context(|| format!("{}: cannot create", out.display()))?;
-    let w = args.window.max(1);
+    let w = args.window;
+    let of = if w == 1 {
+        "1 episode".to_string()
+    } else {
+        format!("{w} episodes")
+    };
     let figures = [
         (
             "coverage.svg",
             chart(
-                &format!("Coverage, running mean of {w} episodes"),
+                &format!("Coverage, running mean of {of}"),
                 "episode",
                 "coverage %",
                 &Series {
@@ -244,7 +255,7 @@ pub fn run(args: &PlotArgs) -> anyhow::Result<()> {
         (
             "collisions.svg",
             chart(
-                &format!("Collisions, running mean of {w} episodes"),
+                &format!("Collisions, running mean of {of}"),
                 "episode",
                 "collisions",
                 &Series {
@@ -361,5 +372,24 @@ mod tests {
             why.contains("metrics.jsonl:2: not a JSON metrics line"),
             "{why}"
         );
+    }
+
+    #[test]
+    fn a_window_of_no_episodes_is_a_usage_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let e = run(&PlotArgs {
+            run_dir: dir.path().to_path_buf(),
+            out: None,
+            window: 0,
+        })
+        .unwrap_err();
+        assert!(
+            matches!(
+                e.downcast_ref::<crate::config::ConfigError>(),
+                Some(crate::config::ConfigError::Value(_))
+            ),
+            "{e:#}"
+        );
+        assert!(e.to_string().contains("--window: 0"), "{e}");
     }
 }

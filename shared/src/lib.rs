@@ -9,6 +9,7 @@ pub mod coarse;
 pub mod env;
 pub mod episode;
 pub mod epsilon;
+pub mod error_text;
 pub mod furniture;
 pub mod generator;
 pub mod geometry;

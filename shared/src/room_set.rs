@@ -126,9 +126,18 @@ impl RoomSpec {
 }
 
 fn load_path(path: &Path) -> Result<Vec<NamedRoom>, RoomSetError> {
-    let unreadable = |e: std::io::Error| RoomSetError::Path {
-        path: path.display().to_string(),
-        reason: e.to_string(),
+    let unreadable = |e: std::io::Error| {
+        let name = path.display().to_string();
+        // `generatd:5@1` is more likely a mistyped set than a file's name.
+        let hint = if e.kind() == std::io::ErrorKind::NotFound && name.contains(':') {
+            "; nor is it a room set (generated:N@SEED or ood:N@SEED)"
+        } else {
+            ""
+        };
+        RoomSetError::Path {
+            reason: format!("{e}{hint}"),
+            path: name,
+        }
     };
     let meta = std::fs::metadata(path).map_err(unreadable)?;
     let named = |p: &Path| -> Result<NamedRoom, RoomSetError> {
@@ -215,5 +224,25 @@ mod tests {
             err.contains("bad-char.room:2:3: unexpected character"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn a_missing_path_like_a_set_says_what_sets_are() {
+        let err = "generatd:5@1"
+            .parse::<RoomSpec>()
+            .unwrap()
+            .load()
+            .unwrap_err();
+        let text = err.to_string();
+        assert!(
+            text.starts_with("generatd:5@1: ")
+                && text.ends_with("(generated:N@SEED or ood:N@SEED)"),
+            "{text}"
+        );
+        let plain = RoomSpec::Path("no-such-dir".into())
+            .load()
+            .unwrap_err()
+            .to_string();
+        assert!(!plain.contains("room set"), "{plain}");
     }
 }

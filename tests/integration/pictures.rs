@@ -58,4 +58,25 @@ fn render_draws_in_the_terminal_and_refuses_unknown_formats() {
         64,
     );
     assert!(err.contains("--agent: "), "{err}");
+    // `--index` picks a generated room; with a file it used to be ignored.
+    let room = tempfile::NamedTempFile::new().unwrap();
+    std::fs::write(room.path(), sweep_ok(&["room", "--seed", "4"])).unwrap();
+    let err = crate::sweep_fails(
+        &[
+            "render",
+            "--agent",
+            "roomba",
+            "--room",
+            path_str(room.path()),
+            "--index",
+            "3",
+            "--out",
+            "-",
+        ],
+        64,
+    );
+    assert!(err.contains("--index 3"), "{err}");
+    // Neither a room nor a seed: clap names the choice.
+    let err = crate::sweep_fails(&["render", "--agent", "roomba", "--out", "-"], 64);
+    assert!(err.contains("<--room <ROOM>|--seed <SEED>>"), "{err}");
 }

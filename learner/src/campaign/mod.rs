@@ -225,7 +225,16 @@ fn read_once<'a>(
     spec: &str,
 ) -> Result<&'a AgentSpec, crate::agent_spec::AgentSpecError> {
     if !loaded.contains_key(spec) {
-        loaded.insert(spec.to_string(), AgentSpec::parse(spec)?);
+        let parsed = AgentSpec::parse(spec).map_err(|e| match e {
+            // A campaign also takes its own run's checkpoints.
+            crate::agent_spec::AgentSpecError::Unknown(why) => {
+                crate::agent_spec::AgentSpecError::Unknown(format!(
+                    "{why}; or trained:NAME for a checkpoint of this campaign's [train] run"
+                ))
+            }
+            e => e,
+        })?;
+        loaded.insert(spec.to_string(), parsed);
     }
     Ok(&loaded[spec])
 }

@@ -14,18 +14,22 @@ use shared::{Pos, Room, room_file};
 use std::path::PathBuf;
 
 #[derive(Debug, Clone, Args)]
+// One room: a file or a generated one (clap says "one of" when neither is given).
+#[command(group(clap::ArgGroup::new("where").required(true).args(["room", "seed"])))]
 pub struct RenderArgs {
     /// The agent: random, roomba, roomba-wall or frontier.
     #[arg(long)]
     pub agent: String,
     /// A `.room` file to run in.
-    #[arg(long, conflicts_with = "seed", required_unless_present = "seed")]
+    #[arg(long)]
     pub room: Option<PathBuf>,
     /// Or a generated room: room `--index` of `generated:N@SEED`.
     #[arg(long)]
     pub seed: Option<u64>,
-    #[arg(long, default_value_t = 0, requires = "seed")]
-    pub index: u64,
+    /// Which room of `--seed`'s [default: 0].
+    // No default value, so that `--index` with `--room` can be refused.
+    #[arg(long)]
+    pub index: Option<u64>,
     /// Output file: `.svg`, `.png` or `.gif` (animated); `-` draws in the terminal.
     #[arg(long)]
     pub out: String,
@@ -104,6 +108,11 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
             shared::env::MAX_STEPS
         )));
     }
+    if let (Some(index), None) = (args.index, args.seed) {
+        return Err(usage(format!(
+            "--index {index}: picks a room of --seed, and means nothing with --room"
+        )));
+    }
     let path = PathBuf::from(&args.out);
     let ext = path
         .extension()
@@ -118,8 +127,8 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
     let (room, where_) = match (&args.room, args.seed) {
         (Some(path), _) => (room_file::read(path)?, path.display().to_string()),
         (None, Some(seed)) => (
-            generate(seed, args.index).room,
-            format!("generated:{seed}/{}", args.index),
+            generate(seed, args.index.unwrap_or(0)).room,
+            format!("generated:{seed}/{}", args.index.unwrap_or(0)),
         ),
         (None, None) => return Err(usage("give --room FILE or --seed S".into())),
     };
