@@ -154,7 +154,8 @@ pub async fn register(
         } else {
             tracing::debug!(%addr, %last, ?delay, "learner not reachable, retrying");
         }
-        // Not past the deadline: `--retry-for 2` gives up after 2 s, not 3.
+        // No sleep past the deadline (a refused port gave up a second or
+        // two late); a try itself can still take its connect timeout.
         tokio::time::sleep(delay.min(retry_for.saturating_sub(start.elapsed()))).await;
         delay = (delay * 2).min(Duration::from_secs(2));
     }

@@ -297,6 +297,14 @@ fn hybrid_actor_processes_take_the_layout_and_reward_from_the_learner() {
     for (f, was) in files.iter().zip(&before) {
         assert!(read(f) == *was, "{f} changed");
     }
+    // Without `final` (written last, after its validation) it is not
+    // finished: the resume writes it.
+    std::fs::remove_dir_all(run.join("checkpoints/final")).unwrap();
+    let out = crate::sweep(&["train", "--resume", "--run-dir", path_str(&run)]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("trained 120 episodes"), "{err}");
+    assert!(run.join("checkpoints/final/weights.sweepnet").exists());
 }
 
 #[test]
@@ -468,10 +476,23 @@ fn resume_and_configuration_errors_exit_as_the_readme_says() {
         err.contains("a-file: cannot create the run directory"),
         "{err}"
     );
-    // A busy port fails before the run is made, so the same command on
-    // another port starts it afresh (it used to need --resume).
+    // A busy port fails before the run is made (it used to leave a run that
+    // only --resume would take); a run already there is said first.
     let busy = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
     let port = busy.local_addr().unwrap().to_string();
+    let err = crate::sweep_fails(
+        &[
+            "train",
+            "--episodes",
+            "1",
+            "--listen",
+            &port,
+            "--run-dir",
+            path_str(&run),
+        ],
+        64,
+    );
+    assert!(err.contains("already holds a run"), "{err}");
     let fresh = dir.path().join("fresh");
     let err = crate::sweep_fails(
         &[

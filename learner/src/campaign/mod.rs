@@ -220,14 +220,16 @@ fn fingerprint(
 }
 
 /// The agent `spec` names, read once however many agents (ε) share it.
+/// `trains`: the campaign has a `[train]` run, whose checkpoints its agents
+/// may name.
 fn read_once<'a>(
     loaded: &'a mut std::collections::HashMap<String, AgentSpec>,
     spec: &str,
+    trains: bool,
 ) -> Result<&'a AgentSpec, crate::agent_spec::AgentSpecError> {
     if !loaded.contains_key(spec) {
         let parsed = AgentSpec::parse(spec).map_err(|e| match e {
-            // A campaign also takes its own run's checkpoints.
-            crate::agent_spec::AgentSpecError::Unknown(why) => {
+            crate::agent_spec::AgentSpecError::Unknown(why) if trains => {
                 crate::agent_spec::AgentSpecError::Unknown(format!(
                     "{why}; or trained:NAME for a checkpoint of this campaign's [train] run"
                 ))
@@ -267,7 +269,7 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
     check_unique(early.iter().flatten().flatten()).map_err(ConfigError::Value)?;
     let mut loaded = std::collections::HashMap::new();
     for a in early.iter().flatten().flatten() {
-        read_once(&mut loaded, &a.spec)?;
+        read_once(&mut loaded, &a.spec, campaign.train.is_some())?;
     }
     if let Ok(mut entries) = std::fs::read_dir(out)
         && entries.next().is_some()
@@ -325,7 +327,7 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
     check_unique(&agents).map_err(ConfigError::Value)?;
     let specs = agents
         .iter()
-        .map(|a| read_once(&mut loaded, &a.spec).cloned())
+        .map(|a| read_once(&mut loaded, &a.spec, campaign.train.is_some()).cloned())
         .collect::<Result<Vec<_>, _>>()?;
     let points = campaign.curve_points();
     journal.check(|c| {

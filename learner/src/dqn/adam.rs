@@ -53,10 +53,19 @@ impl Optimizer for FusedAdam {
         let (f1, f2) = (1.0 - self.beta_1, 1.0 - self.beta_2);
         let moments = state.map(|s| {
             let m = s.momentum;
-            (floats(m.moment_1), floats(m.moment_2), m.time)
+            let (m_shape, v_shape) = (m.moment_1.shape(), m.moment_2.shape());
+            (
+                floats(m.moment_1),
+                floats(m.moment_2),
+                m.time,
+                m_shape,
+                v_shape,
+            )
         });
         let (m, v, time) = match moments {
-            Some((mut m, mut v, time)) if m.len() == grad.len() && v.len() == grad.len() => {
+            Some((mut m, mut v, time, m_shape, v_shape))
+                if m_shape == shape && v_shape == shape =>
+            {
                 for ((m, v), &g) in m.iter_mut().zip(v.iter_mut()).zip(&grad) {
                     *m = *m * self.beta_1 + g * f1;
                     *v = *v * self.beta_2 + g * g * f2;
@@ -66,7 +75,7 @@ impl Optimizer for FusedAdam {
             // The first step has no moments to decay: burn starts them as
             // g·(1-β), not 0·β + g·(1-β), which differ in the sign of a zero.
             // Moments of another shape (a hand-made state) start again too,
-            // as burn does with a state it cannot load.
+            // where burn's Adam would panic on the shapes or broadcast them.
             _ => (
                 grad.iter().map(|&g| g * f1).collect(),
                 grad.iter().map(|&g| g * g * f2).collect(),
@@ -191,10 +200,11 @@ mod tests {
     #[test]
     fn moments_of_another_shape_start_again() {
         let device = Device::flex().autodiff();
-        // A state whose parameter ids are the layer's but whose shapes are not.
+        // A state whose parameter ids are the layer's but whose shapes are
+        // not: [4, 5] weights, as many values as the layer's [5, 4].
         let mut other = FusedAdam::init(1e-8);
-        let x = Tensor::<2>::from_data(TensorData::new(vec![1f32; 3], [1, 3]), &device);
-        let small = sized(3, 2, &device);
+        let x = Tensor::<2>::from_data(TensorData::new(vec![1f32; 4], [1, 4]), &device);
+        let small = sized(4, 5, &device);
         let loss = small.forward(x).sum().backward();
         let grads = GradientsParams::from_grads(loss, &small);
         other.step(1e-2, small, grads);

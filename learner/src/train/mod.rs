@@ -124,6 +124,17 @@ pub fn lock_run_dir(dir: &Path) -> anyhow::Result<std::fs::File> {
     }
 }
 
+/// Such a network would be refused when loaded: better no checkpoint.
+fn refuse_non_finite(dir: &Path, net: &Network) -> anyhow::Result<()> {
+    match net.first_non_finite() {
+        Some(i) => anyhow::bail!(
+            "{}: not written: parameter {i} of the network is not finite (training diverged)",
+            dir.display()
+        ),
+        None => Ok(()),
+    }
+}
+
 /// Writes a checkpoint directory: the network, its safetensors export, and a
 /// note. Returns the network's encoded weights, as written.
 fn write_checkpoint(
@@ -133,13 +144,7 @@ fn write_checkpoint(
     version: u64,
     note: &serde_json::Value,
 ) -> anyhow::Result<Vec<u8>> {
-    // Such a network would be refused when loaded: better no checkpoint.
-    if let Some(i) = net.first_non_finite() {
-        anyhow::bail!(
-            "{}: not written: parameter {i} of the network is not finite (training diverged)",
-            dir.display()
-        );
-    }
+    refuse_non_finite(dir, net)?;
     let weights = encode(net, layout, version);
     // One whole set: a crash must not pair a new network with an old note.
     write_dir_atomic(
@@ -473,12 +478,21 @@ impl Run {
     /// keeps it as `best` if it beats every earlier one.
     fn checkpoint_validated(&mut self, name: &str) -> anyhow::Result<()> {
         let net = Arc::new(self.dqn.params());
-        self.checkpoint(name, &net)?;
-        if self.config.validation_rooms == 0 {
-            return Ok(());
+        refuse_non_finite(&self.dir.join("checkpoints").join(name), &net)?;
+        // The checkpoint comes last: a run whose `final` is written has also
+        // validated it and updated `best`, which is what `--resume` takes
+        // for finished (a kill during the final validation is resumed).
+        if self.config.validation_rooms > 0 {
+            self.validate(name, &net)?;
         }
+        self.checkpoint(name, &net)
+    }
+
+    /// Scores `net`, checkpoint `name`, on the validation rooms, logs it, and
+    /// writes it as `best` if it scores higher than any before it.
+    fn validate(&mut self, name: &str, net: &Arc<Network>) -> anyhow::Result<()> {
         let threads = crate::eval::default_threads();
-        let score = self.validation.score(&net, self.layout, threads);
+        let score = self.validation.score(net, self.layout, threads);
         let best = self.validation.improves(score);
         let line = json!({
             "kind": "validation",
@@ -506,7 +520,7 @@ impl Run {
             });
             let weights = write_checkpoint(
                 &self.dir.join("checkpoints").join("best"),
-                &net,
+                net,
                 self.layout,
                 self.dqn.updates(),
                 &note,
@@ -707,6 +721,13 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     } else {
         None
     };
+    if fresh.is_some() && dir.join(CONFIG_FILE).exists() {
+        return Err(ConfigError::Value(format!(
+            "{} already holds a run: continue it with --resume, or choose another --run-dir",
+            dir.display()
+        ))
+        .into());
+    }
     // Before the run is made: a busy port leaves no half-made run (a resumed
     // run's transport is in its files, so it binds later).
     let bound = match &fresh {
@@ -725,13 +746,6 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         _ => None,
     };
     let mut run = if let Some(config) = fresh {
-        if dir.join(CONFIG_FILE).exists() {
-            return Err(ConfigError::Value(format!(
-                "{} already holds a run: continue it with --resume, or choose another --run-dir",
-                dir.display()
-            ))
-            .into());
-        }
         let mut run = Run::fresh(config, dir)?;
         // The untrained network, for comparison with what training made of it.
         run.checkpoint_validated("initial")?;
@@ -750,7 +764,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     };
     let remote = remote::Remote {
         listen,
-        bound,
+        bound: std::sync::Mutex::new(bound),
         spawn: run.config.actors,
         security,
     };

@@ -15,8 +15,9 @@ use std::time::{Duration, Instant};
 #[derive(Debug)]
 pub struct Remote {
     pub listen: String,
-    /// `listen`, already bound (a fresh run binds before it writes anything).
-    pub bound: Option<std::net::TcpListener>,
+    /// `listen`, already bound (a fresh run binds before it makes the run);
+    /// taken by the first listener, so that the port closes with its server.
+    pub bound: std::sync::Mutex<Option<std::net::TcpListener>>,
     pub spawn: usize,
     pub security: crate::serve::security::Security,
 }
@@ -26,9 +27,13 @@ impl Remote {
     /// a new one.
     fn listener(&self, rt: &tokio::runtime::Runtime) -> anyhow::Result<tokio::net::TcpListener> {
         let cannot = || format!("cannot listen on {}", self.listen);
-        match &self.bound {
+        let bound = self
+            .bound
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .take();
+        match bound {
             Some(l) => {
-                let l = l.try_clone().with_context(cannot)?;
                 l.set_nonblocking(true).with_context(cannot)?;
                 let _runtime = rt.enter();
                 tokio::net::TcpListener::from_std(l).with_context(cannot)
