@@ -480,32 +480,24 @@ fn resume_and_configuration_errors_exit_as_the_readme_says() {
     // only --resume would take); a run already there is said first.
     let busy = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
     let port = busy.local_addr().unwrap().to_string();
-    let err = crate::sweep_fails(
-        &[
-            "train",
-            "--episodes",
-            "1",
-            "--listen",
-            &port,
-            "--run-dir",
-            path_str(&run),
-        ],
-        64,
-    );
+    let on_busy_port = |dir: &Path, code| {
+        crate::sweep_fails(
+            &[
+                "train",
+                "--episodes",
+                "1",
+                "--listen",
+                &port,
+                "--run-dir",
+                path_str(dir),
+            ],
+            code,
+        )
+    };
+    let err = on_busy_port(&run, 64);
     assert!(err.contains("already holds a run"), "{err}");
     let fresh = dir.path().join("fresh");
-    let err = crate::sweep_fails(
-        &[
-            "train",
-            "--episodes",
-            "1",
-            "--listen",
-            &port,
-            "--run-dir",
-            path_str(&fresh),
-        ],
-        1,
-    );
+    let err = on_busy_port(&fresh, 1);
     assert!(err.contains(&format!("cannot listen on {port}")), "{err}");
     assert!(!fresh.exists(), "the run was made");
 }
