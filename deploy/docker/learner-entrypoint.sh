@@ -29,7 +29,14 @@ if [ -f "$run_dir/config.toml" ]; then
         echo "sweep-learner-entrypoint: $run_dir is in use by another learner" >&2
         exit 75
     fi
-    aside="$run_dir.unresumable-$(date +%Y%m%dT%H%M%S)"
+    # Never into an earlier aside of the same second (mv would nest it).
+    base="$run_dir.unresumable-$(date +%Y%m%dT%H%M%S)"
+    aside=$base
+    k=1
+    while [ -e "$aside" ]; do
+        k=$((k + 1))
+        aside="$base-$k"
+    done
     echo "sweep-learner-entrypoint: $run_dir has no resume state; moving it to $aside" >&2
     mv "$run_dir" "$aside"
 fi

@@ -17,6 +17,11 @@ fi
 url=$1
 n=$2
 shift 2
+# `for k in $(seq ...)` would start none, and say it started them, for "abc".
+if ! [[ $n =~ ^[0-9]+$ ]] || [ "$n" -lt 1 ]; then
+    echo "$0: N must be a whole number of actors, 1 or more, not '$n'" >&2
+    exit 64
+fi
 for a in "$@"; do
     case $a in
     --name | --name=*)

@@ -27,18 +27,33 @@ if [ -d "$run_dir/checkpoints/final" ]; then
     echo "$0: $run_dir is finished; serve its policy with: $sweep serve --checkpoint $run_dir/checkpoints/final" >&2
     exit 0
 fi
+busy() {
+    # A learner still trains it (it holds run.lock).
+    command -v flock >/dev/null && ! flock -n "$run_dir/run.lock" true
+}
 if [ -f "$run_dir/checkpoints/resume.state" ]; then
+    if busy; then
+        echo "$0: $run_dir is in use by another learner" >&2
+        exit 75
+    fi
     [ $# -eq 0 ] || echo "$0: resuming $run_dir with its saved configuration; ignoring: $*" >&2
     exec "$sweep" learner --resume --run-dir "$run_dir" "${tls[@]}"
 fi
 if [ -f "$run_dir/config.toml" ]; then
-    # Not while a learner still trains it (it holds run.lock): moved from
-    # under it, the run would be two.
-    if command -v flock >/dev/null && ! flock -n "$run_dir/run.lock" true; then
+    # Not while a learner still trains it: moved from under it, the run
+    # would be two.
+    if busy; then
         echo "$0: $run_dir is in use by another learner" >&2
         exit 75
     fi
-    aside="$run_dir.unresumable-$(date +%Y%m%dT%H%M%S)"
+    # Never into an earlier aside of the same second (mv would nest it).
+    base="$run_dir.unresumable-$(date +%Y%m%dT%H%M%S)"
+    aside=$base
+    k=1
+    while [ -e "$aside" ]; do
+        k=$((k + 1))
+        aside="$base-$k"
+    done
     echo "$0: $run_dir has no resume state; moving it to $aside" >&2
     mv "$run_dir" "$aside"
 fi
