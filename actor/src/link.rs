@@ -134,7 +134,7 @@ pub async fn register(
                         return Err(LinkError::Refused {
                             addr: addr.into(),
                             code: s.code(),
-                            message: s.message().into(),
+                            message: with_tls_hint(addr, s.message()),
                         });
                     }
                 }
@@ -158,6 +158,16 @@ pub async fn register(
         // two late); a try itself can still take its connect timeout.
         tokio::time::sleep(delay.min(retry_for.saturating_sub(start.elapsed()))).await;
         delay = (delay * 2).min(Duration::from_secs(2));
+    }
+}
+
+/// `message`, with a hint where plain HTTP/2 met a TLS server: hyper only
+/// says "h2 protocol error" when the learner answers with a TLS handshake.
+fn with_tls_hint(addr: &str, message: &str) -> String {
+    if !addr.starts_with("https://") && message.contains("h2 protocol error") {
+        format!("{message} (a learner with TLS takes https://HOST:PORT and --tls-ca)")
+    } else {
+        message.to_string()
     }
 }
 
@@ -323,6 +333,18 @@ mod tests {
     use super::*;
     use shared::model::PaperMlp;
     use shared::model::{ObsLayout, encode};
+
+    #[test]
+    fn plain_http2_against_tls_gets_a_hint() {
+        let h2 = "h2 protocol error: http2 error";
+        assert!(with_tls_hint("http://l:1", h2).ends_with("and --tls-ca)"));
+        assert!(with_tls_hint("l:1", h2).contains("https://HOST:PORT"));
+        assert_eq!(with_tls_hint("https://l:1", h2), h2);
+        assert_eq!(
+            with_tls_hint("http://l:1", "missing token"),
+            "missing token"
+        );
+    }
 
     fn weights(version: u64, epsilon: f64, run_over: bool) -> v1::Weights {
         let net = Network::from(PaperMlp::init(version));
