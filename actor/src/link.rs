@@ -163,7 +163,7 @@ pub async fn register(
 
 /// `message`, with a hint where plain HTTP/2 met a TLS server: hyper only
 /// says "h2 protocol error" when the learner answers with a TLS handshake.
-fn with_tls_hint(addr: &str, message: &str) -> String {
+pub fn with_tls_hint(addr: &str, message: &str) -> String {
     if !addr.starts_with("https://") && message.contains("h2 protocol error") {
         format!("{message} (a learner with TLS takes https://HOST:PORT and --tls-ca)")
     } else {

@@ -108,7 +108,12 @@ pub fn run(args: &StatusArgs) -> anyhow::Result<()> {
                 .stats(actor::credentials::request(v1::StatsRequest {}))
                 .await
                 .map_err(|s| {
-                    anyhow::anyhow!("{}: Stats: {:?}: {}", args.learner, s.code(), s.message())
+                    anyhow::anyhow!(
+                        "{}: Stats: {:?}: {}",
+                        args.learner,
+                        s.code(),
+                        actor::link::with_tls_hint(&args.learner, s.message())
+                    )
                 })?
                 .into_inner();
             if args.json {

@@ -7,6 +7,7 @@
 //! moments are read once and written once, and the update is about 7 %
 //! faster.
 
+use super::values;
 use burn::optim::{AdamState, AdaptiveMomentumState, LearningRate, ModuleOptimizer, Optimizer};
 use burn::tensor::{Device, Tensor, TensorData};
 
@@ -29,12 +30,6 @@ impl FusedAdam {
     }
 }
 
-fn floats<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data()
-        .try_into_vec::<f32>()
-        .expect("the learner's parameters are f32 tensors")
-}
-
 impl Optimizer for FusedAdam {
     // Burn's own state type: checkpoints and resume states keep their format.
     type State<const D: usize> = AdamState<D>;
@@ -48,15 +43,15 @@ impl Optimizer for FusedAdam {
     ) -> (Tensor<D>, Option<Self::State<D>>) {
         let device = tensor.device();
         let shape = tensor.shape();
-        let mut param = floats(tensor);
-        let grad = floats(grad);
+        let mut param = values(tensor);
+        let grad = values(grad);
         let (f1, f2) = (1.0 - self.beta_1, 1.0 - self.beta_2);
         let moments = state.map(|s| {
             let m = s.momentum;
             let (m_shape, v_shape) = (m.moment_1.shape(), m.moment_2.shape());
             (
-                floats(m.moment_1),
-                floats(m.moment_2),
+                values(m.moment_1),
+                values(m.moment_2),
                 m.time,
                 m_shape,
                 v_shape,
@@ -156,9 +151,9 @@ mod tests {
     }
 
     fn bits(layer: &Linear) -> Vec<u32> {
-        let mut values = floats(layer.weight.val());
-        values.extend(floats(layer.bias.as_ref().expect("a bias").val()));
-        values.iter().map(|x| x.to_bits()).collect()
+        let mut all = values(layer.weight.val());
+        all.extend(values(layer.bias.as_ref().expect("a bias").val()));
+        all.iter().map(|x| x.to_bits()).collect()
     }
 
     #[test]

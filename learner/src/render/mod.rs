@@ -27,7 +27,8 @@ pub struct RenderArgs {
     #[arg(long)]
     pub seed: Option<u64>,
     /// Which room of `--seed`'s [default: 0].
-    // No default value, so that `--index` with `--room` can be refused.
+    // No default value, so that `--index` with `--room` can be refused
+    // (clap's `requires = "seed"` lets it through: tried).
     #[arg(long)]
     pub index: Option<u64>,
     /// Output file: `.svg`, `.png` or `.gif` (animated); `-` draws in the terminal.
@@ -124,11 +125,12 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
             args.out
         )));
     }
+    let index = args.index.unwrap_or(0);
     let (room, where_) = match (&args.room, args.seed) {
         (Some(path), _) => (room_file::read(path)?, path.display().to_string()),
         (None, Some(seed)) => (
-            generate(seed, args.index.unwrap_or(0)).room,
-            format!("generated:{seed}/{}", args.index.unwrap_or(0)),
+            generate(seed, index).room,
+            format!("generated:{seed}/{index}"),
         ),
         (None, None) => return Err(usage("give --room FILE or --seed S".into())),
     };

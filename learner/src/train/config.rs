@@ -277,6 +277,12 @@ impl TrainConfig {
             .is_some_and(|p| p.initial == crate::replay::Initial::Actor)
     }
 
+    /// Whether the run's actors are processes (it listens), rather than the
+    /// lock-step loop or one actor thread.
+    pub fn uses_actor_processes(&self) -> bool {
+        !self.deterministic && self.transport != Transport::Thread
+    }
+
     /// The observation layout the run's network takes.
     pub fn layout(&self) -> ObsLayout {
         ObsLayout {

@@ -731,7 +731,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     // Before the run is made: a busy port leaves no half-made run (a resumed
     // run's transport is in its files, so it binds later).
     let bound = match &fresh {
-        Some(c) if !c.deterministic && c.transport != Transport::Thread => {
+        Some(c) if c.uses_actor_processes() => {
             match std::net::TcpListener::bind(&listen) {
                 Ok(l) => Some(l),
                 Err(e) => {
@@ -762,13 +762,13 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
             resumed => resumed?,
         }
     };
-    let remote = remote::Remote {
+    let mut remote = remote::Remote {
         listen,
-        bound: std::sync::Mutex::new(bound),
+        bound,
         spawn: run.config.actors,
         security,
     };
-    let stopped = match train(&mut run, &stop, args.stop_after, &remote) {
+    let stopped = match train(&mut run, &stop, args.stop_after, &mut remote) {
         Ok(stopped) => stopped,
         Err(e) => {
             // Keep what was trained since the last periodic state, where the
@@ -949,15 +949,15 @@ fn train(
     run: &mut Run,
     stop: &AtomicBool,
     stop_after: Option<u64>,
-    remote: &remote::Remote,
+    remote: &mut remote::Remote,
 ) -> anyhow::Result<bool> {
     let mut lp = Loop::new(run);
-    let stopped = if run.config.deterministic {
-        lock_step(run, &mut lp, stop, stop_after)?
-    } else if run.config.transport == Transport::Thread {
-        with_actor_thread(run, &mut lp, stop, stop_after)?
-    } else {
+    let stopped = if run.config.uses_actor_processes() {
         remote::with_actor_processes(run, &mut lp, stop, stop_after, remote)?
+    } else if run.config.deterministic {
+        lock_step(run, &mut lp, stop, stop_after)?
+    } else {
+        with_actor_thread(run, &mut lp, stop, stop_after)?
     };
     if stopped {
         lp.bar.abandon();

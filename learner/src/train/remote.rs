@@ -16,8 +16,8 @@ use std::time::{Duration, Instant};
 pub struct Remote {
     pub listen: String,
     /// `listen`, already bound (a fresh run binds before it makes the run);
-    /// taken by the first listener, so that the port closes with its server.
-    pub bound: std::sync::Mutex<Option<std::net::TcpListener>>,
+    /// taken by the server, so that the port closes with it.
+    pub bound: Option<std::net::TcpListener>,
     pub spawn: usize,
     pub security: crate::serve::security::Security,
 }
@@ -25,14 +25,12 @@ pub struct Remote {
 impl Remote {
     /// The listener on `listen`: the one bound before the run was made, or
     /// a new one.
-    fn listener(&self, rt: &tokio::runtime::Runtime) -> anyhow::Result<tokio::net::TcpListener> {
+    fn listener(
+        &mut self,
+        rt: &tokio::runtime::Runtime,
+    ) -> anyhow::Result<tokio::net::TcpListener> {
         let cannot = || format!("cannot listen on {}", self.listen);
-        let bound = self
-            .bound
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner)
-            .take();
-        match bound {
+        match self.bound.take() {
             Some(l) => {
                 l.set_nonblocking(true).with_context(cannot)?;
                 let _runtime = rt.enter();
@@ -76,7 +74,7 @@ pub(super) fn with_actor_processes(
     lp: &mut Loop,
     stop: &AtomicBool,
     stop_after: Option<u64>,
-    remote: &Remote,
+    remote: &mut Remote,
 ) -> anyhow::Result<bool> {
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
