@@ -46,7 +46,7 @@ pub fn endpoint(addr: &str) -> Result<Endpoint, LinkError> {
     };
     let mut ep = Endpoint::from_shared(uri.clone())
         .map_err(|e| bad(e.to_string()))?
-        .connect_timeout(Duration::from_secs(2))
+        .connect_timeout(CONNECT_TIMEOUT)
         .tcp_nodelay(true)
         .initial_stream_window_size(4 << 20)
         .initial_connection_window_size(8 << 20)
@@ -102,8 +102,47 @@ impl Registration {
     }
 }
 
+/// How long a connection may take to open.
+const CONNECT_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// What the try after a sleep to the deadline has to be answered in.
+const LAST_TRY: Duration = Duration::from_millis(100);
+
+/// Why one try to register failed.
+enum Attempt {
+    /// "Not now": no connection, or one that broke mid-call.
+    Retry(String),
+    /// "Not you": the learner answered and said no.
+    Refused(tonic::Status),
+}
+
+/// One connection and registration.
+async fn attempt(
+    endpoint: &Endpoint,
+    reg: &Registration,
+) -> Result<(LearnerClient<Channel>, v1::RegisterResponse), Attempt> {
+    let channel = endpoint
+        .connect()
+        .await
+        .map_err(|e| Attempt::Retry(shared::error_text::chain(&e)))?;
+    let mut client = LearnerClient::new(channel)
+        .max_decoding_message_size(64 << 20)
+        .max_encoding_message_size(64 << 20);
+    match client
+        .register(crate::credentials::request(reg.request()))
+        .await
+    {
+        Ok(r) => Ok((client, r.into_inner())),
+        // A connection that breaks mid-call (a learner dying as it accepted
+        // us) is not a refusal: retry.
+        Err(s) if retryable(s.code()) => Err(Attempt::Retry(s.message().to_string())),
+        Err(s) => Err(Attempt::Refused(s)),
+    }
+}
+
 /// Connects and registers, retrying with exponential backoff (0.1 s doubling
-/// to 2 s) for up to `retry_for`; a refusal is final.
+/// to 2 s) for up to `retry_for`; a refusal is final. It gives up by
+/// `retry_for` or the 2 s connect timeout, whichever is longer, plus 0.1 s.
 pub async fn register(
     addr: &str,
     reg: &Registration,
@@ -116,30 +155,28 @@ pub async fn register(
     // Quiet while a learner starts; then say why, now and then, so that a
     // wrong address or a certificate mismatch does not wait in silence.
     let mut warn_at = Duration::from_secs(5);
+    let mut first = true;
     loop {
-        let last = match endpoint.connect().await {
-            Ok(channel) => {
-                let mut client = LearnerClient::new(channel)
-                    .max_decoding_message_size(64 << 20)
-                    .max_encoding_message_size(64 << 20);
-                match client
-                    .register(crate::credentials::request(reg.request()))
-                    .await
-                {
-                    Ok(r) => return Ok((client, r.into_inner())),
-                    // A connection that breaks mid-call (a learner dying as
-                    // it accepted us) is not a refusal: retry.
-                    Err(s) if retryable(s.code()) => s.message().to_string(),
-                    Err(s) => {
-                        return Err(LinkError::Refused {
-                            addr: addr.into(),
-                            code: s.code(),
-                            message: with_tls_hint(addr, s.message()),
-                        });
-                    }
-                }
+        // Each try ends by the deadline: a host that accepts and never
+        // answers would otherwise hold the call until keep-alive gives up
+        // (about 10 s). The first try has its connect timeout whatever
+        // `retry_for` is, and the last one, after a sleep to the deadline,
+        // a moment to be answered.
+        let floor = if first { CONNECT_TIMEOUT } else { LAST_TRY };
+        first = false;
+        let budget = retry_for.saturating_sub(start.elapsed()).max(floor);
+        let last = match within(budget, stop, attempt(&endpoint, reg)).await {
+            Some(Ok(ok)) => return Ok(ok),
+            Some(Err(Attempt::Retry(why))) => why,
+            Some(Err(Attempt::Refused(s))) => {
+                return Err(LinkError::Refused {
+                    addr: addr.into(),
+                    code: s.code(),
+                    message: with_tls_hint(addr, s.message()),
+                });
             }
-            Err(e) => shared::error_text::chain(&e),
+            None if stop() => "stopped".to_string(),
+            None => format!("no answer within {:.1} s", budget.as_secs_f64()),
         };
         if start.elapsed() >= retry_for || stop() {
             return Err(LinkError::GaveUp {
@@ -155,9 +192,32 @@ pub async fn register(
             tracing::debug!(%addr, %last, ?delay, "learner not reachable, retrying");
         }
         // No sleep past the deadline (a refused port gave up a second or
-        // two late); a try itself can still take its connect timeout.
-        tokio::time::sleep(delay.min(retry_for.saturating_sub(start.elapsed()))).await;
+        // two late).
+        let pause = delay.min(retry_for.saturating_sub(start.elapsed()));
+        within(pause, stop, tokio::time::sleep(pause)).await;
         delay = (delay * 2).min(Duration::from_secs(2));
+    }
+}
+
+/// `work`'s output, or `None` once `limit` has passed or `stop` says so
+/// (polled, since it is a plain flag set by a signal handler).
+async fn within<T>(
+    limit: Duration,
+    stop: &dyn Fn() -> bool,
+    work: impl Future<Output = T>,
+) -> Option<T> {
+    let deadline = tokio::time::Instant::now() + limit;
+    let mut work = std::pin::pin!(work);
+    loop {
+        let tick = deadline.min(tokio::time::Instant::now() + Duration::from_millis(50));
+        tokio::select! {
+            out = &mut work => return Some(out),
+            () = tokio::time::sleep_until(tick) => {
+                if stop() || tokio::time::Instant::now() >= deadline {
+                    return None;
+                }
+            }
+        }
     }
 }
 
@@ -333,6 +393,64 @@ mod tests {
     use super::*;
     use shared::model::PaperMlp;
     use shared::model::{ObsLayout, encode};
+
+    fn registration() -> Registration {
+        Registration {
+            run_id: String::new(),
+            name: "test".into(),
+            transport: "grpc",
+            view: None,
+            envs: None,
+            max_steps: None,
+        }
+    }
+
+    /// A host that takes the connection and never answers: the kernel
+    /// accepts into the backlog, nobody reads.
+    fn silent_host() -> (std::net::TcpListener, String) {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        let addr = format!("http://{}", l.local_addr().unwrap());
+        (l, addr)
+    }
+
+    #[test]
+    fn a_host_that_never_answers_is_given_up_on_by_the_deadline() {
+        let (_host, addr) = silent_host();
+        let rt = tokio::runtime::Runtime::new().unwrap();
+        let t = Instant::now();
+        let out = rt.block_on(register(
+            &addr,
+            &registration(),
+            Duration::from_secs(3),
+            &|| false,
+        ));
+        // Before, the registration waited on keep-alive (about 10 s).
+        let took = t.elapsed();
+        match out {
+            Err(LinkError::GaveUp { last, .. }) => {
+                assert!(last.contains("no answer within"), "{last}");
+            }
+            other => panic!("{other:?}"),
+        }
+        assert!(took < Duration::from_secs(6), "{took:?}");
+        assert!(took >= Duration::from_secs(3), "{took:?}");
+    }
+
+    #[test]
+    fn a_stop_ends_a_try_that_hangs() {
+        let (_host, addr) = silent_host();
+        let rt = tokio::runtime::Runtime::new().unwrap();
+        let t = Instant::now();
+        let stop = move || t.elapsed() > Duration::from_millis(300);
+        let out = rt.block_on(register(
+            &addr,
+            &registration(),
+            Duration::from_secs(300),
+            &stop,
+        ));
+        assert!(matches!(out, Err(LinkError::GaveUp { .. })), "{out:?}");
+        assert!(t.elapsed() < Duration::from_secs(3), "{:?}", t.elapsed());
+    }
 
     #[test]
     fn plain_http2_against_tls_gets_a_hint() {

@@ -29,6 +29,8 @@ if [ -f "$run_dir/config.toml" ]; then
         echo "sweep-learner-entrypoint: $run_dir is in use by another learner" >&2
         exit 75
     fi
+    # Flags the new run would refuse leave the old one where it is.
+    sweep learner --dry-run --config "$config" --run-dir "$run_dir" "$@" >/dev/null
     # Never into an earlier aside of the same second (mv would nest it).
     base="$run_dir.unresumable-$(date +%Y%m%dT%H%M%S)"
     aside=$base

@@ -4,7 +4,8 @@
 # finished run, it says so and stops; if it holds a run with a resume state,
 # it continues it (the extra flags are then ignored:
 # a resumed run keeps its configuration); a run that left no resume state is
-# moved aside and started again; otherwise a new run starts with the flags.
+# moved aside (once `sweep learner --dry-run` accepts the flags) and started
+# again; otherwise a new run starts with the flags.
 #
 #   deploy/local/make-certs.sh certs learner.example 10.0.0.5
 #   deploy/local/learner.sh 0.0.0.0:50051 certs runs/big [flags for a new run ...]
@@ -46,6 +47,8 @@ if [ -f "$run_dir/config.toml" ]; then
         echo "$0: $run_dir is in use by another learner" >&2
         exit 75
     fi
+    # Flags the new run would refuse leave the old one where it is.
+    "$sweep" learner --dry-run --run-dir "$run_dir" "${tls[@]}" "$@" >/dev/null
     # Never into an earlier aside of the same second (mv would nest it).
     base="$run_dir.unresumable-$(date +%Y%m%dT%H%M%S)"
     aside=$base

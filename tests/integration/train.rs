@@ -501,3 +501,42 @@ fn resume_and_configuration_errors_exit_as_the_readme_says() {
     assert!(err.contains(&format!("cannot listen on {port}")), "{err}");
     assert!(!fresh.exists(), "the run was made");
 }
+
+#[test]
+fn a_dry_run_checks_the_flags_and_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let out = sweep_ok(&[
+        "learner",
+        "--dry-run",
+        "--episodes",
+        "7",
+        "--seed",
+        "3",
+        "--run-dir",
+        path_str(&run),
+    ]);
+    // The configuration `sweep learner` would save, as it would save it.
+    for line in [
+        "episodes = 7",
+        "seed = 3",
+        "actors = 0",
+        "transport = \"grpc\"",
+    ] {
+        assert!(out.lines().any(|l| l == line), "{line} in\n{out}");
+    }
+    assert!(!run.exists());
+    let err = crate::sweep_fails(
+        &[
+            "learner",
+            "--dry-run",
+            "--episodes",
+            "0",
+            "--run-dir",
+            path_str(&run),
+        ],
+        64,
+    );
+    assert!(err.contains("episodes must be at least 1"), "{err}");
+    assert!(!run.exists());
+}

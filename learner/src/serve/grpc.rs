@@ -353,9 +353,8 @@ impl Learner for LearnerService {
         let (have, control_only) = (r.have_version, r.control_only);
         let mut stopping = self.stopping.clone();
         let (hub, actor_id) = (self.hub.clone(), r.actor_id);
-        hub.weights_stream_opened(actor_id);
         // Counted closed however the stream ends (or is dropped).
-        let open = WeightsStreamOpen(hub.clone(), actor_id);
+        let open = WeightsStreamOpen::count(hub.clone(), actor_id);
         let stream = async_stream(move |tx| async move {
             let _open = open;
             let mut first = true;
@@ -418,6 +417,13 @@ impl Learner for LearnerService {
 
 /// An open weights stream of an actor, as its account counts it.
 struct WeightsStreamOpen(Arc<Hub>, u32);
+
+impl WeightsStreamOpen {
+    fn count(hub: Arc<Hub>, actor_id: u32) -> Self {
+        hub.weights_stream_opened(actor_id);
+        Self(hub, actor_id)
+    }
+}
 
 impl Drop for WeightsStreamOpen {
     fn drop(&mut self) {

@@ -91,6 +91,10 @@ pub struct TrainArgs {
     /// Continue the run in --run-dir from its last saved state.
     #[arg(long)]
     pub resume: bool,
+    /// Check the flags and print the resolved configuration (what
+    /// config.toml would hold); nothing is written, bound or started.
+    #[arg(long, conflicts_with = "resume")]
+    pub dry_run: bool,
     /// Stop (as if interrupted) once this many episodes are done.
     #[arg(long)]
     pub stop_after: Option<u64>,

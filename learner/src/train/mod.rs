@@ -700,6 +700,10 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     } else {
         Some(args.resolve()?)
     };
+    if let (true, Some(config)) = (args.dry_run, &fresh) {
+        print!("{}", toml::to_string(config)?);
+        return Ok(());
+    }
     let dir = match (&args.run_dir, &fresh) {
         (Some(d), _) => d.clone(),
         (None, c) => {
