@@ -177,10 +177,11 @@ pub fn run(args: &PlotArgs) -> anyhow::Result<()> {
             continue;
         }
         // Only the kinds drawn are parsed; the others need only look like
-        // a JSON object.
+        // a JSON object. A line of a drawn kind holds its name as a string,
+        // however it is spaced (a file written by hand, or by other tools).
         let wanted = |kind: &[u8]| line.windows(kind.len()).any(|w| w == kind);
         let object = line.trim_ascii().starts_with(b"{") && line.trim_ascii().ends_with(b"}");
-        if whole && object && !wanted(br#""kind":"episode""#) && !wanted(br#""kind":"train""#) {
+        if whole && object && !wanted(br#""episode""#) && !wanted(br#""train""#) {
             continue;
         }
         let v: serde_json::Value = match serde_json::from_slice(line) {
@@ -372,6 +373,20 @@ mod tests {
             why.contains("metrics.jsonl:2: not a JSON metrics line"),
             "{why}"
         );
+    }
+
+    #[test]
+    fn lines_spaced_by_other_writers_are_drawn() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(
+            dir.path().join(METRICS_FILE),
+            "{ \"kind\": \"episode\", \"episode\": 1, \"coverage\": 0.5, \"collisions\": 3, \
+             \"epsilon\": 0.9 }\n",
+        )
+        .unwrap();
+        plot(dir.path()).unwrap();
+        let svg = std::fs::read_to_string(dir.path().join("plots/coverage.svg")).unwrap();
+        assert!(svg.contains("<circle"), "{svg}");
     }
 
     #[test]
