@@ -228,7 +228,12 @@ pub fn run(args: &ActorArgs, stop: &Arc<AtomicBool>) -> Result<(), ActorError> {
             Ended::Lost(_) => "lost",
             Ended::Mismatch(_) => "mismatch",
         };
-        println!("{}", summary.json());
+        // Not println!: a learner gone with the pipe must not make this a
+        // panic; the summary is then for no one.
+        let _ = std::io::Write::write_fmt(
+            &mut std::io::stdout().lock(),
+            format_args!("{}\n", summary.json()),
+        );
         match ended {
             Ended::RunOver | Ended::Stopped => return Ok(()),
             Ended::Mismatch(why) => return Err(ActorError::Mismatch(why)),

@@ -189,6 +189,7 @@ pub fn main() -> ExitCode {
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
+        Err(err) if err.downcast_ref::<crate::stdout::ReaderGone>().is_some() => ExitCode::SUCCESS,
         Err(err) => {
             // Each cause once: hyper repeats its source in its own text.
             eprintln!("error: {}", shared::error_text::chain(err.as_ref()));

@@ -23,5 +23,6 @@ pub mod room_cmd;
 pub mod serve;
 pub mod signals;
 pub mod status;
+pub mod stdout;
 pub mod supervise;
 pub mod train;

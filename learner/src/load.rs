@@ -335,24 +335,27 @@ pub fn run(args: &LoadArgs) -> anyhow::Result<()> {
     };
     let r = rt.block_on(measure(args))?;
     if args.json {
-        println!("{}", serde_json::to_string(&r)?);
+        crate::stdout::line(&serde_json::to_string(&r)?)?;
     } else {
-        println!(
+        crate::stdout::line(&format!(
             "{} x {} clients on {} connections, {} s: {} calls, {} errors",
             r.rpc, r.clients, r.connections, r.seconds, r.requests, r.errors
-        );
+        ))?;
     }
     // With no call that succeeded there is no throughput or latency to show
     // (NaN), only the error below.
     if !args.json && r.requests > 0 {
-        println!(
-            "throughput  {:.0} calls/s, {:.0} observations/s",
-            r.requests_per_s, r.observations_per_s
-        );
-        println!(
-            "latency µs  p50 {:.1}  p90 {:.1}  p99 {:.1}  p99.9 {:.1}  max {:.1}",
-            r.p50_us, r.p90_us, r.p99_us, r.p999_us, r.max_us
-        );
+        crate::stdout::write(&format!(
+            "throughput  {:.0} calls/s, {:.0} observations/s\n\
+             latency µs  p50 {:.1}  p90 {:.1}  p99 {:.1}  p99.9 {:.1}  max {:.1}\n",
+            r.requests_per_s,
+            r.observations_per_s,
+            r.p50_us,
+            r.p90_us,
+            r.p99_us,
+            r.p999_us,
+            r.max_us
+        ))?;
     }
     r.check(&args.server)
 }

@@ -293,7 +293,7 @@ pub fn run(args: &PlotArgs) -> anyhow::Result<()> {
     for (name, svg) in figures {
         let p = out.join(name);
         write_atomic(&p, svg.as_bytes())?;
-        println!("{}", p.display());
+        crate::stdout::line(&p.display().to_string())?;
     }
     Ok(())
 }

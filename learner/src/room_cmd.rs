@@ -66,7 +66,7 @@ pub fn run(args: &RoomArgs) -> anyhow::Result<()> {
 fn emit(args: &RoomArgs, text: &str) -> anyhow::Result<()> {
     match &args.out {
         Some(path) => write_atomic(path, text.as_bytes())?,
-        None => print!("{text}"),
+        None => crate::stdout::write(text)?,
     }
     Ok(())
 }

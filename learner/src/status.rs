@@ -117,16 +117,16 @@ pub fn run(args: &StatusArgs) -> anyhow::Result<()> {
                 })?
                 .into_inner();
             if args.json {
-                println!("{}", json(&s));
+                crate::stdout::line(&json(&s).to_string())?;
             } else {
-                print!("{}", table(&s));
+                crate::stdout::write(&table(&s))?;
             }
             if args.once {
                 return Ok(());
             }
             tokio::time::sleep(Duration::from_secs_f64(args.every)).await;
             if !args.json {
-                println!();
+                crate::stdout::write("\n")?;
             }
         }
     })

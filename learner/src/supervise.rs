@@ -5,7 +5,7 @@
 //! closes (the supervisor is done, or the learner died), the actor stops on
 //! its own, so no actor outlives its learner.
 
-use std::io::BufRead;
+use std::io::{BufRead, Write};
 use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -128,7 +128,11 @@ impl Supervisor {
                 let Ok(line) = line else { break };
                 match serde_json::from_str::<serde_json::Value>(&line) {
                     Ok(v) => sessions.lock().unwrap_or_else(|e| e.into_inner()).push(v),
-                    Err(_) => println!("{line}"),
+                    // Not print!: a closed stdout must not end the reading
+                    // (the actor would block on a full pipe).
+                    Err(_) => {
+                        let _ = writeln!(std::io::stdout().lock(), "{line}");
+                    }
                 }
             }
         });

@@ -176,3 +176,49 @@ fn bad_arguments_are_ex_usage_and_a_stopped_eval_prints_nothing() {
     assert!(out.stdout.is_empty(), "no partial table");
     assert!(String::from_utf8_lossy(&out.stderr).contains("stopped by a signal"));
 }
+
+/// `sweep` with `args` and stdout on `out`: its exit code and stderr.
+fn with_stdout(args: &[&str], out: impl Into<std::process::Stdio>) -> (Option<i32>, String) {
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_sweep-under-test"))
+        .args(args)
+        .stdin(std::process::Stdio::null())
+        .stdout(out)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("sweep runs");
+    let out = crate::Reaped::new(child).output();
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn a_full_stdout_is_an_io_error_and_a_closed_one_ends_quietly() {
+    let dir = tempfile::tempdir().unwrap();
+    let svg = dir.path().join("r.svg");
+    for args in [
+        &["room", "--seed", "1"][..],
+        &[
+            "render",
+            "--agent",
+            "roomba",
+            "--seed",
+            "1",
+            "--out",
+            crate::path_str(&svg),
+        ],
+    ] {
+        // Before, print! panicked (101).
+        let full = std::fs::File::create("/dev/full").unwrap();
+        let (code, err) = with_stdout(args, full);
+        assert_eq!(code, Some(74), "{args:?}: {err}");
+        assert!(err.contains("cannot write to stdout"), "{err}");
+        // A reader gone before the first byte (`| head` that has its lines).
+        let (reader, writer) = std::io::pipe().unwrap();
+        drop(reader);
+        let (code, err) = with_stdout(args, writer);
+        assert_eq!(code, Some(0), "{args:?}: {err}");
+        assert!(!err.contains("error"), "{err}");
+    }
+}

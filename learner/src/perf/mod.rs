@@ -315,7 +315,7 @@ pub fn run(args: &SuiteArgs) -> anyhow::Result<()> {
     }
     let figures = measure(args.seconds)?;
     let md = markdown(&figures);
-    print!("{md}");
+    // The files first: a stdout that fails must not cost the measurements.
     if let Some(dir) = &args.out {
         let json = serde_json::json!({
             "cpu": crate::campaign::cpu_model(),
@@ -328,5 +328,5 @@ pub fn run(args: &SuiteArgs) -> anyhow::Result<()> {
         )?;
         crate::atomic::write_atomic(&dir.join("perf.md"), md.as_bytes())?;
     }
-    Ok(())
+    crate::stdout::write(&md)
 }

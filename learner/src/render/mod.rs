@@ -149,10 +149,7 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
     if args.out == "-" {
         let drawn = terminal::draw(&scene, terminal::colour_wanted());
         // A reader that went away (`| head`) is not an error.
-        return match std::io::Write::write_all(&mut std::io::stdout().lock(), drawn.as_bytes()) {
-            Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(e.into()),
-            _ => Ok(()),
-        };
+        return crate::stdout::write(&drawn);
     }
     let bytes = match ext.as_deref() {
         Some("svg") => svg::draw(&scene).into_bytes(),
@@ -161,6 +158,6 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
     };
     // The error names the file.
     write_atomic(&path, &bytes)?;
-    println!("{}", scene.caption());
+    crate::stdout::line(&scene.caption())?;
     Ok(())
 }

@@ -701,7 +701,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         Some(args.resolve()?)
     };
     if let (true, Some(config)) = (args.dry_run, &fresh) {
-        print!("{}", toml::to_string(config)?);
+        crate::stdout::write(&toml::to_string(config)?)?;
         return Ok(());
     }
     let dir = match (&args.run_dir, &fresh) {
