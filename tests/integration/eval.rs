@@ -206,7 +206,7 @@ fn a_full_stdout_is_an_io_error_and_a_closed_one_ends_quietly() {
             "--seed",
             "1",
             "--out",
-            crate::path_str(&svg),
+            path_str(&svg),
         ],
     ] {
         // Before, print! panicked (101).
