@@ -13,6 +13,7 @@ use crate::atomic::write_atomic;
 use crate::config::ConfigError;
 use crate::train::{CONFIG_FILE, RESUME_FILE, TrainArgs, TrainConfig};
 use actor::{EpisodeJob, Pool};
+use anyhow::Context;
 use clap::Args;
 use journal::{Chunk, Episode, Fingerprint, JOURNAL_FILE, Journal};
 use shared::room_file;
@@ -284,9 +285,8 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
         ))
         .into());
     }
-    std::fs::create_dir_all(out).map_err(|e| {
-        anyhow::anyhow!("{}: cannot create the output directory: {e}", out.display())
-    })?;
+    std::fs::create_dir_all(out)
+        .with_context(|| format!("{}: cannot create the output directory", out.display()))?;
     let fingerprint = fingerprint(&campaign, &sets, &loaded);
     let mut journal = Journal::open(out, &fingerprint)?;
     write_atomic(
@@ -295,19 +295,32 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
     )?;
     // The wall time adds up over the runs that made the results.
     let meta_path = out.join("meta.json");
-    let (mut wall, mut runs) = (0.0, 0u64);
-    if let Ok(prev) = std::fs::read_to_string(&meta_path)
-        && let Ok(v) = serde_json::from_str::<serde_json::Value>(&prev)
-    {
-        wall = v["wall_s"].as_f64().unwrap_or(0.0);
-        runs = v["runs"].as_u64().unwrap_or(0);
-    }
+    let prev = std::fs::read_to_string(&meta_path)
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Map<String, serde_json::Value>>(&t).ok())
+        .unwrap_or_default();
+    let wall = prev.get("wall_s").and_then(|v| v.as_f64()).unwrap_or(0.0);
+    let runs = prev.get("runs").and_then(|v| v.as_u64()).unwrap_or(0);
+    // A run that did work and stopped counts its time; what the earlier
+    // runs recorded (the machine, the commit) stays. A refusal did nothing,
+    // and changes nothing.
     let unfinished = |e: anyhow::Error| -> anyhow::Error {
-        let meta = serde_json::json!({
-            "wall_s": wall + started.elapsed().as_secs_f64(),
-            "runs": runs + 1,
-            "finished": false,
+        let refused = e.chain().any(|c| {
+            c.is::<ConfigError>()
+                || c.is::<crate::train::RunBusy>()
+                || c.is::<crate::train::StateError>()
         });
+        if refused {
+            return e;
+        }
+        let mut meta = prev.clone();
+        meta.insert(
+            "wall_s".into(),
+            (wall + started.elapsed().as_secs_f64()).into(),
+        );
+        meta.insert("runs".into(), (runs + 1).into());
+        meta.insert("finished".into(), false.into());
+        let meta = serde_json::Value::Object(meta);
         if let Err(w) = write_atomic(&meta_path, meta.to_string().as_bytes()) {
             tracing::warn!("{}: {w}", meta_path.display());
         }
@@ -579,10 +592,16 @@ mod tests {
             "{\"kind\":\"campaign\",\"fingerprint\":\"x\"}\n",
         )
         .unwrap();
+        let meta = r#"{"campaign":"c","git_commit":"abc","finished":true,"runs":1,"wall_s":3.0}"#;
+        std::fs::write(out.join("meta.json"), meta).unwrap();
         let e = run(&args).unwrap_err();
         assert!(format!("{e:#}").contains("is in the way"), "{e:#}");
         let kept = std::fs::read_to_string(out.join("train").join(CONFIG_FILE)).unwrap();
         assert_eq!(kept, saved, "the other run was touched");
+        // A refusal did no work: before, it rewrote meta.json as an
+        // unfinished run's, losing the commit and the machine.
+        let after = std::fs::read_to_string(out.join("meta.json")).unwrap();
+        assert_eq!(after, meta);
     }
 
     #[test]
