@@ -336,10 +336,22 @@ impl Run {
             }
             .into());
         }
+        if s.counters.episodes > config.episodes {
+            // A run never trains past its episodes: config.toml was edited.
+            return Err(StateError::Mismatch {
+                path: path.display().to_string(),
+                what: format!(
+                    "it has trained {} episodes, and config.toml says the run has {}",
+                    s.counters.episodes, config.episodes
+                ),
+            }
+            .into());
+        }
         // Metrics written after the saved state would be written again: drop them.
         let metrics_path = dir.join(METRICS_FILE);
         let cannot = || format!("{}: cannot continue the metrics", metrics_path.display());
         let metrics = std::fs::OpenOptions::new()
+            .read(true)
             .write(true)
             .open(&metrics_path)
             .with_context(cannot)?;
@@ -370,10 +382,38 @@ impl Run {
             }
             .into());
         }
+        // Cut anywhere but after this state's last episode, the file would
+        // lose lines, or keep half of one (a state copied from another run).
+        let mut metrics = metrics;
+        let last = last_episode_line(&mut metrics, s.counters.metrics_len).with_context(cannot)?;
+        let expected = s.counters.episodes.checked_sub(1);
+        let found = match &last {
+            MetricsEnd::Episode(line) => serde_json::from_slice::<serde_json::Value>(line)
+                .ok()
+                .and_then(|v| v["episode"].as_u64()),
+            _ => None,
+        };
+        if matches!(last, MetricsEnd::MidLine) || (expected.is_some() && found != expected) {
+            return Err(StateError::Mismatch {
+                path: path.display().to_string(),
+                what: format!(
+                    "it was saved after {} episodes and {} bytes of {}, which {} (a state \
+                     of another run?)",
+                    s.counters.episodes,
+                    s.counters.metrics_len,
+                    metrics_path.display(),
+                    match (&last, found) {
+                        (MetricsEnd::MidLine, _) => "end mid-line there".to_string(),
+                        (_, Some(n)) => format!("end with episode {n} there"),
+                        _ => "hold no episode up to there".to_string(),
+                    }
+                ),
+            }
+            .into());
+        }
         metrics
             .set_len(s.counters.metrics_len)
             .with_context(cannot)?;
-        let mut metrics = metrics;
         std::io::Seek::seek(&mut metrics, std::io::SeekFrom::End(0))?;
         let best = match s.best {
             Some(best) => {
@@ -623,6 +663,66 @@ pub fn run_learner(args: &LearnerArgs) -> anyhow::Result<()> {
     train.learner_defaults = true;
     check_resume_args(&train)?;
     run(&train)
+}
+
+/// How the first bytes of a metrics file end.
+enum MetricsEnd {
+    MidLine,
+    NoEpisode,
+    /// The last episode line.
+    Episode(Vec<u8>),
+}
+
+/// How `file`'s first `end` bytes end, read backwards.
+fn last_episode_line(file: &mut std::fs::File, end: u64) -> std::io::Result<MetricsEnd> {
+    use std::io::{Read, Seek, SeekFrom};
+    const CHUNK: u64 = 64 << 10;
+    let is_episode = |l: &[u8]| {
+        let kind = br#""kind":"episode""#;
+        l.windows(kind.len()).any(|w| w == kind)
+    };
+    if end == 0 {
+        return Ok(MetricsEnd::NoEpisode);
+    }
+    let mut byte = [0u8];
+    file.seek(SeekFrom::Start(end - 1))?;
+    file.read_exact(&mut byte)?;
+    if byte[0] != b'\n' {
+        return Ok(MetricsEnd::MidLine);
+    }
+    // `pending`: the bytes before those examined, from `pos`, the first
+    // of them possibly mid-line.
+    let (mut pos, mut pending) = (end, Vec::new());
+    loop {
+        let n = CHUNK.min(pos);
+        pos -= n;
+        let mut chunk = vec![0u8; n as usize];
+        file.seek(SeekFrom::Start(pos))?;
+        file.read_exact(&mut chunk)?;
+        chunk.extend_from_slice(&pending);
+        // Whole lines: all of them at the file's start, else those after
+        // the first newline.
+        let whole_from = if pos == 0 {
+            0
+        } else {
+            chunk
+                .iter()
+                .position(|&b| b == b'\n')
+                .map_or(chunk.len(), |i| i + 1)
+        };
+        let found = chunk[whole_from..]
+            .split(|&b| b == b'\n')
+            .rev()
+            .find(|l| is_episode(l));
+        if let Some(line) = found {
+            return Ok(MetricsEnd::Episode(line.to_vec()));
+        }
+        if pos == 0 {
+            return Ok(MetricsEnd::NoEpisode);
+        }
+        chunk.truncate(whole_from);
+        pending = chunk;
+    }
 }
 
 /// The error that ends a run whose network has diverged: nothing of it is
@@ -1271,9 +1371,31 @@ mod checkpoint_and_hint_tests {
                 .count(),
             3
         );
+        drop(resumed);
+        // Metrics that do not end with the state's episodes at its offset:
+        // the state is another run's, and the file is left as it is.
+        let path = dir.join(METRICS_FILE);
+        let refused = |says: &str| {
+            let before = std::fs::read(&path).unwrap();
+            let e = format!("{:#}", Run::resume(dir.clone()).err().unwrap());
+            assert!(e.contains(says), "{e}");
+            assert_eq!(std::fs::read(&path).unwrap(), before);
+        };
+        let shifted = format!("{{}}\n{lines}");
+        std::fs::write(&path, &shifted).unwrap();
+        refused("end mid-line there");
+        std::fs::write(&path, lines.replace(r#""episode":2"#, r#""episode":7"#)).unwrap();
+        refused("end with episode 7 there");
+        std::fs::write(&path, &lines).unwrap();
+        // Nor does a run go on past fewer episodes than it has trained.
+        let config_path = dir.join(CONFIG_FILE);
+        let saved = std::fs::read_to_string(&config_path).unwrap();
+        std::fs::write(&config_path, saved.replace("episodes = 10", "episodes = 2")).unwrap();
+        refused("it has trained 3 episodes, and config.toml says the run has 2");
+        std::fs::write(&config_path, &saved).unwrap();
+        assert!(Run::resume(dir.clone()).is_ok());
         // An older, shorter copy of the metrics beside the state is refused,
         // not padded with zero bytes up to the state's length.
-        drop(resumed);
         let metrics = std::fs::OpenOptions::new()
             .write(true)
             .open(dir.join(METRICS_FILE))
