@@ -2,7 +2,7 @@
 
 use shared::agents::Agent;
 use shared::env::Env;
-use shared::episode::{EpisodeStats, Trace, run_episode};
+use shared::episode::{EpisodeStats, Trace, run_episode_until};
 use shared::rng::derive_seed;
 use shared::room::Room;
 use std::sync::Mutex;
@@ -104,7 +104,18 @@ impl Pool<'_> {
                 let room = &self.rooms[job.room];
                 let env = env.get_or_insert_with(|| Env::new(room, self.max_steps));
                 let tr = traced.then_some(&mut trace);
-                let stats = run_episode(env, room, self.max_steps, agent.as_mut(), job.seed, tr);
+                let stop = || cancel.load(Ordering::Relaxed);
+                let Some(stats) = run_episode_until(
+                    env,
+                    room,
+                    self.max_steps,
+                    agent.as_mut(),
+                    job.seed,
+                    tr,
+                    &stop,
+                ) else {
+                    break;
+                };
                 let r = record(stats, &trace);
                 *results[i].lock().unwrap_or_else(|e| e.into_inner()) = Some(r);
                 progress(done.fetch_add(1, Ordering::Relaxed) + 1);
@@ -197,5 +208,42 @@ mod tests {
             &cancel,
         );
         assert!(out.iter().all(Option::is_none));
+    }
+
+    /// Turns for ever, and asks for a stop at its tenth step.
+    struct StopsAtTen(&'static AtomicBool, u32);
+
+    impl Agent for StopsAtTen {
+        fn begin(&mut self, _: &shared::agents::Percept<'_>, _: u64) {}
+        fn act(&mut self, _: &shared::agents::Percept<'_>) -> shared::geometry::Action {
+            self.1 += 1;
+            if self.1 == 10 {
+                self.0.store(true, Ordering::Relaxed);
+            }
+            shared::geometry::Action::Left
+        }
+    }
+
+    #[test]
+    fn cancel_ends_an_episode_under_way() {
+        let rooms = vec![generate(1, 0).room];
+        let jobs = EpisodeJob::grid(1, 1, 0);
+        // An agent is 'static.
+        let cancel: &'static AtomicBool = Box::leak(Box::new(AtomicBool::new(false)));
+        let pool = Pool {
+            rooms: &rooms,
+            jobs: &jobs,
+            max_steps: 1800,
+            threads: 1,
+        };
+        let out = pool.run(
+            || Box::new(StopsAtTen(cancel, 0)),
+            |_| {},
+            cancel,
+            true,
+            |s, _| s,
+        );
+        // Before, the episode ran its 1800 steps first.
+        assert_eq!(out, vec![None]);
     }
 }

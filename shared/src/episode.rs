@@ -52,8 +52,23 @@ pub fn run_episode(
     max_steps: u32,
     agent: &mut dyn Agent,
     seed: u64,
-    mut trace: Option<&mut Trace>,
+    trace: Option<&mut Trace>,
 ) -> EpisodeStats {
+    run_episode_until(env, room, max_steps, agent, seed, trace, &|| false).expect("never stopped")
+}
+
+/// [`run_episode`], given up (`None`) at the first step after `stop` says
+/// so: in a large enough room one episode of a planner takes minutes, and a
+/// Ctrl-C must not wait for it.
+pub fn run_episode_until(
+    env: &mut Env,
+    room: &Room,
+    max_steps: u32,
+    agent: &mut dyn Agent,
+    seed: u64,
+    mut trace: Option<&mut Trace>,
+    stop: &dyn Fn() -> bool,
+) -> Option<EpisodeStats> {
     env.reset(room, max_steps);
     agent.begin(&Percept::new(env), seed);
     if let Some(tr) = trace.as_deref_mut() {
@@ -62,6 +77,9 @@ pub fn run_episode(
         tr.covered.push(env.covered());
     }
     while !env.is_done() {
+        if stop() {
+            return None;
+        }
         let action = agent.act(&Percept::new(env));
         let ahead = env.pos().step(env.heading());
         let result = env
@@ -75,5 +93,5 @@ pub fn run_episode(
             }
         }
     }
-    EpisodeStats::of(env)
+    Some(EpisodeStats::of(env))
 }

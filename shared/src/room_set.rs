@@ -155,7 +155,12 @@ fn load_path(path: &Path) -> Result<Vec<NamedRoom>, RoomSetError> {
     for entry in entries {
         let entry = entry.map_err(unreadable)?;
         let p = entry.path();
-        if p.extension().is_some_and(|x| x == "room") && p.is_file() {
+        // Not `is_file`: a dangling link would be left out in silence; read,
+        // it is an error that names it.
+        let room = p
+            .extension()
+            .is_some_and(|x| x.eq_ignore_ascii_case("room"));
+        if room && !p.is_dir() {
             files.push(p);
         }
     }
@@ -224,6 +229,19 @@ mod tests {
             err.contains("bad-char.room:2:3: unexpected character"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn a_dangling_room_link_is_an_error_and_the_extension_has_any_case() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("A.ROOM"), "#####\n#^..#\n#####\n").unwrap();
+        assert_eq!(RoomSpec::Path(dir.path().into()).load().unwrap().len(), 1);
+        std::os::unix::fs::symlink("gone.room", dir.path().join("b.room")).unwrap();
+        let err = RoomSpec::Path(dir.path().into())
+            .load()
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("b.room: cannot read the file"), "{err}");
     }
 
     #[test]
