@@ -98,6 +98,23 @@ pub enum ActorError {
     Mismatch(String),
 }
 
+impl ActorError {
+    /// The exit status `sweep actor` and `sweep-actor` end with: as
+    /// `sweep`'s README says, EX_USAGE for a bad address or token, EX_IOERR
+    /// for a file that cannot be read, 1 for the rest.
+    pub fn exit_code(&self) -> u8 {
+        use crate::credentials::CredentialsError;
+        match self {
+            ActorError::Link(LinkError::Address { .. })
+            | ActorError::Credentials(
+                CredentialsError::Empty { .. } | CredentialsError::Weak { .. },
+            ) => 64,
+            ActorError::Credentials(CredentialsError::Read { .. }) => 74,
+            _ => 1,
+        }
+    }
+}
+
 /// What one registration session handed to its transport: printed as a JSON
 /// line on stdout when it ends, so that a supervisor (and tests) can check
 /// the learner's counts. They match for a session that ends with the run; for

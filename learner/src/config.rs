@@ -24,13 +24,50 @@ pub enum ConfigError {
 
 /// Reads a TOML file into `T`, naming the file, line and column of any error.
 pub fn load_toml<T: DeserializeOwned>(path: &Path) -> Result<T, ConfigError> {
+    use std::io::Read;
     let name = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read {
+    let unreadable = |reason: String| ConfigError::Read {
         path: name.clone(),
-        reason: e.to_string(),
+        reason,
+    };
+    // Before it is opened (a FIFO would wait for a writer), and bounded (a
+    // device such as /dev/zero would be read until memory ran out).
+    let meta = std::fs::metadata(path).map_err(|e| unreadable(e.to_string()))?;
+    if !meta.is_file() {
+        return Err(unreadable("not a regular file".into()));
+    }
+    let too_large = || ConfigError::Invalid {
+        path: name.clone(),
+        message: format!(
+            "larger than {} MiB: not a configuration",
+            MAX_TOML_BYTES >> 20
+        ),
+    };
+    if meta.len() > MAX_TOML_BYTES {
+        return Err(too_large());
+    }
+    let mut bytes = Vec::new();
+    std::fs::File::open(path)
+        .and_then(|f| f.take(MAX_TOML_BYTES + 1).read_to_end(&mut bytes))
+        .map_err(|e| unreadable(e.to_string()))?;
+    if bytes.len() as u64 > MAX_TOML_BYTES {
+        return Err(too_large());
+    }
+    let text = String::from_utf8(bytes).map_err(|e| {
+        let good = &e.as_bytes()[..e.utf8_error().valid_up_to()];
+        let (line, col) = line_col(&String::from_utf8_lossy(good), good.len());
+        ConfigError::Parse {
+            path: name.clone(),
+            line,
+            col,
+            message: "not UTF-8 text: TOML is UTF-8".into(),
+        }
     })?;
     parse_toml(&text, &name)
 }
+
+/// The largest TOML file read (a configuration, a campaign).
+pub const MAX_TOML_BYTES: u64 = 16 << 20;
 
 /// Parses TOML text into `T`; `name` names it in errors.
 pub fn parse_toml<T: DeserializeOwned>(text: &str, name: &str) -> Result<T, ConfigError> {
@@ -85,6 +122,24 @@ mod tests {
                 .starts_with("e.toml:2:1: unknown field `speed`"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn a_file_that_is_not_text_or_not_a_file_is_refused_by_name() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.toml");
+        std::fs::write(&path, b"seed = 1\n# caf\xe9\n").unwrap();
+        let e = load_toml::<Example>(&path).unwrap_err().to_string();
+        assert!(
+            e.ends_with("c.toml:2:6: not UTF-8 text: TOML is UTF-8"),
+            "{e}"
+        );
+        // Before, /dev/zero was read until memory ran out.
+        for p in ["/dev/zero", "/"] {
+            let e = load_toml::<Example>(Path::new(p)).unwrap_err();
+            assert!(matches!(e, ConfigError::Read { .. }), "{e}");
+            assert!(e.to_string().ends_with("not a regular file"), "{e}");
+        }
     }
 
     use proptest::prelude::*;

@@ -23,6 +23,12 @@ pub struct PlotArgs {
     pub window: usize,
 }
 
+/// A metrics file that reads but holds nothing to draw, or a line that is
+/// not one (EX_DATAERR).
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct BadMetrics(pub String);
+
 /// One line of a figure.
 struct Series {
     xs: Vec<f64>,
@@ -197,9 +203,12 @@ pub fn run(args: &PlotArgs) -> anyhow::Result<()> {
                 break;
             }
             Err(e) => {
-                return Err(e).with_context(|| {
-                    format!("{}:{}: not a JSON metrics line", path.display(), i + 1)
-                });
+                return Err(BadMetrics(format!(
+                    "{}:{}: not a JSON metrics line: {e}",
+                    path.display(),
+                    i + 1
+                ))
+                .into());
             }
         };
         let num = |k: &str| v.get(k).and_then(serde_json::Value::as_f64);
@@ -227,7 +236,7 @@ pub fn run(args: &PlotArgs) -> anyhow::Result<()> {
         }
     }
     if ep.is_empty() {
-        anyhow::bail!("{}: no episodes recorded yet", path.display());
+        return Err(BadMetrics(format!("{}: no episodes recorded yet", path.display())).into());
     }
     let out = args
         .out

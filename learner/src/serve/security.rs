@@ -51,8 +51,12 @@ impl std::fmt::Debug for Security {
 
 /// The shared token: the file's first non-blank line, or `SWEEP_TOKEN`.
 pub fn read_token(file: Option<&PathBuf>) -> Result<Option<Arc<str>>, ConfigError> {
-    actor::credentials::read_token(file.map(PathBuf::as_path))
-        .map_err(|e| ConfigError::Value(e.to_string()))
+    use actor::credentials::CredentialsError;
+    actor::credentials::read_token(file.map(PathBuf::as_path)).map_err(|e| match e {
+        // A file that cannot be read is EX_IOERR, as every file's.
+        CredentialsError::Read { path, reason } => ConfigError::Read { path, reason },
+        e => ConfigError::Value(e.to_string()),
+    })
 }
 
 /// Whether every one of these addresses is a loopback one.
