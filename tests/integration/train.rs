@@ -454,6 +454,13 @@ fn resume_and_configuration_errors_exit_as_the_readme_says() {
     let missing = dir.path().join("no-such.toml");
     let err = crate::sweep_fails(&["train", "--config", path_str(&missing)], 74);
     assert!(err.contains("no-such.toml"), "{err}");
+    // A directory that holds no run: 74, and left as it was (it kept a
+    // run.lock before).
+    let empty = dir.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    let err = crate::sweep_fails(&["train", "--resume", "--run-dir", path_str(&empty)], 74);
+    assert!(err.contains("config.toml"), "{err}");
+    assert_eq!(std::fs::read_dir(&empty).unwrap().count(), 0);
     // A run directory with its configuration but no saved state.
     let run = dir.path().join("run");
     std::fs::create_dir_all(run.join("checkpoints")).unwrap();

@@ -162,8 +162,11 @@ fn check_registration(hub: &Hub, r: &v1::RegisterRequest) -> Result<&'static str
     {
         differs.push(format!("max_steps {m} (learner: {})", info.max_steps));
     }
+    // Said once where the layout already said it (as this project's actors
+    // send it).
     if let Some(v) = &settings.view
         && v != info.layout.view.name()
+        && *v != layout.view
     {
         differs.push(format!(
             "settings.view {v} (learner: {})",

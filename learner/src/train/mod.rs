@@ -818,7 +818,8 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     let stop = crate::signals::stop_flag();
     // A resume of a directory that is not there is refused by name below.
     let made_dir = !dir.exists();
-    let _lock = if fresh.is_some() || dir.is_dir() {
+    // Nor does a directory that holds no run get a lock file left in it.
+    let _lock = if fresh.is_some() || dir.join(CONFIG_FILE).exists() {
         let lock = lock_run_dir(&dir)?;
         remove_stale_temporaries(&dir.join("checkpoints"));
         Some(lock)
@@ -895,9 +896,10 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         );
     } else {
         run.checkpoint_validated("final")?;
+        let episodes = run.counters.episodes;
         eprintln!(
-            "trained {} episodes ({} updates); checkpoints in {}",
-            run.counters.episodes,
+            "trained {episodes} episode{} ({} updates); checkpoints in {}",
+            if episodes == 1 { "" } else { "s" },
             run.dqn.updates(),
             run.dir.join("checkpoints").display()
         );

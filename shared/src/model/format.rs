@@ -78,6 +78,8 @@ pub enum WeightsError {
     Magic,
     #[error("truncated weights: {got} bytes, need {need}")]
     Truncated { got: usize, need: usize },
+    #[error("{got} bytes, {} more than the weights its header describes ({need})", got - need)]
+    TrailingBytes { got: usize, need: usize },
     #[error(
         "weights format version {0} is not supported (this build reads version {FORMAT_VERSION})"
     )]
@@ -206,8 +208,14 @@ pub fn decode(bytes: &[u8]) -> Result<(Header, Network), WeightsError> {
         });
     }
     let need = HEADER_LEN + 4 * params_len + 4;
-    if bytes.len() != need {
+    if bytes.len() < need {
         return Err(WeightsError::Truncated {
+            got: bytes.len(),
+            need,
+        });
+    }
+    if bytes.len() > need {
+        return Err(WeightsError::TrailingBytes {
             got: bytes.len(),
             need,
         });
@@ -294,6 +302,11 @@ mod tests {
             decode(&bytes[..50]),
             Err(WeightsError::Truncated { .. })
         ));
+        let mut long = bytes.clone();
+        long.push(0);
+        let e = decode(&long).unwrap_err();
+        assert!(matches!(e, WeightsError::TrailingBytes { .. }), "{e}");
+        assert!(e.to_string().contains(", 1 more than the weights"), "{e}");
         let mut v2 = bytes.clone();
         v2[8] = 2;
         assert_eq!(decode(&v2), Err(WeightsError::Version(2)));
