@@ -14,7 +14,7 @@ use tonic::transport::{Channel, Endpoint};
 
 #[derive(Debug, Error)]
 pub enum LinkError {
-    #[error("bad learner address {addr:?}: {reason}")]
+    #[error("bad server address {addr:?}: {reason}")]
     Address { addr: String, reason: String },
     #[error("the learner at {addr} refused this actor ({code:?}): {message}")]
     Refused {
@@ -172,7 +172,7 @@ pub async fn register(
                 return Err(LinkError::Refused {
                     addr: addr.into(),
                     code: s.code(),
-                    message: with_tls_hint(addr, s.message()),
+                    message: refusal(addr, &s),
                 });
             }
             None if stop() => "stopped".to_string(),
@@ -229,6 +229,24 @@ pub fn with_tls_hint(addr: &str, message: &str) -> String {
     } else {
         message.to_string()
     }
+}
+
+/// What a learner's refusal says, with the hints above and one for a server
+/// with no Learner service (`sweep serve`), whose refusal says nothing.
+pub fn refusal(addr: &str, status: &tonic::Status) -> String {
+    if status.code() == tonic::Code::Unimplemented {
+        let sep = if status.message().is_empty() {
+            ""
+        } else {
+            ": "
+        };
+        return format!(
+            "{}{sep}no Learner service there (`sweep serve` answers policy queries only; \
+             actors and status need `sweep train` or `sweep learner`)",
+            status.message()
+        );
+    }
+    with_tls_hint(addr, status.message())
 }
 
 /// Codes that say "not now" rather than "not you": the learner is starting,
@@ -462,6 +480,11 @@ mod tests {
             with_tls_hint("http://l:1", "missing token"),
             "missing token"
         );
+        // `sweep serve` has no Learner service; tonic says nothing more.
+        let none = refusal("l:1", &tonic::Status::unimplemented(""));
+        assert!(none.starts_with("no Learner service there"), "{none}");
+        let h2 = refusal("l:1", &tonic::Status::unavailable(h2));
+        assert!(h2.ends_with("and --tls-ca)"), "{h2}");
     }
 
     fn weights(version: u64, epsilon: f64, run_over: bool) -> v1::Weights {

@@ -96,6 +96,8 @@ pub enum ActorError {
     Credentials(#[from] crate::credentials::CredentialsError),
     #[error("the learner's run does not fit this actor: {0}")]
     Mismatch(String),
+    #[error("{0}")]
+    Usage(String),
 }
 
 impl ActorError {
@@ -105,7 +107,8 @@ impl ActorError {
     pub fn exit_code(&self) -> u8 {
         use crate::credentials::CredentialsError;
         match self {
-            ActorError::Link(LinkError::Address { .. })
+            ActorError::Usage(_)
+            | ActorError::Link(LinkError::Address { .. })
             | ActorError::Credentials(
                 CredentialsError::Empty { .. } | CredentialsError::Weak { .. },
             ) => 64,
@@ -176,6 +179,12 @@ fn name_from_arg0() {
 /// Runs the actor until the run is over or `stop` is set; reconnects when
 /// the learner goes away, and gives up after `--retry-for` without one.
 pub fn run(args: &ActorArgs, stop: &Arc<AtomicBool>) -> Result<(), ActorError> {
+    // Here, not after minutes of retries against a learner that refuses it.
+    if let Some(n) = args.envs
+        && !(1..=MAX_ENVS).contains(&n)
+    {
+        return Err(ActorError::Usage(format!("--envs {n}: 1 to {MAX_ENVS}")));
+    }
     args.credentials.apply()?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)

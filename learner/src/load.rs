@@ -223,6 +223,15 @@ pub async fn measure(args: &LoadArgs) -> anyhow::Result<LoadReport> {
     if args.batch == 0 {
         return Err(usage("--batch: at least 1".into()));
     }
+    if args.connections == Some(0) {
+        return Err(usage("--connections: at least 1".into()));
+    }
+    if args.connections.is_some_and(|c| c > args.clients) {
+        return Err(usage(format!(
+            "--connections: at most --clients ({}); a connection with no client is idle",
+            args.clients
+        )));
+    }
     // Every client builds its observations before the first call.
     if args.batch > crate::serve::policy::MAX_BATCH {
         return Err(usage(format!(
@@ -241,10 +250,7 @@ pub async fn measure(args: &LoadArgs) -> anyhow::Result<LoadReport> {
             "--seconds: a positive number of at most {MAX_SECONDS}"
         )));
     }
-    let connections = args
-        .connections
-        .unwrap_or(args.clients)
-        .clamp(1, args.clients);
+    let connections = args.connections.unwrap_or(args.clients);
     let ep = endpoint(&args.server)?;
     let mut channels = Vec::new();
     for _ in 0..connections {
@@ -318,6 +324,9 @@ pub async fn measure(args: &LoadArgs) -> anyhow::Result<LoadReport> {
 
 /// `sweep load-test`.
 pub fn run(args: &LoadArgs) -> anyhow::Result<()> {
+    if args.threads == Some(0) {
+        return Err(crate::config::ConfigError::Value("--threads: at least 1".into()).into());
+    }
     args.credentials.apply()?;
     let threads = args
         .threads

@@ -112,7 +112,7 @@ pub fn run(args: &StatusArgs) -> anyhow::Result<()> {
                         "{}: Stats: {:?}: {}",
                         args.learner,
                         s.code(),
-                        actor::link::with_tls_hint(&args.learner, s.message())
+                        actor::link::refusal(&args.learner, &s)
                     )
                 })?
                 .into_inner();

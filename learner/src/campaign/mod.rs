@@ -253,6 +253,8 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
     // a misspelt room set or agent costs no training, and leaves the output
     // directory as it was.
     let sets = load_sets(&campaign)?;
+    // The file's own mistakes name it, as its parse errors do.
+    let in_file = |e: String| ConfigError::Value(format!("{}: {e}", args.file.display()));
     let out = &args.out;
     let train_dir = out.join("train");
     // The agents that need no training, expanded once: what the fingerprint
@@ -266,8 +268,35 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
                 .transpose()
         })
         .collect::<Result<_, _>>()
-        .map_err(ConfigError::Value)?;
-    check_unique(early.iter().flatten().flatten()).map_err(ConfigError::Value)?;
+        .map_err(in_file)?;
+    check_unique(early.iter().flatten().flatten()).map_err(in_file)?;
+    // A trained checkpoint the run will never write, refused before the
+    // training, not after it.
+    if let Some(t) = &campaign.train {
+        let config = t.args(&train_dir).resolve()?;
+        for a in campaign.agents.iter().filter(|a| a.starts_with("trained:")) {
+            let name = a["trained:".len()..].split('@').next().unwrap_or_default();
+            if !name.contains(['*', '?', '/']) && !spec::trained_writes(&config, name) {
+                return Err(ConfigError::Value(format!(
+                    "{}: agents: {a}: the [train] run writes no checkpoint {name:?} (it writes \
+                     initial, e1 to e{}, final{}{})",
+                    args.file.display(),
+                    config.epsilon.periods,
+                    if config.validation_rooms > 0 {
+                        ", best"
+                    } else {
+                        ""
+                    },
+                    if config.checkpoint_every > 0 {
+                        format!(" and ep-NNNNNNN every {} episodes", config.checkpoint_every)
+                    } else {
+                        String::new()
+                    }
+                ))
+                .into());
+            }
+        }
+    }
     let mut loaded = std::collections::HashMap::new();
     for a in early.iter().flatten().flatten() {
         read_once(&mut loaded, &a.spec, campaign.train.is_some())?;
@@ -334,10 +363,10 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
     for (written, early) in campaign.agents.iter().zip(early) {
         match early {
             Some(entries) => agents.extend(entries),
-            None => agents.extend(expand_agent(written, &train_dir).map_err(ConfigError::Value)?),
+            None => agents.extend(expand_agent(written, &train_dir).map_err(in_file)?),
         }
     }
-    check_unique(&agents).map_err(ConfigError::Value)?;
+    check_unique(&agents).map_err(in_file)?;
     let specs = agents
         .iter()
         .map(|a| read_once(&mut loaded, &a.spec, campaign.train.is_some()).cloned())
@@ -529,6 +558,11 @@ mod tests {
                 "[\"dqn:/nonexistent/e1\"]",
                 "[\"generated:2@1\"]",
                 "/nonexistent/e1",
+            ),
+            (
+                "[\"trained:e6@0.05\"]",
+                "[\"generated:2@1\"]",
+                "c.toml: agents: trained:e6@0.05: the [train] run writes no checkpoint \"e6\"",
             ),
         ] {
             std::fs::write(

@@ -354,6 +354,26 @@ pub fn check_unique<'a>(agents: impl IntoIterator<Item = &'a AgentEntry>) -> Res
     Ok(())
 }
 
+/// Whether a training run of `config` writes a checkpoint named `name`.
+pub fn trained_writes(config: &crate::train::TrainConfig, name: &str) -> bool {
+    if let Some(k) = name.strip_prefix('e').and_then(|k| k.parse::<u32>().ok()) {
+        return name == format!("e{k}") && (1..=config.epsilon.periods).contains(&k);
+    }
+    if let Some(n) = name.strip_prefix("ep-").and_then(|n| n.parse::<u64>().ok()) {
+        let every = config.checkpoint_every;
+        return name == format!("ep-{n:07}")
+            && every > 0
+            && n > 0
+            && n.is_multiple_of(every)
+            && n < config.episodes;
+    }
+    match name {
+        "initial" | "final" => true,
+        "best" => config.validation_rooms > 0,
+        _ => false,
+    }
+}
+
 /// One entry of the file's `agents`, expanded: a `trained:` name points
 /// into `trained_run`'s checkpoints, and a glob in a path's last component
 /// becomes every match.
@@ -433,6 +453,44 @@ pub fn expand_agent(written: &str, trained_run: &Path) -> Result<Vec<AgentEntry>
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_checkpoints_a_training_run_writes_are_known_before_it() {
+        let c = crate::train::TrainConfig {
+            episodes: 3000,
+            checkpoint_every: 1000,
+            ..crate::train::TrainConfig::paper()
+        };
+        for yes in [
+            "initial",
+            "final",
+            "best",
+            "e1",
+            "e5",
+            "ep-0001000",
+            "ep-0002000",
+        ] {
+            assert!(trained_writes(&c, yes), "{yes}");
+        }
+        // The last periodic one is `final`; e01 is not how epochs are named.
+        for no in [
+            "e0",
+            "e6",
+            "e01",
+            "ep-0003000",
+            "ep-1000",
+            "ep-0001500",
+            "latest",
+        ] {
+            assert!(!trained_writes(&c, no), "{no}");
+        }
+        let quiet = crate::train::TrainConfig {
+            validation_rooms: 0,
+            checkpoint_every: 0,
+            ..c
+        };
+        assert!(!trained_writes(&quiet, "best") && !trained_writes(&quiet, "ep-0001000"));
+    }
 
     fn labels(agents: &[AgentEntry]) -> Vec<&str> {
         agents.iter().map(|e| e.label.as_str()).collect()

@@ -95,7 +95,9 @@ pub struct TrainArgs {
     /// config.toml would hold); nothing is written, bound or started.
     #[arg(long, conflicts_with = "resume")]
     pub dry_run: bool,
-    /// Stop (as if interrupted) once this many episodes are done.
+    /// Stop (as if interrupted) once this many episodes are done: at the
+    /// next point where a state can be saved, so with several environments
+    /// the episodes under way finish first and a few more are counted.
     #[arg(long)]
     pub stop_after: Option<u64>,
     /// Where the learner serves gRPC for its actors [default: 127.0.0.1 on a
