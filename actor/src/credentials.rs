@@ -37,6 +37,12 @@ pub enum CredentialsError {
     Weak { origin: String },
 }
 
+/// The largest token file read: a token is one line.
+const MAX_TOKEN_BYTES: u64 = 64 << 10;
+
+/// The largest certificate, key or CA file read (PEM; a chain is kilobytes).
+pub const MAX_PEM_BYTES: u64 = 16 << 20;
+
 static TOKEN: OnceLock<Option<Arc<str>>> = OnceLock::new();
 static CA: OnceLock<Option<Vec<u8>>> = OnceLock::new();
 
@@ -44,10 +50,13 @@ static CA: OnceLock<Option<Vec<u8>>> = OnceLock::new();
 pub fn read_token(file: Option<&Path>) -> Result<Option<Arc<str>>, CredentialsError> {
     let token = match file {
         Some(path) => {
-            let text = std::fs::read_to_string(path).map_err(|e| CredentialsError::Read {
+            let unreadable = |reason: String| CredentialsError::Read {
                 path: path.display().to_string(),
-                reason: e.to_string(),
-            })?;
+                reason,
+            };
+            let bytes = shared::bounded_read::read(path, MAX_TOKEN_BYTES)
+                .map_err(|e| unreadable(e.to_string()))?;
+            let text = String::from_utf8(bytes).map_err(|_| unreadable("not UTF-8 text".into()))?;
             // The first line that holds anything: an editor's leading blank
             // line is not an empty token.
             let t = text
@@ -83,9 +92,11 @@ pub fn read_token(file: Option<&Path>) -> Result<Option<Arc<str>>, CredentialsEr
 pub fn set(token_file: Option<&Path>, ca_file: Option<&Path>) -> Result<(), CredentialsError> {
     let token = read_token(token_file)?;
     let ca = match ca_file {
-        Some(p) => Some(std::fs::read(p).map_err(|e| CredentialsError::Read {
-            path: p.display().to_string(),
-            reason: e.to_string(),
+        Some(p) => Some(shared::bounded_read::read(p, MAX_PEM_BYTES).map_err(|e| {
+            CredentialsError::Read {
+                path: p.display().to_string(),
+                reason: e.to_string(),
+            }
         })?),
         None => None,
     };

@@ -101,20 +101,35 @@ pub enum ActorError {
 }
 
 impl ActorError {
-    /// The exit status `sweep actor` and `sweep-actor` end with: as
-    /// `sweep`'s README says, EX_USAGE for a bad address or token, EX_IOERR
-    /// for a file that cannot be read, 1 for the rest.
+    /// The exit status `sweep actor` and `sweep-actor` end with (see
+    /// [`exit_code`]), 1 for what it does not name.
     pub fn exit_code(&self) -> u8 {
-        use crate::credentials::CredentialsError;
         match self {
-            ActorError::Usage(_)
-            | ActorError::Link(LinkError::Address { .. })
-            | ActorError::Credentials(
-                CredentialsError::Empty { .. } | CredentialsError::Weak { .. },
-            ) => 64,
-            ActorError::Credentials(CredentialsError::Read { .. }) => 74,
-            _ => 1,
+            ActorError::Usage(_) => Some(64),
+            ActorError::Link(e) => exit_code(e),
+            ActorError::Credentials(e) => exit_code(e),
+            _ => None,
         }
+        .unwrap_or(1)
+    }
+}
+
+/// The exit status for this crate's errors, as `sweep`'s README says:
+/// EX_USAGE for a bad address or token, EX_IOERR for a file that cannot be
+/// read; `None` for the others (and for errors of other crates).
+pub fn exit_code(e: &(dyn std::error::Error + 'static)) -> Option<u8> {
+    use crate::credentials::CredentialsError;
+    if let Some(e) = e.downcast_ref::<ActorError>() {
+        return Some(e.exit_code());
+    }
+    match e.downcast_ref::<CredentialsError>() {
+        Some(CredentialsError::Read { .. }) => return Some(74),
+        Some(_) => return Some(64),
+        None => {}
+    }
+    match e.downcast_ref::<LinkError>() {
+        Some(LinkError::Address { .. }) => Some(64),
+        _ => None,
     }
 }
 

@@ -44,17 +44,7 @@ pub const MAX_WEIGHTS_BYTES: u64 = 1 << 30;
 
 /// Reads a weights file whole, refusing one larger than [`MAX_WEIGHTS_BYTES`].
 pub fn read_weights(file: &Path) -> std::io::Result<Vec<u8>> {
-    use std::io::Read;
-    let mut bytes = Vec::new();
-    std::fs::File::open(file)?
-        .take(MAX_WEIGHTS_BYTES + 1)
-        .read_to_end(&mut bytes)?;
-    if bytes.len() as u64 > MAX_WEIGHTS_BYTES {
-        return Err(std::io::Error::other(format!(
-            "larger than {MAX_WEIGHTS_BYTES} bytes: not a weights file"
-        )));
-    }
-    Ok(bytes)
+    shared::bounded_read::read(file, MAX_WEIGHTS_BYTES)
 }
 
 /// The weights file of a checkpoint directory, or the file itself.

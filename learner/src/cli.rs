@@ -89,8 +89,8 @@ fn exit_code(err: &anyhow::Error) -> u8 {
         if cause.downcast_ref::<crate::train::RunBusy>().is_some() {
             return EXIT_BUSY;
         }
-        if let Some(e) = cause.downcast_ref::<actor::process::ActorError>() {
-            return e.exit_code();
+        if let Some(code) = actor::process::exit_code(cause) {
+            return code;
         }
         if cause.downcast_ref::<crate::train::StateError>().is_some()
             || cause.downcast_ref::<crate::plot::BadMetrics>().is_some()

@@ -24,35 +24,20 @@ pub enum ConfigError {
 
 /// Reads a TOML file into `T`, naming the file, line and column of any error.
 pub fn load_toml<T: DeserializeOwned>(path: &Path) -> Result<T, ConfigError> {
-    use std::io::Read;
     let name = path.display().to_string();
-    let unreadable = |reason: String| ConfigError::Read {
-        path: name.clone(),
-        reason,
-    };
-    // Before it is opened (a FIFO would wait for a writer), and bounded (a
-    // device such as /dev/zero would be read until memory ran out).
-    let meta = std::fs::metadata(path).map_err(|e| unreadable(e.to_string()))?;
-    if !meta.is_file() {
-        return Err(unreadable("not a regular file".into()));
-    }
-    let too_large = || ConfigError::Invalid {
-        path: name.clone(),
-        message: format!(
-            "larger than {} MiB: not a configuration",
-            MAX_TOML_BYTES >> 20
-        ),
-    };
-    if meta.len() > MAX_TOML_BYTES {
-        return Err(too_large());
-    }
-    let mut bytes = Vec::new();
-    std::fs::File::open(path)
-        .and_then(|f| f.take(MAX_TOML_BYTES + 1).read_to_end(&mut bytes))
-        .map_err(|e| unreadable(e.to_string()))?;
-    if bytes.len() as u64 > MAX_TOML_BYTES {
-        return Err(too_large());
-    }
+    let bytes = shared::bounded_read::read(path, MAX_TOML_BYTES).map_err(|e| {
+        if e.kind() == std::io::ErrorKind::FileTooLarge {
+            ConfigError::Invalid {
+                path: name.clone(),
+                message: format!("{e}: not a TOML file of this project"),
+            }
+        } else {
+            ConfigError::Read {
+                path: name.clone(),
+                reason: e.to_string(),
+            }
+        }
+    })?;
     let text = String::from_utf8(bytes).map_err(|e| {
         let good = &e.as_bytes()[..e.utf8_error().valid_up_to()];
         let (line, col) = line_col(&String::from_utf8_lossy(good), good.len());
@@ -125,7 +110,7 @@ mod tests {
     }
 
     #[test]
-    fn a_file_that_is_not_text_or_not_a_file_is_refused_by_name() {
+    fn a_file_that_is_not_text_or_too_large_is_refused_by_name() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("c.toml");
         std::fs::write(&path, b"seed = 1\n# caf\xe9\n").unwrap();
@@ -135,11 +120,15 @@ mod tests {
             "{e}"
         );
         // Before, /dev/zero was read until memory ran out.
-        for p in ["/dev/zero", "/"] {
-            let e = load_toml::<Example>(Path::new(p)).unwrap_err();
-            assert!(matches!(e, ConfigError::Read { .. }), "{e}");
-            assert!(e.to_string().ends_with("not a regular file"), "{e}");
-        }
+        let e = load_toml::<Example>(Path::new("/dev/zero")).unwrap_err();
+        assert!(matches!(e, ConfigError::Invalid { .. }), "{e}");
+        assert!(
+            e.to_string()
+                .ends_with("larger than 16 MiB: not a TOML file of this project"),
+            "{e}"
+        );
+        let e = load_toml::<Example>(Path::new("/")).unwrap_err();
+        assert!(matches!(e, ConfigError::Read { .. }), "{e}");
     }
 
     use proptest::prelude::*;

@@ -222,10 +222,9 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let episodes = evaluate(&config)?;
     let stats: Vec<EpisodeStats> = episodes.iter().map(|e| e.stats).collect();
     let summary = Summary::new(&config.agent, &stats);
-    let stdout = std::io::stdout();
-    let mut out = stdout.lock();
+    let mut out = Vec::new();
     write_summary(&mut out, config.format, &[summary], &[&episodes])?;
-    Ok(())
+    crate::stdout::write(&String::from_utf8(out)?)
 }
 
 #[cfg(test)]

@@ -182,12 +182,11 @@ pub fn run(args: &PlotArgs) -> anyhow::Result<()> {
         if line.trim_ascii().is_empty() {
             continue;
         }
-        // Only the kinds drawn are parsed; the others need only look like
-        // a JSON object. A line of a drawn kind holds its name as a string,
-        // however it is spaced (a file written by hand, or by other tools).
-        let wanted = |kind: &[u8]| line.windows(kind.len()).any(|w| w == kind);
+        // Only the kinds drawn are parsed; the others (accounting lines can
+        // be megabytes) need only look like a JSON object.
+        let wanted = |kind| crate::train::line_is_kind(line, kind);
         let object = line.trim_ascii().starts_with(b"{") && line.trim_ascii().ends_with(b"}");
-        if whole && object && !wanted(br#""episode""#) && !wanted(br#""train""#) {
+        if whole && object && !wanted("episode") && !wanted("train") {
             continue;
         }
         let v: serde_json::Value = match serde_json::from_slice(line) {

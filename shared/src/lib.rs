@@ -5,6 +5,7 @@
 //! an actor and an evaluation all run this very code.
 
 pub mod agents;
+pub mod bounded_read;
 pub mod coarse;
 pub mod env;
 pub mod episode;

@@ -32,8 +32,8 @@ pub enum RoomFileErrorKind {
     Io(String),
     #[error("not UTF-8 text: a room file is plain text")]
     NotUtf8,
-    #[error("{bytes} bytes: a room file is at most {} MiB", MAX_FILE_BYTES >> 20)]
-    TooLarge { bytes: u64 },
+    #[error("larger than {} MiB, the most a room file may hold", MAX_FILE_BYTES >> 20)]
+    TooLarge,
     #[error("empty: the file has no grid rows")]
     Empty,
     #[error("unexpected character {0:?}: a cell is '#', '.' or a base marker '^', '>', 'v', '<'")]
@@ -63,31 +63,16 @@ pub const MAX_FILE_BYTES: u64 = 64 << 20;
 
 /// Reads and parses a `.room` file.
 pub fn read(path: &Path) -> Result<Room, RoomFileError> {
-    use std::io::Read;
     let name = path.display().to_string();
-    let fail = |kind| RoomFileError {
+    let bytes = crate::bounded_read::read(path, MAX_FILE_BYTES).map_err(|e| RoomFileError {
         file: name.clone(),
         at: None,
-        kind,
-    };
-    let io = |e: std::io::Error| fail(RoomFileErrorKind::Io(e.to_string()));
-    // Before it is opened: opening a FIFO waits for a writer.
-    let meta = std::fs::metadata(path).map_err(io)?;
-    if !meta.is_file() {
-        return Err(fail(RoomFileErrorKind::Io("not a regular file".into())));
-    }
-    let too_large = |bytes| fail(RoomFileErrorKind::TooLarge { bytes });
-    if meta.len() > MAX_FILE_BYTES {
-        return Err(too_large(meta.len()));
-    }
-    let mut bytes = Vec::with_capacity(meta.len() as usize);
-    std::fs::File::open(path)
-        .and_then(|f| f.take(MAX_FILE_BYTES + 1).read_to_end(&mut bytes))
-        .map_err(io)?;
-    // It grew as it was read.
-    if bytes.len() as u64 > MAX_FILE_BYTES {
-        return Err(too_large(bytes.len() as u64));
-    }
+        kind: if e.kind() == std::io::ErrorKind::FileTooLarge {
+            RoomFileErrorKind::TooLarge
+        } else {
+            RoomFileErrorKind::Io(e.to_string())
+        },
+    })?;
     let text = String::from_utf8(bytes).map_err(|e| {
         // The position of the first byte that is not UTF-8: bad data, not a
         // failed read.
@@ -317,30 +302,28 @@ mod tests {
     }
 
     #[test]
-    fn only_regular_files_of_a_bounded_size_are_read() {
-        for p in ["/dev/zero", "/dev/null", "/"] {
-            let e = read(Path::new(p)).unwrap_err();
-            assert_eq!(
-                e.kind,
-                RoomFileErrorKind::Io("not a regular file".into()),
-                "{p}"
-            );
-        }
+    fn files_and_devices_are_read_up_to_a_bound() {
+        // Before, /dev/zero was read until memory ran out.
+        let e = read(Path::new("/dev/zero")).unwrap_err();
+        assert_eq!(e.kind, RoomFileErrorKind::TooLarge);
+        assert!(
+            e.to_string()
+                .ends_with("larger than 64 MiB, the most a room file may hold"),
+            "{e}"
+        );
+        assert_eq!(
+            read(Path::new("/dev/null")).unwrap_err().kind,
+            RoomFileErrorKind::Empty
+        );
+        assert!(matches!(
+            read(Path::new("/")).unwrap_err().kind,
+            RoomFileErrorKind::Io(_)
+        ));
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("huge.room");
         let f = std::fs::File::create(&path).unwrap();
         f.set_len(MAX_FILE_BYTES + 1).unwrap();
-        let e = read(&path).unwrap_err();
-        assert_eq!(
-            e.kind,
-            RoomFileErrorKind::TooLarge {
-                bytes: MAX_FILE_BYTES + 1
-            }
-        );
-        assert!(
-            e.to_string().ends_with("a room file is at most 64 MiB"),
-            "{e}"
-        );
+        assert_eq!(read(&path).unwrap_err().kind, RoomFileErrorKind::TooLarge);
     }
 
     /// Each file of the conformance fixtures' `bad-rooms/` is refused at the line

@@ -157,10 +157,7 @@ fn load_path(path: &Path) -> Result<Vec<NamedRoom>, RoomSetError> {
         let p = entry.path();
         // Not `is_file`: a dangling link would be left out in silence; read,
         // it is an error that names it.
-        let room = p
-            .extension()
-            .is_some_and(|x| x.eq_ignore_ascii_case("room"));
-        if room && !p.is_dir() {
+        if p.extension().is_some_and(|x| x == "room") && !p.is_dir() {
             files.push(p);
         }
     }
@@ -232,9 +229,9 @@ mod tests {
     }
 
     #[test]
-    fn a_dangling_room_link_is_an_error_and_the_extension_has_any_case() {
+    fn a_dangling_room_link_is_an_error() {
         let dir = tempfile::tempdir().unwrap();
-        std::fs::write(dir.path().join("A.ROOM"), "#####\n#^..#\n#####\n").unwrap();
+        std::fs::write(dir.path().join("a.room"), "#####\n#^..#\n#####\n").unwrap();
         assert_eq!(RoomSpec::Path(dir.path().into()).load().unwrap().len(), 1);
         std::os::unix::fs::symlink("gone.room", dir.path().join("b.room")).unwrap();
         let err = RoomSpec::Path(dir.path().into())

@@ -199,6 +199,7 @@ fn a_full_stdout_is_an_io_error_and_a_closed_one_ends_quietly() {
     let svg = dir.path().join("r.svg");
     for args in [
         &["room", "--seed", "1"][..],
+        &["eval", "--agent", "roomba", "--rooms", "generated:2@1"],
         &[
             "render",
             "--agent",

@@ -357,11 +357,11 @@ pub fn check_unique<'a>(agents: impl IntoIterator<Item = &'a AgentEntry>) -> Res
 /// Whether a training run of `config` writes a checkpoint named `name`.
 pub fn trained_writes(config: &crate::train::TrainConfig, name: &str) -> bool {
     if let Some(k) = name.strip_prefix('e').and_then(|k| k.parse::<u32>().ok()) {
-        return name == format!("e{k}") && (1..=config.epsilon.periods).contains(&k);
+        return name == crate::train::epoch_name(k) && (1..=config.epsilon.periods).contains(&k);
     }
     if let Some(n) = name.strip_prefix("ep-").and_then(|n| n.parse::<u64>().ok()) {
         let every = config.checkpoint_every;
-        return name == format!("ep-{n:07}")
+        return name == crate::train::periodic_name(n)
             && every > 0
             && n > 0
             && n.is_multiple_of(every)

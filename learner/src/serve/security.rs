@@ -80,9 +80,11 @@ impl SecurityArgs {
         let tls = match (&self.tls_cert, &self.tls_key) {
             (Some(cert), Some(key)) => {
                 let read = |p: &PathBuf| {
-                    std::fs::read(p).map_err(|e| ConfigError::Read {
-                        path: p.display().to_string(),
-                        reason: e.to_string(),
+                    shared::bounded_read::read(p, actor::credentials::MAX_PEM_BYTES).map_err(|e| {
+                        ConfigError::Read {
+                            path: p.display().to_string(),
+                            reason: e.to_string(),
+                        }
                     })
                 };
                 // A connection that never finishes its handshake is let go,

@@ -278,7 +278,14 @@ pub(super) fn with_actor_processes(
     if logged.is_ok() {
         logged = write_accounting(run, &hub);
     }
-    outcome.and(logged).map(|()| stopped)
+    match (outcome, logged) {
+        // Not reported as the actors' failure: the caller would save a
+        // state after a metrics line that was cut short.
+        (Err(e), Err(w)) if e.downcast_ref::<super::ActorsFailed>().is_some() => {
+            Err(w.context(format!("after the actors failed ({e:#})")))
+        }
+        (outcome, logged) => outcome.and(logged).map(|()| stopped),
+    }
 }
 
 /// Inserts one batch (the loop stops taking batches once the run is over).
