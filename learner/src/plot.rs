@@ -157,6 +157,14 @@ fn chart(title: &str, xlabel: &str, ylabel: &str, s: &Series) -> String {
 }
 
 pub fn run(args: &PlotArgs) -> anyhow::Result<()> {
+    for p in draw(args)? {
+        crate::stdout::line(&p.display().to_string())?;
+    }
+    Ok(())
+}
+
+/// Writes the figures; returns their paths.
+pub fn draw(args: &PlotArgs) -> anyhow::Result<Vec<PathBuf>> {
     use std::io::BufRead;
     if args.window == 0 {
         return Err(crate::config::ConfigError::Value(
@@ -298,12 +306,13 @@ pub fn run(args: &PlotArgs) -> anyhow::Result<()> {
             ),
         ),
     ];
+    let mut written = Vec::new();
     for (name, svg) in figures {
         let p = out.join(name);
         write_atomic(&p, svg.as_bytes())?;
-        crate::stdout::line(&p.display().to_string())?;
+        written.push(p);
     }
-    Ok(())
+    Ok(written)
 }
 
 #[cfg(test)]

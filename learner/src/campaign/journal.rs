@@ -32,7 +32,7 @@ pub struct Chunk {
     pub chunk: usize,
     pub episodes: Vec<Episode>,
     /// Sum over the chunk's episodes of the coverage fraction at steps 0,
-    /// curve_every, 2 curve_every, … max_steps.
+    /// [`super::spec::Campaign::curve_steps`].
     pub curve: Vec<f64>,
 }
 

@@ -105,10 +105,14 @@ fn train_step(t: &TrainSpec, dir: &Path, stop: &AtomicBool) -> anyhow::Result<()
         TrainArgs {
             resume,
             run_dir: Some(dir.to_path_buf()),
+            caller_resumes: true,
             ..TrainArgs::default()
         }
     } else {
-        fresh
+        TrainArgs {
+            caller_resumes: true,
+            ..fresh
+        }
     };
     crate::train::check_resume_args(&args)?;
     crate::train::run(&args)?;
@@ -141,11 +145,14 @@ const GIT_COMMIT: &str = env!("SWEEP_GIT_COMMIT");
 /// The coverage fraction at steps 0, every, 2 every, … max_steps, from
 /// the covered count after each step (an episode that ended early stays
 /// where it ended).
-fn curve(covered: &[u32], free: u32, every: u32, max_steps: u32) -> Vec<f64> {
-    (0..=max_steps / every)
-        .map(|k| {
-            let t = (k * every) as usize;
-            let c = covered.get(t).or(covered.last()).copied().unwrap_or(1);
+fn curve(covered: &[u32], free: u32, steps: impl Iterator<Item = u32>) -> Vec<f64> {
+    steps
+        .map(|t| {
+            let c = covered
+                .get(t as usize)
+                .or(covered.last())
+                .copied()
+                .unwrap_or(1);
             f64::from(c) / f64::from(free)
         })
         .collect()
@@ -252,9 +259,10 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
     // Everything that does not need the training run is checked before it:
     // a misspelt room set or agent costs no training, and leaves the output
     // directory as it was.
-    let sets = load_sets(&campaign)?;
     // The file's own mistakes name it, as its parse errors do.
-    let in_file = |e: String| ConfigError::Value(format!("{}: {e}", args.file.display()));
+    let file = args.file.display().to_string();
+    let in_file = |e: String| ConfigError::Value(format!("{file}: {e}"));
+    let sets = load_sets(&campaign).with_context(|| file.clone())?;
     let out = &args.out;
     let train_dir = out.join("train");
     // The agents that need no training, expanded once: what the fingerprint
@@ -299,7 +307,8 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
     }
     let mut loaded = std::collections::HashMap::new();
     for a in early.iter().flatten().flatten() {
-        read_once(&mut loaded, &a.spec, campaign.train.is_some())?;
+        read_once(&mut loaded, &a.spec, campaign.train.is_some())
+            .with_context(|| format!("{file}: agents"))?;
     }
     if let Ok(mut entries) = std::fs::read_dir(out)
         && entries.next().is_some()
@@ -369,7 +378,11 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
     check_unique(&agents).map_err(in_file)?;
     let specs = agents
         .iter()
-        .map(|a| read_once(&mut loaded, &a.spec, campaign.train.is_some()).cloned())
+        .map(|a| {
+            read_once(&mut loaded, &a.spec, campaign.train.is_some())
+                .cloned()
+                .with_context(|| format!("{file}: agents"))
+        })
         .collect::<Result<Vec<_>, _>>()?;
     let points = campaign.curve_points();
     journal.check(|c| {
@@ -451,7 +464,7 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
                     &stop,
                     true,
                     |s, t| {
-                        let c = curve(&t.covered, s.free, campaign.curve_every, campaign.max_steps);
+                        let c = curve(&t.covered, s.free, campaign.curve_steps());
                         (s, c)
                     },
                 );
@@ -788,7 +801,25 @@ mod tests {
     #[test]
     fn curves_hold_their_last_value() {
         // Covered after each step; the episode completed at t = 3.
-        let c = curve(&[1, 2, 2, 4], 4, 2, 8);
+        let c = curve(&[1, 2, 2, 4], 4, [0, 2, 4, 6, 8].into_iter());
         assert_eq!(c, [0.25, 0.5, 1.0, 1.0, 1.0]);
+    }
+
+    #[test]
+    fn a_curve_ends_at_the_episodes_end() {
+        let campaign = |every: u32| -> Campaign {
+            toml::from_str(&format!(
+                "agents = [\"roomba\"]\nrooms = [\"generated:1@1\"]\nmax_steps = 100\n\
+                 curve_every = {every}\n"
+            ))
+            .unwrap()
+        };
+        // Before, the last point was step 90's, short of the episode's end.
+        let c = campaign(30);
+        assert_eq!(c.curve_steps().collect::<Vec<_>>(), [0, 30, 60, 90, 100]);
+        assert_eq!(c.curve_points(), 5);
+        let c = campaign(25);
+        assert_eq!(c.curve_steps().collect::<Vec<_>>(), [0, 25, 50, 75, 100]);
+        assert_eq!(c.curve_points(), 5);
     }
 }

@@ -142,7 +142,7 @@ fn boxes(
 }
 
 /// Mean coverage against the step, one line per cell.
-fn curves(title: &str, cells: &[&Cell<'_>], every: u32, max_steps: u32) -> String {
+fn curves(title: &str, cells: &[&Cell<'_>], steps: &[u32], max_steps: u32) -> String {
     let f = Frame {
         w: 760.0,
         h: 420.0,
@@ -175,8 +175,8 @@ fn curves(title: &str, cells: &[&Cell<'_>], every: u32, max_steps: u32) -> Strin
         let pts: String = c
             .curve
             .iter()
-            .enumerate()
-            .map(|(k, y)| format!("{:.1},{:.1} ", px(f64::from(k as u32 * every)), f.py(*y)))
+            .zip(steps)
+            .map(|(y, &t)| format!("{:.1},{:.1} ", px(f64::from(t)), f.py(*y)))
             .collect();
         let _ = writeln!(
             svg,
@@ -230,14 +230,14 @@ pub fn write(f: &Finished<'_>, cells: &[Cell<'_>], dir: &Path) -> anyhow::Result
             curves(
                 &format!("Coverage over the episode {on}"),
                 &here,
-                f.campaign.curve_every,
+                &f.campaign.curve_steps().collect::<Vec<_>>(),
                 f.campaign.max_steps,
             )
             .as_bytes(),
         )?;
     }
     if let Some(run) = &f.trained {
-        crate::plot::run(&crate::plot::PlotArgs {
+        crate::plot::draw(&crate::plot::PlotArgs {
             run_dir: run.clone(),
             out: Some(dir.join("training")),
             window: 100,

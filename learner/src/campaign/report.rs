@@ -4,7 +4,7 @@
 
 use super::journal::Episode;
 use super::spec::Report;
-use super::stats::{Mean, Paired, Proportion};
+use super::stats::{Better, Mean, Paired, Proportion};
 use super::{Finished, RoomSet};
 use crate::atomic::write_atomic;
 use crate::report::csv_field;
@@ -156,10 +156,15 @@ fn paired(base: &Cell<'_>, c: &Cell<'_>) -> serde_json::Value {
         "rooms": c.set.spec,
         "baseline": base.agent,
         "agent": c.agent,
-        "coverage_pp": Paired::of(&get(base, coverage), &get(c, coverage)),
-        "collisions": Paired::of(&get(base, collisions), &get(c, collisions)),
-        "steps": Paired::of(&get(base, steps), &get(c, steps)),
+        "coverage_pp": Paired::of(&get(base, coverage), &get(c, coverage), Better::Higher),
+        "collisions": Paired::of(&get(base, collisions), &get(c, collisions), Better::Lower),
+        "steps": Paired::of(&get(base, steps), &get(c, steps), Better::Lower),
     })
+}
+
+/// "1 room", "2 rooms".
+fn counted(n: usize, thing: &str) -> String {
+    format!("{n} {thing}{}", if n == 1 { "" } else { "s" })
 }
 
 fn pm(m: &Mean, digits: usize) -> String {
@@ -172,30 +177,35 @@ fn markdown(f: &Finished<'_>, cells: &[Cell<'_>], paired_rows: &[serde_json::Val
     let _ = writeln!(md, "# Campaign `{}`\n", f.campaign.name);
     let _ = writeln!(
         md,
-        "{} agents × {} room sets, {} episodes per room, at most {} steps; agent seed {}. \
+        "{} × {}, {} per room, at most {} steps; agent seed {}. \
          Every agent ran on the same rooms with the same seeds. ± is the half-width of the 95 % \
          confidence interval (Student's t; Wilson for % complete), over rooms: each room's mean \
          over its episodes is one sample, and n counts rooms.\n",
-        f.agents.len(),
-        f.sets.len(),
-        f.campaign.episodes_per_room,
+        counted(f.agents.len(), "agent"),
+        counted(f.sets.len(), "room set"),
+        counted(f.campaign.episodes_per_room as usize, "episode"),
         f.campaign.max_steps,
         f.campaign.seed
     );
     let _ = writeln!(
         md,
-        "- git commit `{}`, sweep {}\n- machine: {}, {} cores ({} threads used)\n- wall time {:.1} s over {} run(s)\n",
+        "- git commit `{}`, sweep {}\n- machine: {}, {} ({} used)\n- wall time {:.1} s over {}\n",
         m["git_commit"].as_str().unwrap_or("unknown"),
         m["sweep_version"].as_str().unwrap_or(""),
         m["cpu"].as_str().unwrap_or(""),
-        m["cores"],
-        m["threads"],
+        counted(m["cores"].as_u64().unwrap_or(0) as usize, "core"),
+        counted(m["threads"].as_u64().unwrap_or(0) as usize, "thread"),
         m["wall_s"].as_f64().unwrap_or(0.0),
-        m["runs"]
+        counted(m["runs"].as_u64().unwrap_or(0) as usize, "run")
     );
     for set in f.sets {
         let here: Vec<&Cell<'_>> = cells.iter().filter(|c| std::ptr::eq(c.set, set)).collect();
-        let _ = writeln!(md, "## Rooms `{}` ({} rooms)\n", set.spec, set.rooms.len());
+        let _ = writeln!(
+            md,
+            "## Rooms `{}` ({})\n",
+            set.spec,
+            counted(set.rooms.len(), "room")
+        );
         let _ = writeln!(
             md,
             "| agent | episodes | coverage % | collisions | steps | % complete |"
@@ -342,6 +352,7 @@ pub fn write_all(f: &Finished<'_>, out: &Path) -> anyhow::Result<()> {
                 "agent": c.agent,
                 "rooms": c.set.spec,
                 "every": f.campaign.curve_every,
+                "steps": f.campaign.curve_steps().collect::<Vec<_>>(),
                 "mean_coverage_percent": c.curve,
             })).collect::<Vec<_>>(),
         });

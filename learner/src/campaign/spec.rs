@@ -95,10 +95,21 @@ pub struct Campaign {
 }
 
 impl Campaign {
-    /// Points on each coverage-over-time curve: steps 0, curve_every, …
-    /// up to max_steps.
+    /// Points on each coverage-over-time curve (see [`Campaign::curve_steps`]).
     pub fn curve_points(&self) -> usize {
-        (self.max_steps / self.curve_every) as usize + 1
+        (self.max_steps / self.curve_every) as usize
+            + 1
+            + usize::from(!self.max_steps.is_multiple_of(self.curve_every))
+    }
+
+    /// The steps of the coverage-over-time curves: 0, curve_every, …, and
+    /// max_steps itself where curve_every does not divide it, so that a
+    /// curve ends at the episodes' coverage.
+    pub fn curve_steps(&self) -> impl Iterator<Item = u32> {
+        let (every, max) = (self.curve_every, self.max_steps);
+        (0..=max / every)
+            .map(move |k| k * every)
+            .chain((!max.is_multiple_of(every)).then_some(max))
     }
 }
 

@@ -113,23 +113,35 @@ impl Proportion {
     }
 }
 
+/// Which way a metric is better.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Better {
+    Higher,
+    Lower,
+}
+
 /// `b - a` over pairs of episodes on the same room and seed.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Paired {
     pub diff: Mean,
-    /// Pairs where b is higher, equal, lower.
+    /// Pairs where b is better, the same, worse (for collisions and steps
+    /// fewer is better).
     pub wins: usize,
     pub ties: usize,
     pub losses: usize,
 }
 
 impl Paired {
-    pub fn of(a: &[f64], b: &[f64]) -> Paired {
+    pub fn of(a: &[f64], b: &[f64], better: Better) -> Paired {
         assert_eq!(a.len(), b.len(), "pairs need equal samples");
         let diff = Mean::of(a.iter().zip(b).map(|(x, y)| y - x));
         let (mut wins, mut ties, mut losses) = (0, 0, 0);
         for (x, y) in a.iter().zip(b) {
-            match y.partial_cmp(x) {
+            let order = match better {
+                Better::Higher => y.partial_cmp(x),
+                Better::Lower => x.partial_cmp(y),
+            };
+            match order {
                 Some(std::cmp::Ordering::Greater) => wins += 1,
                 Some(std::cmp::Ordering::Less) => losses += 1,
                 _ => ties += 1,
@@ -188,9 +200,16 @@ mod tests {
 
     #[test]
     fn pairs_count_wins_and_differences() {
-        let p = Paired::of(&[1.0, 2.0, 3.0], &[2.0, 2.0, 1.0]);
+        let p = Paired::of(&[1.0, 2.0, 3.0], &[2.0, 2.5, 2.0], Better::Higher);
+        assert_eq!((p.wins, p.ties, p.losses), (2, 0, 1));
+        assert!((p.diff.mean - (0.5 / 3.0)).abs() < 1e-12);
+        // Fewer collisions win: before, they counted as losses.
+        let p = Paired::of(&[1.0, 2.0, 3.0], &[2.0, 2.0, 1.0], Better::Lower);
         assert_eq!((p.wins, p.ties, p.losses), (1, 1, 1));
-        assert!((p.diff.mean - (-1.0 / 3.0)).abs() < 1e-12);
+        let p = Paired::of(&[5.0, 5.0], &[1.0, 9.0], Better::Lower);
+        assert_eq!((p.wins, p.ties, p.losses), (1, 0, 1));
+        let p = Paired::of(&[5.0, 5.0, 5.0], &[1.0, 1.0, 9.0], Better::Lower);
+        assert_eq!((p.wins, p.losses), (2, 1));
         assert_eq!(
             five_numbers(&[4.0, 1.0, 3.0, 2.0, 5.0]),
             Some([1.0, 2.0, 3.0, 4.0, 5.0])

@@ -113,6 +113,10 @@ pub struct TrainArgs {
     /// the file or the flags say otherwise.
     #[arg(skip)]
     pub learner_defaults: bool,
+    /// The caller (a campaign) says how to continue a stopped run: no
+    /// `sweep train --resume` hint of its own.
+    #[arg(skip)]
+    pub caller_resumes: bool,
 }
 
 /// Validation rooms a run may ask for: every checkpoint plays them all.

@@ -917,7 +917,9 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         }
     };
     run.save_state()?;
-    if stopped {
+    if stopped && args.caller_resumes {
+        eprintln!("stopped after {} episodes", run.counters.episodes);
+    } else if stopped {
         eprintln!(
             "stopped after {} episodes; continue with: {}",
             run.counters.episodes,
