@@ -560,17 +560,17 @@ mod tests {
             (
                 "[\"roomba\", \"trained:e?\"]",
                 "[\"generated:0@1\"]",
-                "generated:0@1",
+                "c.toml: rooms: \"generated:0@1\"",
             ),
             (
                 "[\"rumba\", \"trained:e?\"]",
                 "[\"generated:2@1\"]",
-                "rumba",
+                "c.toml: agents: unknown agent \"rumba\"",
             ),
             (
                 "[\"dqn:/nonexistent/e1\"]",
                 "[\"generated:2@1\"]",
-                "/nonexistent/e1",
+                "c.toml: agents: /nonexistent/e1",
             ),
             (
                 "[\"trained:e6@0.05\"]",
