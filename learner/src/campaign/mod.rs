@@ -256,6 +256,12 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
     if args.threads == Some(0) {
         return Err(ConfigError::Value("--threads must be at least 1".into()).into());
     }
+    if campaign.reports.is_empty() {
+        tracing::warn!(
+            "{}: reports = []: no report is written; the results are in journal.jsonl only",
+            args.file.display()
+        );
+    }
     // Everything that does not need the training run is checked before it:
     // a misspelt room set or agent costs no training, and leaves the output
     // directory as it was.
