@@ -94,6 +94,11 @@ fn an_interrupted_campaign_resumes_to_the_same_results() {
     crate::signal(child.id(), "-INT");
     let status = wait(&mut child, Duration::from_secs(60));
     assert_eq!(status.code(), Some(130), "interrupted, and says so");
+    // One way to continue, the campaign's (not `sweep train --resume`).
+    let mut said = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut said).unwrap();
+    assert!(said.contains("run the same command again"), "{said}");
+    assert!(!said.contains("train --resume"), "{said}");
     assert!(!parts.join("results.csv").exists());
     finish(&file, &parts);
     assert_eq!(read(&parts.join("results.csv")), csv);

@@ -142,8 +142,8 @@ pub fn cpu_model() -> String {
 /// whatever repository the campaign happens to run in.
 const GIT_COMMIT: &str = env!("SWEEP_GIT_COMMIT");
 
-/// The coverage fraction at steps 0, every, 2 every, … max_steps, from
-/// the covered count after each step (an episode that ended early stays
+/// The coverage fraction at each of `steps`, from the covered count after
+/// each step (an episode that ended early stays
 /// where it ended).
 fn curve(covered: &[u32], free: u32, steps: impl Iterator<Item = u32>) -> Vec<f64> {
     steps
@@ -424,10 +424,20 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
             ));
         }
         if c.curve.len() != points || c.curve.iter().any(|v| !v.is_finite()) {
+            // Before its curves ended at max_steps, sweep wrote one point
+            // fewer where curve_every does not divide it.
+            let earlier = !campaign.max_steps.is_multiple_of(campaign.curve_every)
+                && c.curve.len() + 1 == points;
             return Err(format!(
-                "chunk {}: a curve of {} points, not {points}",
+                "chunk {}: a curve of {} points, not {points}{}",
                 c.chunk,
-                c.curve.len()
+                c.curve.len(),
+                if earlier {
+                    " (a journal of an earlier sweep, whose curves stopped before \
+                     max_steps: give a new --out)"
+                } else {
+                    ""
+                }
             ));
         }
         Ok(())
@@ -823,9 +833,14 @@ mod tests {
         // Before, the last point was step 90's, short of the episode's end.
         let c = campaign(30);
         assert_eq!(c.curve_steps().collect::<Vec<_>>(), [0, 30, 60, 90, 100]);
-        assert_eq!(c.curve_points(), 5);
         let c = campaign(25);
         assert_eq!(c.curve_steps().collect::<Vec<_>>(), [0, 25, 50, 75, 100]);
-        assert_eq!(c.curve_points(), 5);
+        for every in [1, 3, 7, 25, 30, 99, 100, 101, 1000] {
+            let c = campaign(every);
+            let steps: Vec<u32> = c.curve_steps().collect();
+            assert_eq!(c.curve_points(), steps.len(), "{every}");
+            assert_eq!((steps[0], steps[steps.len() - 1]), (0, 100), "{every}");
+            assert!(steps.windows(2).all(|w| w[0] < w[1]), "{every}");
+        }
     }
 }

@@ -20,7 +20,7 @@ pub struct Cell<'a> {
     pub agent: &'a str,
     pub set: &'a RoomSet,
     pub episodes: Vec<Episode>,
-    /// Mean coverage in percent at steps 0, every, 2 every, …
+    /// Mean coverage in percent at [`super::spec::Campaign::curve_steps`].
     pub curve: Vec<f64>,
 }
 
@@ -422,5 +422,33 @@ mod tests {
         assert_eq!((m.n, m.mean), (2, 45.0));
         let d = done(&e);
         assert_eq!((d.n, d.p), (2, 0.75));
+    }
+
+    #[test]
+    fn fewer_collisions_and_steps_are_wins() {
+        let set = RoomSet {
+            spec: "two".into(),
+            rooms: Vec::new(),
+            jobs: Vec::new(),
+        };
+        let cell = |agent, collisions, steps| Cell {
+            agent,
+            set: &set,
+            episodes: (0..2)
+                .map(|r| Episode {
+                    collisions,
+                    steps,
+                    ..episode(r, 0, 5, false)
+                })
+                .collect(),
+            curve: Vec::new(),
+        };
+        let p = paired(&cell("roomba", 180, 1800), &cell("frontier", 15, 300));
+        // Before, fewer counted as losses.
+        for metric in ["collisions", "steps"] {
+            assert_eq!(p[metric]["wins"], 2, "{metric}: {p}");
+            assert_eq!(p[metric]["losses"], 0, "{metric}: {p}");
+        }
+        assert_eq!(p["coverage_pp"]["ties"], 2, "{p}");
     }
 }
