@@ -258,6 +258,13 @@ impl Run {
             .validate()
             .with_context(|| format!("{}: not a configuration to resume", file.display()))?;
         let path = dir.join("checkpoints").join(RESUME_FILE);
+        let mismatch = |what: String| -> anyhow::Error {
+            StateError::Mismatch {
+                path: path.display().to_string(),
+                what,
+            }
+            .into()
+        };
         let bytes = std::fs::read(&path)
             .with_context(|| format!("{}: no saved state to resume from", path.display()))?;
         let s = RunState::decode(&bytes, config.dqn, &path.display().to_string())?;
@@ -280,48 +287,34 @@ impl Run {
             let sampled = |p: Option<crate::replay::Prioritized>| {
                 p.map_or("uniformly".into(), |p| format!("by priority ({p:?})"))
             };
-            return Err(StateError::Mismatch {
-                path: path.display().to_string(),
-                what: format!(
-                    "its replay is sampled {}, config.toml says {}",
-                    sampled(saved_priority),
-                    sampled(config.prioritized)
-                ),
-            }
-            .into());
+            return Err(mismatch(format!(
+                "its replay is sampled {}, config.toml says {}",
+                sampled(saved_priority),
+                sampled(config.prioritized)
+            )));
         }
         if s.replay.capacity() != config.replay_capacity {
-            return Err(StateError::Mismatch {
-                path: path.display().to_string(),
-                what: format!(
-                    "its replay holds {} transitions, config.toml says replay_capacity = {}",
-                    s.replay.capacity(),
-                    config.replay_capacity
-                ),
-            }
-            .into());
+            return Err(mismatch(format!(
+                "its replay holds {} transitions, config.toml says replay_capacity = {}",
+                s.replay.capacity(),
+                config.replay_capacity
+            )));
         }
         if s.dqn.layout() != config.layout() {
-            return Err(StateError::Mismatch {
-                path: path.display().to_string(),
-                what: format!(
-                    "its network takes the {} observation, config.toml says {}",
-                    s.dqn.layout(),
-                    config.layout()
-                ),
-            }
-            .into());
+            return Err(mismatch(format!(
+                "its network takes the {} observation, config.toml says {}",
+                s.dqn.layout(),
+                config.layout()
+            )));
         }
         let (have, want) = (
             s.dqn.params().describe(),
             describe(config.model, config.hidden_units, config.filters),
         );
         if have != want {
-            return Err(StateError::Mismatch {
-                path: path.display().to_string(),
-                what: format!("its network is {have}, config.toml says {want}"),
-            }
-            .into());
+            return Err(mismatch(format!(
+                "its network is {have}, config.toml says {want}"
+            )));
         }
         let checkpoints = dir.join("checkpoints");
         if s.counters.episodes >= config.episodes
@@ -338,14 +331,10 @@ impl Run {
         }
         if s.counters.episodes > config.episodes {
             // A run never trains past its episodes: config.toml was edited.
-            return Err(StateError::Mismatch {
-                path: path.display().to_string(),
-                what: format!(
-                    "it has trained {} episodes, and config.toml says the run has {}",
-                    s.counters.episodes, config.episodes
-                ),
-            }
-            .into());
+            return Err(mismatch(format!(
+                "it has trained {} episodes, and config.toml says the run has {}",
+                s.counters.episodes, config.episodes
+            )));
         }
         // Metrics written after the saved state would be written again: drop them.
         let metrics_path = dir.join(METRICS_FILE);
@@ -371,16 +360,12 @@ impl Run {
         if held < s.counters.metrics_len {
             // Growing it would pad it with zero bytes: an older copy, not
             // this state's metrics.
-            return Err(StateError::Mismatch {
-                path: path.display().to_string(),
-                what: format!(
-                    "{} holds {held} bytes, and the state was saved after {} bytes of it \
+            return Err(mismatch(format!(
+                "{} holds {held} bytes, and the state was saved after {} bytes of it \
                      (an older copy of the run?)",
-                    metrics_path.display(),
-                    s.counters.metrics_len
-                ),
-            }
-            .into());
+                metrics_path.display(),
+                s.counters.metrics_len
+            )));
         }
         // Cut anywhere but after this state's last episode, the file would
         // lose lines, or keep half of one (a state copied from another run).
@@ -394,22 +379,18 @@ impl Run {
             _ => None,
         };
         if matches!(last, MetricsEnd::MidLine) || (expected.is_some() && found != expected) {
-            return Err(StateError::Mismatch {
-                path: path.display().to_string(),
-                what: format!(
-                    "it was saved after {} episodes and {} bytes of {}, which {} (a state \
+            return Err(mismatch(format!(
+                "it was saved after {} episodes and {} bytes of {}, which {} (a state \
                      of another run?)",
-                    s.counters.episodes,
-                    s.counters.metrics_len,
-                    metrics_path.display(),
-                    match (&last, found) {
-                        (MetricsEnd::MidLine, _) => "end mid-line there".to_string(),
-                        (_, Some(n)) => format!("end with episode {n} there"),
-                        _ => "hold no episode up to there".to_string(),
-                    }
-                ),
-            }
-            .into());
+                s.counters.episodes,
+                s.counters.metrics_len,
+                metrics_path.display(),
+                match (&last, found) {
+                    (MetricsEnd::MidLine, _) => "end mid-line there".to_string(),
+                    (_, Some(n)) => format!("end with episode {n} there"),
+                    _ => "hold no episode up to there".to_string(),
+                }
+            )));
         }
         metrics
             .set_len(s.counters.metrics_len)
