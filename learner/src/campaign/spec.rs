@@ -38,6 +38,10 @@ pub struct TrainSpec {
     /// very same checkpoints (and so the same results) [default: true].
     #[serde(default = "yes")]
     pub deterministic: bool,
+    /// A `sweep train --config` file: any field of the run's configuration
+    /// (the fields above win over it). Relative to where the command runs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub config: Option<PathBuf>,
 }
 
 impl TrainSpec {
@@ -49,6 +53,7 @@ impl TrainSpec {
             seed: Some(self.seed),
             view: self.view,
             deterministic: self.deterministic,
+            config: self.config.clone(),
             run_dir: Some(run_dir.to_path_buf()),
             ..crate::train::TrainArgs::default()
         }
@@ -660,6 +665,22 @@ mod tests {
             e.contains("c.toml") && e.contains("must be in (0, 1]"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn a_train_section_takes_a_configuration_file() {
+        let nstep = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/train/paper-nstep3.toml");
+        let spec: TrainSpec = toml::from_str(&format!(
+            "episodes = 200\nconfig = {:?}\n",
+            nstep.display().to_string()
+        ))
+        .unwrap();
+        let c = spec.args(Path::new("/nonexistent")).resolve().unwrap();
+        assert_eq!((c.n_steps, c.episodes, c.deterministic), (3, 200, true));
+        // Without one, the preset as it is.
+        let plain: TrainSpec = toml::from_str("episodes = 200\n").unwrap();
+        assert_eq!(plain.args(Path::new("/x")).resolve().unwrap().n_steps, 1);
+        assert!(!toml::to_string(&plain).unwrap().contains("config"));
     }
 
     #[test]
