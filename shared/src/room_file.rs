@@ -36,7 +36,10 @@ pub enum RoomFileErrorKind {
     TooLarge,
     #[error("empty: the file has no grid rows")]
     Empty,
-    #[error("unexpected character {0:?}: a cell is '#', '.' or a base marker '^', '>', 'v', '<'")]
+    #[error(
+        "unexpected character {0:?}{hint}: a cell is '#', '.' or a base marker '^', '>', 'v', '<'",
+        hint = what_it_is(*.0)
+    )]
     BadCharacter(char),
     #[error("row length is {got}, expected {expected} (the length of the first row)")]
     RowLength { got: usize, expected: usize },
@@ -60,6 +63,16 @@ pub enum RoomFileErrorKind {
 /// past any room an episode of 1800 steps can cover. Without a bound a
 /// device (`/dev/zero`) or a runaway file would be read until memory ran out.
 pub const MAX_FILE_BYTES: u64 = 64 << 20;
+
+/// What an invisible character a room file may hold by accident is.
+fn what_it_is(c: char) -> &'static str {
+    match c {
+        '\u{feff}' => " (a byte-order mark: save the file as UTF-8 without one)",
+        '\t' => " (a tab)",
+        '\u{a0}' => " (a no-break space)",
+        _ => "",
+    }
+}
 
 /// Reads and parses a `.room` file.
 pub fn read(path: &Path) -> Result<Room, RoomFileError> {
@@ -299,6 +312,18 @@ mod tests {
         std::fs::write(&path, b"###\n#^\xff\n###\n").unwrap();
         let e = read(&path).unwrap_err();
         assert_eq!((e.at, &e.kind), (Some((2, 3)), &RoomFileErrorKind::NotUtf8));
+    }
+
+    #[test]
+    fn an_invisible_character_is_named() {
+        let e = parse("\u{feff}###\n#^#\n###\n", "b.room").unwrap_err();
+        assert_eq!(e.at, Some((1, 1)));
+        assert!(
+            e.to_string().contains("'\\u{feff}' (a byte-order mark"),
+            "{e}"
+        );
+        let e = parse("###\n#^\t\n###\n", "t.room").unwrap_err();
+        assert!(e.to_string().contains("'\\t' (a tab): a cell is"), "{e}");
     }
 
     #[test]
