@@ -258,3 +258,47 @@ fn tls_and_the_token_guard_serve_and_training() {
     assert!(sessions >= 1, "the learner's own actor ran: {metrics}");
     assert!(run.join("checkpoints/final/weights.sweepnet").exists());
 }
+
+#[test]
+fn learner_sh_leaves_an_unresumable_run_in_place_when_its_flags_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let certs = dir.path().join("certs");
+    if let Err(why) = certificate(&certs) {
+        crate::skip_unless_required("cannot make a test certificate with openssl", &why);
+        return;
+    }
+    // A run that saved no resume state: its configuration alone.
+    let run = dir.path().join("run");
+    std::fs::create_dir(&run).unwrap();
+    let config = Command::new(exe())
+        .args(["learner", "--dry-run", "--episodes", "5"])
+        .output()
+        .unwrap();
+    assert!(config.status.success());
+    std::fs::write(run.join("config.toml"), &config.stdout).unwrap();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/local/learner.sh");
+    let out = Command::new("bash")
+        .arg(&script)
+        .args(["127.0.0.1:0", path_str(&certs), path_str(&run)])
+        .args(["--episodes", "0"])
+        .env("SWEEP", exe())
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&out.stderr);
+    // Before, the run was moved aside first, and then sweep refused the flag.
+    assert_eq!(out.status.code(), Some(64), "{said}");
+    assert!(said.contains("episodes must be at least 1"), "{said}");
+    assert_eq!(
+        std::fs::read(run.join("config.toml")).unwrap(),
+        config.stdout
+    );
+    let names: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(
+        !names.iter().any(|n| n.contains("unresumable")),
+        "{names:?}"
+    );
+}
