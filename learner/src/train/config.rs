@@ -776,15 +776,76 @@ impl TrainArgs {
         }
         // The schedule spans the run: X is the episode count.
         c.epsilon.episodes = c.episodes;
-        // Named with the file it most likely came from.
+        // Named with the line of the file that set it, where one did.
         c.validate().map_err(|e| match (&self.config, e) {
-            (Some(path), ConfigError::Value(why)) => {
-                ConfigError::Value(format!("{} (or a flag): {why}", path.display()))
-            }
+            (Some(path), ConfigError::Value(why)) => locate_in_file(path, why),
             (_, e) => e,
         })?;
         Ok(c)
     }
+}
+
+/// A refused value, at the line of `path` that sets it. Messages start with
+/// the field (`dqn.learning_rate must be …`); a field the file does not set
+/// came from a flag or the preset, and the file is not blamed.
+fn locate_in_file(path: &std::path::Path, why: String) -> ConfigError {
+    let field: String = why
+        .chars()
+        .take_while(|c| c.is_ascii_lowercase() || *c == '_' || *c == '.')
+        .collect();
+    let text = shared::bounded_read::read(path, crate::config::MAX_TOML_BYTES)
+        .ok()
+        .and_then(|b| String::from_utf8(b).ok())
+        .unwrap_or_default();
+    match (is_field(&field), key_position(&text, &field)) {
+        (true, Some((line, col))) => ConfigError::Parse {
+            path: path.display().to_string(),
+            line,
+            col,
+            message: why,
+        },
+        (true, None) => ConfigError::Value(why),
+        (false, _) => ConfigError::Value(format!("{} (or a flag): {why}", path.display())),
+    }
+}
+
+/// Whether `dotted` names a field of the saved configuration.
+fn is_field(dotted: &str) -> bool {
+    let Ok(toml::Value::Table(mut at)) = toml::Value::try_from(TrainConfig::paper()) else {
+        return false;
+    };
+    let mut parts = dotted.split('.').peekable();
+    while let Some(p) = parts.next() {
+        match at.remove(p) {
+            Some(toml::Value::Table(t)) if parts.peek().is_some() => at = t,
+            Some(toml::Value::Table(_)) => return false,
+            Some(_) => return parts.peek().is_none(),
+            None => return false,
+        }
+    }
+    false
+}
+
+/// The 1-based line and column of the key `dotted` (`dqn.learning_rate`)
+/// in TOML text: under its table's header, or dotted at the top.
+fn key_position(text: &str, dotted: &str) -> Option<(usize, usize)> {
+    let (table, key) = dotted.rsplit_once('.').unwrap_or(("", dotted));
+    let mut current = "";
+    for (i, line) in text.lines().enumerate() {
+        let t = line.trim_start();
+        if let Some(header) = t.strip_prefix('[') {
+            current = header.split(']').next().unwrap_or("").trim();
+            continue;
+        }
+        let Some((k, _)) = t.split_once('=') else {
+            continue;
+        };
+        let k = k.trim();
+        if (current == table && k == key) || (current.is_empty() && k == dotted) {
+            return Some((i + 1, line.len() - t.len() + 1));
+        }
+    }
+    None
 }
 
 #[cfg(test)]
@@ -1180,12 +1241,23 @@ mod tests {
                 .to_string();
             assert!(e.contains(says), "{text}: {e}");
         }
-        // A value refused once resolved names the file.
-        let e = with_file("batch_size = 65537\n", TrainArgs::default()).unwrap_err();
+        // A value refused once resolved names the line that set it.
+        let e = with_file("seed = 1\nbatch_size = 65537\n", TrainArgs::default()).unwrap_err();
+        assert!(e.to_string().contains("t.toml:2:1: batch_size"), "{e}");
+        let e = with_file("[dqn]\n  learning_rate = -1e-3\n", TrainArgs::default()).unwrap_err();
         assert!(
-            e.to_string().contains("t.toml (or a flag): batch_size"),
+            e.to_string().contains("t.toml:2:3: dqn.learning_rate"),
             "{e}"
         );
+        // A value from a flag does not blame the file.
+        let flag = TrainArgs {
+            envs: Some(0),
+            ..TrainArgs::default()
+        };
+        let e = with_file("seed = 1\n", flag).unwrap_err().to_string();
+        assert!(e.starts_with("envs must be at least 1"), "{e}");
+        assert!(is_field("dqn.learning_rate") && is_field("episodes"));
+        assert!(!is_field("the") && !is_field("dqn") && !is_field("dqn.nothing"));
         // The schedule's X may be written when it agrees.
         let c = with_file(
             "episodes = 50\n[epsilon]\nepisodes = 50\n",
