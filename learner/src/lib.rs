@@ -25,4 +25,5 @@ pub mod signals;
 pub mod status;
 pub mod stdout;
 pub mod supervise;
+pub mod ticks;
 pub mod train;

@@ -95,25 +95,30 @@ fn chart(title: &str, xlabel: &str, ylabel: &str, s: &Series) -> String {
         y1 = y0 + 1.0;
     }
     let x1 = if x1 > x0 { x1 } else { x0 + 1.0 };
+    let ya = crate::ticks::axis(y0, y1, 5);
+    let xa = crate::ticks::inside(x0, x1, 5);
+    let (y0, y1) = (ya.lo, ya.hi);
     let px = |x: f64| left + (x - x0) / (x1 - x0) * (w - left - right);
     let py = |y: f64| h - bottom - (y - y0) / (y1 - y0) * (h - bottom - top);
     let mut svg = svg_head(w, h, title);
-    for k in 0..=5 {
-        let yv = y0 + (y1 - y0) * f64::from(k) / 5.0;
-        let xv = x0 + (x1 - x0) * f64::from(k) / 5.0;
+    for &yv in &ya.ticks {
         let _ = writeln!(
             svg,
-            r##"<line x1="{left}" y1="{y:.1}" x2="{:.1}" y2="{y:.1}" stroke="#e4e4e4"/><text x="{:.1}" y="{:.1}" text-anchor="end">{yv:.3}</text>"##,
+            r##"<line x1="{left}" y1="{y:.1}" x2="{:.1}" y2="{y:.1}" stroke="#e4e4e4"/><text x="{:.1}" y="{:.1}" text-anchor="end">{yv:.d$}</text>"##,
             w - right,
             left - 6.0,
             py(yv) + 4.0,
-            y = py(yv)
+            y = py(yv),
+            d = ya.decimals
         );
+    }
+    for &xv in &xa.ticks {
         let _ = writeln!(
             svg,
-            r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">{xv:.0}</text>"#,
+            r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">{xv:.d$}</text>"#,
             px(xv),
-            h - bottom + 18.0
+            h - bottom + 18.0,
+            d = xa.decimals
         );
     }
     let _ = writeln!(

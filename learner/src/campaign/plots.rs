@@ -37,16 +37,17 @@ impl Frame {
     fn open(&self, title: &str, ylabel: &str) -> String {
         let (w, h) = (self.w, self.h);
         let mut svg = svg_head(w, h, title);
-        for k in 0..=5 {
-            let yv = self.y0 + (self.y1 - self.y0) * f64::from(k) / 5.0;
+        let axis = crate::ticks::axis(self.y0, self.y1, 5);
+        for &yv in &axis.ticks {
             let y = self.py(yv);
             let _ = writeln!(
                 svg,
-                r##"<line x1="{}" y1="{y:.1}" x2="{}" y2="{y:.1}" stroke="#e4e4e4"/><text x="{}" y="{:.1}" text-anchor="end">{yv:.0}</text>"##,
+                r##"<line x1="{}" y1="{y:.1}" x2="{}" y2="{y:.1}" stroke="#e4e4e4"/><text x="{}" y="{:.1}" text-anchor="end">{yv:.d$}</text>"##,
                 self.left,
                 w - self.right,
                 self.left - 6.0,
-                y + 4.0
+                y + 4.0,
+                d = axis.decimals
             );
         }
         let mid = (self.top + h - self.bottom) / 2.0;
@@ -65,11 +66,9 @@ fn range(values: impl Iterator<Item = f64>) -> (f64, f64) {
         lo = lo.min(v);
         hi = hi.max(v);
     }
-    if hi <= lo {
-        (lo, lo + 1.0)
-    } else {
-        (lo, hi * 1.05)
-    }
+    // Widened to round ticks: the grid drawn is the frame's own.
+    let a = crate::ticks::axis(lo, if hi <= lo { lo + 1.0 } else { hi }, 5);
+    (a.lo, a.hi)
 }
 
 /// Box plots (whiskers at the extremes) of `value` per cell.
@@ -155,8 +154,7 @@ fn curves(title: &str, cells: &[&Cell<'_>], steps: &[u32], max_steps: u32) -> St
     };
     let mut svg = f.open(title, "mean coverage %");
     let px = |t: f64| f.left + t / f64::from(max_steps.max(1)) * (f.w - f.left - f.right);
-    for k in 0..=6 {
-        let t = f64::from(max_steps) * f64::from(k) / 6.0;
+    for t in crate::ticks::inside(0.0, f64::from(max_steps), 6).ticks {
         let _ = writeln!(
             svg,
             r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">{t:.0}</text>"#,
