@@ -776,8 +776,26 @@ impl TrainArgs {
         }
         // The schedule spans the run: X is the episode count.
         c.epsilon.episodes = c.episodes;
-        // Named with the line of the file that set it, where one did.
+        // Named with the line of the file that set it, where one did (a
+        // flag wins over the file: its value is not the file's).
+        let flagged = [
+            ("episodes", self.episodes.is_some()),
+            ("actors", self.actors.is_some()),
+            ("transport", self.transport.is_some()),
+            ("envs", self.envs.is_some()),
+            ("seed", self.seed.is_some()),
+            ("view", self.view.is_some()),
+            ("observation", self.observation.is_some()),
+            ("model", self.model.is_some()),
+        ];
         c.validate().map_err(|e| match (&self.config, e) {
+            (Some(_), ConfigError::Value(why))
+                if flagged
+                    .iter()
+                    .any(|(f, given)| *given && why.split([' ', ':', '.']).next() == Some(f)) =>
+            {
+                ConfigError::Value(why)
+            }
             (Some(path), ConfigError::Value(why)) => locate_in_file(path, why),
             (_, e) => e,
         })?;
@@ -1256,6 +1274,13 @@ mod tests {
         };
         let e = with_file("seed = 1\n", flag).unwrap_err().to_string();
         assert!(e.starts_with("envs must be at least 1"), "{e}");
+        // Not even where the file sets it too: the flag's value is refused.
+        let flag = TrainArgs {
+            episodes: Some(0),
+            ..TrainArgs::default()
+        };
+        let e = with_file("episodes = 5\n", flag).unwrap_err().to_string();
+        assert!(e.starts_with("episodes must be at least 1"), "{e}");
         assert!(is_field("dqn.learning_rate") && is_field("episodes"));
         assert!(!is_field("the") && !is_field("dqn") && !is_field("dqn.nothing"));
         // The schedule's X may be written when it agrees.
