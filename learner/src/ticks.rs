@@ -27,16 +27,36 @@ pub fn axis(lo: f64, hi: f64, count: u32) -> Axis {
         .into_iter()
         .map(|m| m * power)
         .fold(power, |best, s| if off(s) < off(best) { s } else { best });
-    let first = (lo / step).floor();
-    let last = (hi / step).ceil();
-    let ticks = (0..=(last - first) as i64)
+    if !(step > 0.0 && step.is_finite()) {
+        // A range below f64's resolution, or past its largest values.
+        return axis(0.0, 1.0, count);
+    }
+    // Float noise (0.30000000000000004) is not a step more.
+    let first = (lo / step + 1e-9).floor();
+    let last = (hi / step - 1e-9).ceil();
+    let ticks: Vec<f64> = (0..=(last - first) as i64)
         .map(|k| (first + k as f64) * step)
         .collect();
+    let decimals = ((-step.log10().floor()).max(0.0) as usize).min(17);
+    let (wide_lo, wide_hi) = (first * step, last * step);
+    if !(wide_lo.is_finite() && wide_hi.is_finite()) {
+        // Widened past f64's largest values: the range as it is.
+        let ticks = ticks
+            .into_iter()
+            .filter(|t| (lo..=hi).contains(t))
+            .collect();
+        return Axis {
+            lo,
+            hi,
+            ticks,
+            decimals,
+        };
+    }
     Axis {
-        lo: first * step,
-        hi: last * step,
+        lo: wide_lo,
+        hi: wide_hi,
         ticks,
-        decimals: (-step.log10().floor()).max(0.0) as usize,
+        decimals,
     }
 }
 
@@ -76,6 +96,15 @@ mod tests {
         assert_eq!(axis(5.0, 5.0, 5).lo, 5.0);
         let a = axis(f64::NAN, 1.0, 5);
         assert_eq!((a.ticks.len(), a.decimals), (6, 1));
+        // Not a step more for float noise: 0, 0.1, 0.2, 0.3.
+        assert_eq!(axis(0.0, 0.30000000000000004, 3).ticks.len(), 4);
+        for (lo, hi) in [(0.0, 1e-320), (0.0, f64::MAX), (-f64::MAX, f64::MAX)] {
+            let a = axis(lo, hi, 5);
+            assert!(
+                a.ticks.iter().all(|t| t.is_finite()) && a.decimals <= 17,
+                "{a:?}"
+            );
+        }
         let x = inside(0.0, 1800.0, 6);
         assert_eq!(x.ticks, [0.0, 500.0, 1000.0, 1500.0]);
         assert_eq!((x.lo, x.hi), (0.0, 1800.0));

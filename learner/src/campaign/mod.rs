@@ -210,6 +210,17 @@ fn fingerprint(
         );
         texts.extend(set);
     }
+    // The fields of [train] make its run, but a `config` file's contents
+    // can change under the same campaign file: they count too (as resolved,
+    // so that a comment changes nothing; the actor count follows the cores).
+    if let Some(t) = campaign.train.as_ref().filter(|t| t.config.is_some())
+        && let Ok(c) = t.args(Path::new("train")).resolve()
+        && let Ok(text) = toml::to_string(&TrainConfig { actors: 0, ..c })
+    {
+        let hash = format!("{:016x}", actor::wire::fnv1a(&[text.as_bytes()]));
+        inputs.insert("train config".to_string(), hash);
+        texts.push(text);
+    }
     let mut digests: Vec<String> = Vec::new();
     for (name, spec) in checkpoints {
         if let AgentSpec::Dqn { digest, .. } = spec {
@@ -812,6 +823,40 @@ mod tests {
         }
         let fewer: std::collections::HashMap<_, _> = specs[1..].iter().cloned().collect();
         assert_ne!(fingerprint(&c, &sets, &fewer), first);
+    }
+
+    #[test]
+    fn a_train_config_file_counts_in_the_fingerprint_by_what_it_sets() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = dir.path().join("train.toml");
+        let file = dir.path().join("c.toml");
+        std::fs::write(
+            &file,
+            format!(
+                "agents = [\"roomba\"]\nrooms = [\"generated:2@1\"]\n[train]\nepisodes = 50\n\
+                 config = {:?}\n",
+                config.display().to_string()
+            ),
+        )
+        .unwrap();
+        let of = || {
+            let c = Campaign::load(&file).unwrap();
+            fingerprint(
+                &c,
+                &load_sets(&c).unwrap(),
+                &std::collections::HashMap::new(),
+            )
+        };
+        std::fs::write(&config, "n_steps = 3\n").unwrap();
+        let three = of();
+        assert!(three.inputs.contains_key("train config"));
+        // Before, only the campaign file counted: a journal of the old
+        // training's checkpoints was taken on.
+        std::fs::write(&config, "n_steps = 2\n").unwrap();
+        let two = of();
+        assert_ne!(two.id, three.id);
+        std::fs::write(&config, "# the same run\nn_steps = 2\n").unwrap();
+        assert_eq!(of().id, two.id);
     }
 
     #[test]

@@ -22,22 +22,21 @@ struct Frame {
     right: f64,
     top: f64,
     bottom: f64,
-    y0: f64,
-    y1: f64,
+    /// The y axis: its range and the ticks drawn on it, one and the same.
+    y: crate::ticks::Axis,
 }
 
 impl Frame {
     fn py(&self, y: f64) -> f64 {
-        self.h
-            - self.bottom
-            - (y - self.y0) / (self.y1 - self.y0) * (self.h - self.bottom - self.top)
+        let (y0, y1) = (self.y.lo, self.y.hi);
+        self.h - self.bottom - (y - y0) / (y1 - y0) * (self.h - self.bottom - self.top)
     }
 
     /// The canvas, title, y grid and axis labels.
     fn open(&self, title: &str, ylabel: &str) -> String {
         let (w, h) = (self.w, self.h);
         let mut svg = svg_head(w, h, title);
-        let axis = crate::ticks::axis(self.y0, self.y1, 5);
+        let axis = &self.y;
         for &yv in &axis.ticks {
             let y = self.py(yv);
             let _ = writeln!(
@@ -60,15 +59,14 @@ impl Frame {
     }
 }
 
-fn range(values: impl Iterator<Item = f64>) -> (f64, f64) {
+fn range(values: impl Iterator<Item = f64>) -> crate::ticks::Axis {
     let (mut lo, mut hi) = (0.0f64, f64::NEG_INFINITY);
     for v in values.filter(|v| v.is_finite()) {
         lo = lo.min(v);
         hi = hi.max(v);
     }
-    // Widened to round ticks: the grid drawn is the frame's own.
-    let a = crate::ticks::axis(lo, if hi <= lo { lo + 1.0 } else { hi }, 5);
-    (a.lo, a.hi)
+    // Widened to round ticks, which the frame then draws.
+    crate::ticks::axis(lo, if hi <= lo { lo + 1.0 } else { hi }, 5)
 }
 
 /// Box plots (whiskers at the extremes) of `value` per cell.
@@ -82,7 +80,7 @@ fn boxes(
         .iter()
         .map(|c| c.episodes.iter().map(&value).collect())
         .collect();
-    let (y0, y1) = range(data.iter().flatten().copied());
+    let y = range(data.iter().flatten().copied());
     let n = cells.len().max(1) as f64;
     let f = Frame {
         w: (160.0 + 90.0 * n).max(480.0),
@@ -91,8 +89,7 @@ fn boxes(
         right: 20.0,
         top: 40.0,
         bottom: 90.0,
-        y0,
-        y1,
+        y,
     };
     let mut svg = f.open(title, ylabel);
     let slot = (f.w - f.left - f.right) / n;
@@ -149,17 +146,18 @@ fn curves(title: &str, cells: &[&Cell<'_>], steps: &[u32], max_steps: u32) -> St
         right: 190.0,
         top: 40.0,
         bottom: 50.0,
-        y0: 0.0,
-        y1: 100.0,
+        y: crate::ticks::axis(0.0, 100.0, 5),
     };
     let mut svg = f.open(title, "mean coverage %");
     let px = |t: f64| f.left + t / f64::from(max_steps.max(1)) * (f.w - f.left - f.right);
-    for t in crate::ticks::inside(0.0, f64::from(max_steps), 6).ticks {
+    let x = crate::ticks::inside(0.0, f64::from(max_steps), 6);
+    for &t in &x.ticks {
         let _ = writeln!(
             svg,
-            r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">{t:.0}</text>"#,
+            r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">{t:.d$}</text>"#,
             px(t),
-            f.h - f.bottom + 18.0
+            f.h - f.bottom + 18.0,
+            d = x.decimals
         );
     }
     let _ = writeln!(
@@ -242,4 +240,39 @@ pub fn write(f: &Finished<'_>, cells: &[Cell<'_>], dir: &Path) -> anyhow::Result
         })?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::campaign::RoomSet;
+    use crate::campaign::journal::Episode;
+
+    #[test]
+    fn the_grid_drawn_is_the_frames_own() {
+        let set = RoomSet {
+            spec: "one".into(),
+            rooms: Vec::new(),
+            jobs: Vec::new(),
+        };
+        let cell = Cell {
+            agent: "a",
+            set: &set,
+            episodes: vec![Episode {
+                room: 0,
+                episode: 0,
+                free: 100,
+                covered: 65,
+                collisions: 0,
+                steps: 1800,
+                complete: false,
+            }],
+            curve: Vec::new(),
+        };
+        let svg = boxes("t", "coverage %", &[&cell], |e| f64::from(e.covered));
+        // 0 to 70 in tens; before, a second choice of ticks drew 80 above
+        // the frame, in the title's row.
+        assert!(svg.contains(">70</text>"), "{svg}");
+        assert!(!svg.contains(">80</text>"), "{svg}");
+    }
 }

@@ -804,8 +804,8 @@ impl TrainArgs {
 }
 
 /// A refused value, at the line of `path` that sets it. Messages start with
-/// the field (`dqn.learning_rate must be …`); a field the file does not set
-/// came from a flag or the preset, and the file is not blamed.
+/// the field (`dqn.learning_rate must be …`); where the file does not set
+/// it, the file and the flags are named as before.
 fn locate_in_file(path: &std::path::Path, why: String) -> ConfigError {
     let field: String = why
         .chars()
@@ -822,8 +822,9 @@ fn locate_in_file(path: &std::path::Path, why: String) -> ConfigError {
             col,
             message: why,
         },
-        (true, None) => ConfigError::Value(why),
-        (false, _) => ConfigError::Value(format!("{} (or a flag): {why}", path.display())),
+        // A check of two fields, or a key written in a way not found here
+        // (quoted, inline): the file as before.
+        _ => ConfigError::Value(format!("{} (or a flag): {why}", path.display())),
     }
 }
 
