@@ -136,6 +136,11 @@ pub fn write_summary(
     }
 }
 
+/// "1 room", "2 rooms".
+pub fn counted(n: usize, thing: &str) -> String {
+    format!("{n} {thing}{}", if n == 1 { "" } else { "s" })
+}
+
 /// `mean ± spread`, or the mean alone where `n` is under 2: one sample has no
 /// spread, and `± 0.00` would claim it is exact.
 pub fn mean_pm(mean: f64, spread: f64, n: usize, digits: usize) -> String {
@@ -154,6 +159,13 @@ pub fn with_spread(mean: String, spread: f64, n: usize, digits: usize) -> String
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn one_thing_is_singular() {
+        assert_eq!(counted(1, "room set"), "1 room set");
+        assert_eq!(counted(0, "episode"), "0 episodes");
+        assert_eq!(counted(2, "run"), "2 runs");
+    }
 
     fn summary() -> (Summary, Vec<EpisodeRow>) {
         let eps = vec![

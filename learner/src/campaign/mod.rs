@@ -883,7 +883,6 @@ mod tests {
         for every in [1, 3, 7, 25, 30, 99, 100, 101, 1000] {
             let c = campaign(every);
             let steps: Vec<u32> = c.curve_steps().collect();
-            assert_eq!(c.curve_points(), steps.len(), "{every}");
             assert_eq!((steps[0], steps[steps.len() - 1]), (0, 100), "{every}");
             assert!(steps.windows(2).all(|w| w[0] < w[1]), "{every}");
         }

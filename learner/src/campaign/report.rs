@@ -7,7 +7,7 @@ use super::spec::Report;
 use super::stats::{Better, Mean, Paired, Proportion};
 use super::{Finished, RoomSet};
 use crate::atomic::write_atomic;
-use crate::report::csv_field;
+use crate::report::{counted, csv_field};
 use serde_json::json;
 use std::collections::BTreeMap;
 use std::fmt::Write;
@@ -160,11 +160,6 @@ fn paired(base: &Cell<'_>, c: &Cell<'_>) -> serde_json::Value {
         "collisions": Paired::of(&get(base, collisions), &get(c, collisions), Better::Lower),
         "steps": Paired::of(&get(base, steps), &get(c, steps), Better::Lower),
     })
-}
-
-/// "1 room", "2 rooms".
-fn counted(n: usize, thing: &str) -> String {
-    format!("{n} {thing}{}", if n == 1 { "" } else { "s" })
 }
 
 fn pm(m: &Mean, digits: usize) -> String {

@@ -102,9 +102,7 @@ pub struct Campaign {
 impl Campaign {
     /// Points on each coverage-over-time curve (see [`Campaign::curve_steps`]).
     pub fn curve_points(&self) -> usize {
-        (self.max_steps / self.curve_every) as usize
-            + 1
-            + usize::from(!self.max_steps.is_multiple_of(self.curve_every))
+        self.curve_steps().count()
     }
 
     /// The steps of the coverage-over-time curves: 0, curve_every, …, and

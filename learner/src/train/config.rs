@@ -640,6 +640,24 @@ impl TrainArgs {
         self.actors.is_some() || self.transport.is_some_and(|t| t != Transport::Thread)
     }
 
+    /// The flags that set the run's configuration, by the field each sets
+    /// (`--config` sets them all), and whether each was given.
+    pub(crate) fn run_flags(&self) -> [(&'static str, bool); 11] {
+        [
+            ("preset", self.preset.is_some()),
+            ("config", self.config.is_some()),
+            ("episodes", self.episodes.is_some()),
+            ("seed", self.seed.is_some()),
+            ("actors", self.actors.is_some()),
+            ("transport", self.transport.is_some()),
+            ("envs", self.envs.is_some()),
+            ("view", self.view.is_some()),
+            ("observation", self.observation.is_some()),
+            ("model", self.model.is_some()),
+            ("deterministic", self.deterministic),
+        ]
+    }
+
     pub fn resolve(&self) -> Result<TrainConfig, ConfigError> {
         let file = match &self.config {
             Some(path) => Some((path, load_toml::<TrainFile>(path)?)),
@@ -778,16 +796,7 @@ impl TrainArgs {
         c.epsilon.episodes = c.episodes;
         // Named with the line of the file that set it, where one did (a
         // flag wins over the file: its value is not the file's).
-        let flagged = [
-            ("episodes", self.episodes.is_some()),
-            ("actors", self.actors.is_some()),
-            ("transport", self.transport.is_some()),
-            ("envs", self.envs.is_some()),
-            ("seed", self.seed.is_some()),
-            ("view", self.view.is_some()),
-            ("observation", self.observation.is_some()),
-            ("model", self.model.is_some()),
-        ];
+        let flagged = self.run_flags();
         c.validate().map_err(|e| match (&self.config, e) {
             (Some(_), ConfigError::Value(why))
                 if flagged

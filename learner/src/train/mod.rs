@@ -908,10 +908,9 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         );
     } else {
         run.checkpoint_validated("final")?;
-        let episodes = run.counters.episodes;
         eprintln!(
-            "trained {episodes} episode{} ({} updates); checkpoints in {}",
-            if episodes == 1 { "" } else { "s" },
+            "trained {} ({} updates); checkpoints in {}",
+            crate::report::counted(run.counters.episodes as usize, "episode"),
             run.dqn.updates(),
             run.dir.join("checkpoints").display()
         );
@@ -1261,19 +1260,12 @@ fn episode_done(
 /// Refuses flags that `--resume` cannot honour.
 pub fn check_resume_args(args: &TrainArgs) -> anyhow::Result<()> {
     if args.resume {
-        let given = config::given(&[
-            ("--preset", args.preset.is_some()),
-            ("--config", args.config.is_some()),
-            ("--episodes", args.episodes.is_some()),
-            ("--seed", args.seed.is_some()),
-            ("--actors", args.actors.is_some()),
-            ("--transport", args.transport.is_some()),
-            ("--envs", args.envs.is_some()),
-            ("--view", args.view.is_some()),
-            ("--observation", args.observation.is_some()),
-            ("--model", args.model.is_some()),
-            ("--deterministic", args.deterministic),
-        ]);
+        let given: Vec<String> = args
+            .run_flags()
+            .iter()
+            .filter(|(_, set)| *set)
+            .map(|(field, _)| format!("--{field}"))
+            .collect();
         if !given.is_empty() {
             return Err(ConfigError::Value(format!(
                 "--resume continues the run's saved config.toml exactly: drop {}",
