@@ -34,6 +34,11 @@ pub struct Chunk {
     /// Sum over the chunk's episodes of the coverage fraction at steps 0,
     /// [`super::spec::Campaign::curve_steps`].
     pub curve: Vec<f64>,
+    /// The digest of a `trained:` agent's checkpoint: the campaign's own
+    /// training makes it, so the fingerprint cannot hold it before the run.
+    /// Chunks of other agents, and of earlier builds, have none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub checkpoint: Option<String>,
 }
 
 /// What a campaign's results depend on: `id` decides, and `inputs` (each
@@ -301,6 +306,7 @@ mod tests {
                 complete: false,
             }],
             curve: vec![0.1, 0.5],
+            checkpoint: None,
         }
     }
 

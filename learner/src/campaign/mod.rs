@@ -185,7 +185,8 @@ fn load_sets(campaign: &Campaign) -> anyhow::Result<Vec<RoomSet>> {
 /// they are now (a directory that gained or lost a room, or an edited room
 /// file, must not reuse chunks run on the old ones), and the bytes of the
 /// `dqn:PATH` checkpoints it names (a rewritten one must not either). The
-/// campaign's own `trained:` checkpoints are held to its `[train]` instead.
+/// campaign's own `trained:` checkpoints are held to its `[train]`, and
+/// each chunk keeps the digest of the one it ran ([`trained_digest`]).
 fn fingerprint(
     campaign: &Campaign,
     sets: &[RoomSet],
@@ -258,6 +259,17 @@ fn read_once<'a>(
         loaded.insert(spec.to_string(), parsed);
     }
     Ok(&loaded[spec])
+}
+
+/// What a chunk of `label` keeps of its checkpoint: the digest, for the
+/// campaign's own `trained:` agents only (the fingerprint holds `dqn:` ones).
+fn trained_digest(label: &str, spec: &AgentSpec) -> Option<String> {
+    match spec {
+        AgentSpec::Dqn { digest, .. } if label.starts_with("trained:") => {
+            Some(format!("{digest:016x}"))
+        }
+        _ => None,
+    }
 }
 
 /// `sweep campaign`.
@@ -403,10 +415,26 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
         .collect::<Result<Vec<_>, _>>()?;
     let points = campaign.curve_points();
     journal.check(|c| {
-        if !agents.iter().any(|a| a.label == c.agent) {
+        let Some(at) = agents.iter().position(|a| a.label == c.agent) else {
             return Err(format!(
                 "a chunk of {:?}, an agent this campaign does not run",
                 c.agent
+            ));
+        };
+        if let (Some(was), Some(now), AgentSpec::Dqn { path, .. }) = (
+            &c.checkpoint,
+            trained_digest(&c.agent, &specs[at]),
+            &specs[at],
+        ) && *was != now
+        {
+            return Err(format!(
+                "chunk {} of {:?} on {:?} ran another checkpoint than {} holds now \
+                 (digest {was}, now {now}: was the [train] run trained again?); \
+                 give a new --out",
+                c.chunk,
+                c.agent,
+                c.rooms,
+                path.display()
             ));
         }
         let Some(set) = sets.iter().find(|s| s.spec == c.rooms) else {
@@ -524,6 +552,7 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
                     chunk: k,
                     episodes,
                     curve: curve_sum,
+                    checkpoint: trained_digest(&agent.label, spec),
                 })?;
             }
         }
@@ -759,6 +788,43 @@ mod tests {
             "the journal was touched"
         );
         write(1);
+        run(&args).unwrap();
+    }
+
+    #[test]
+    fn a_trained_checkpoint_that_changed_under_its_chunks_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("c.toml");
+        std::fs::write(
+            &file,
+            "agents = [\"roomba\", \"trained:final\"]\nrooms = [\"generated:2@1\"]\n\
+             max_steps = 50\n[train]\nepisodes = 4\nseed = 3\n",
+        )
+        .unwrap();
+        let out = dir.path().join("out");
+        let args = CampaignArgs {
+            file,
+            out: out.clone(),
+            threads: Some(1),
+        };
+        run(&args).unwrap();
+        let journal = std::fs::read(out.join("journal.jsonl")).unwrap();
+        // As if the run had been trained again, to other weights.
+        let weights = out.join("train/checkpoints/final").join(WEIGHTS_FILE);
+        let trained = std::fs::read(&weights).unwrap();
+        write_checkpoint(&weights, 9);
+        let e = format!("{:#}", run(&args).unwrap_err());
+        assert!(
+            e.contains("journal.jsonl:3: chunk 0 of \"trained:final\"")
+                && e.contains("ran another checkpoint than"),
+            "{e}"
+        );
+        assert_eq!(
+            std::fs::read(out.join("journal.jsonl")).unwrap(),
+            journal,
+            "the journal was touched"
+        );
+        std::fs::write(&weights, trained).unwrap();
         run(&args).unwrap();
     }
 
