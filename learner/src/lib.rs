@@ -7,6 +7,7 @@
 pub mod agent_spec;
 pub mod atomic;
 pub mod campaign;
+pub mod capped_line;
 pub mod cli;
 pub mod config;
 pub mod dqn;

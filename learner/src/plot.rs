@@ -170,7 +170,7 @@ pub fn run(args: &PlotArgs) -> anyhow::Result<()> {
 
 /// Writes the figures; returns their paths.
 pub fn draw(args: &PlotArgs) -> anyhow::Result<Vec<PathBuf>> {
-    use std::io::BufRead;
+    use crate::capped_line::Line;
     if args.window == 0 {
         return Err(crate::config::ConfigError::Value(
             "--window: 0 episodes; a running mean needs 1 or more".into(),
@@ -186,12 +186,27 @@ pub fn draw(args: &PlotArgs) -> anyhow::Result<Vec<PathBuf>> {
     let (mut updates, mut loss) = (vec![], vec![]);
     let mut buf = Vec::new();
     for i in 0.. {
-        buf.clear();
-        if reader.read_until(b'\n', &mut buf).with_context(cannot)? == 0 {
-            break;
-        }
-        let whole = buf.last() == Some(&b'\n');
-        let line = buf.strip_suffix(b"\n").unwrap_or(&buf);
+        let whole =
+            match crate::capped_line::read(&mut reader, &mut buf, crate::train::MAX_EPISODE_LINE)
+                .with_context(cannot)?
+            {
+                Line::Eof => break,
+                Line::Whole => true,
+                Line::Unfinished => false,
+                // Episode and training lines are short: a long line that
+                // begins as an object is an accounting line, passed over unkept.
+                Line::TooLong if buf.trim_ascii_start().starts_with(b"{") => continue,
+                Line::TooLong => {
+                    return Err(BadMetrics(format!(
+                        "{}:{}: not a JSON metrics line (and longer than any sweep writes \
+                     but accounting lines)",
+                        path.display(),
+                        i + 1
+                    ))
+                    .into());
+                }
+            };
+        let line = buf.as_slice();
         if line.trim_ascii().is_empty() {
             continue;
         }
@@ -390,6 +405,36 @@ mod tests {
             format!("{}\n{{\"kind\":\"epis\n{}\n", ep(1), ep(3)),
         )
         .unwrap();
+        let why = format!("{:#}", plot(dir.path()).unwrap_err());
+        assert!(
+            why.contains("metrics.jsonl:2: not a JSON metrics line"),
+            "{why}"
+        );
+    }
+
+    #[test]
+    fn a_long_line_is_passed_over_without_being_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let ep = |k: u32| {
+            format!(
+                r#"{{"kind":"episode","episode":{k},"coverage":0.5,"collisions":3,"epsilon":0.9}}"#
+            )
+        };
+        let long = "x".repeat(crate::train::MAX_EPISODE_LINE * 3);
+        let metrics = dir.path().join(METRICS_FILE);
+        let accounting = format!(r#"{{"kind":"accounting","actors":"{long}"}}"#);
+        std::fs::write(&metrics, format!("{}\n{accounting}\n{}\n", ep(1), ep(2))).unwrap();
+        plot(dir.path()).unwrap();
+        let svg = std::fs::read_to_string(dir.path().join("plots/coverage.svg")).unwrap();
+        let points = svg
+            .split("points=\"")
+            .nth(1)
+            .unwrap()
+            .split('"')
+            .next()
+            .unwrap();
+        assert_eq!(points.split(' ').count(), 2, "{svg}");
+        std::fs::write(&metrics, format!("{}\n{long}\n{}\n", ep(1), ep(2))).unwrap();
         let why = format!("{:#}", plot(dir.path()).unwrap_err());
         assert!(
             why.contains("metrics.jsonl:2: not a JSON metrics line"),

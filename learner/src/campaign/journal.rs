@@ -2,6 +2,7 @@
 //! appended and synced as it finishes, so that an interrupted campaign
 //! (SIGINT, a crash, a full disk) restarts with only the chunks not done.
 
+use crate::capped_line::{self, Line};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
@@ -10,6 +11,11 @@ use std::path::{Path, PathBuf};
 use thiserror::Error;
 
 pub const JOURNAL_FILE: &str = "journal.jsonl";
+
+/// The longest journal line read: above the largest chunk a campaign can
+/// hold (its curve points are bounded by `MAX_CHUNK_POINTS`), and a bound on
+/// what a file that is no journal (one with no newline) can take.
+const MAX_LINE: usize = 1 << 30;
 
 /// One episode's result, as the journal keeps it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -139,6 +145,15 @@ impl Journal {
     /// fingerprint. A last line cut short by a crash is dropped; any other
     /// bad line is an error that names it, and nothing is overwritten.
     pub fn open(dir: &Path, fingerprint: &Fingerprint) -> Result<Journal, JournalError> {
+        Journal::open_capped(dir, fingerprint, MAX_LINE)
+    }
+
+    /// [`Journal::open`], with lines of at most `max_line` bytes.
+    fn open_capped(
+        dir: &Path,
+        fingerprint: &Fingerprint,
+        max_line: usize,
+    ) -> Result<Journal, JournalError> {
         let path = dir.join(JOURNAL_FILE);
         let mut done = BTreeMap::new();
         let mut lines = BTreeMap::new();
@@ -169,21 +184,31 @@ impl Journal {
             let mut reader = BufReader::new(f);
             let mut buf = Vec::new();
             for i in 0.. {
-                buf.clear();
-                let n = reader
-                    .read_until(b'\n', &mut buf)
-                    .map_err(|e| io(&path, e))?;
-                if n == 0 {
-                    break;
-                }
-                // A line is whole once its newline is written: one without
-                // it was cut short, even where what was written parses.
-                let Some(line) = buf.strip_suffix(b"\n") else {
-                    if i == 0 && !torn_header(&buf) {
-                        return Err(corrupt(1, "not a campaign journal".into()));
+                let ended =
+                    capped_line::read(&mut reader, &mut buf, max_line).map_err(|e| io(&path, e))?;
+                match ended {
+                    Line::Eof => break,
+                    Line::Whole => {}
+                    // A line is whole once its newline is written: one
+                    // without it was cut short, even where what was written
+                    // parses.
+                    Line::Unfinished => {
+                        if i == 0 && !torn_header(&buf) {
+                            return Err(corrupt(1, "not a campaign journal".into()));
+                        }
+                        break;
                     }
-                    break;
-                };
+                    Line::TooLong => {
+                        return Err(corrupt(
+                            i + 1,
+                            format!(
+                                "a line of more than {max_line} bytes, longer than any chunk's"
+                            ),
+                        ));
+                    }
+                }
+                let n = buf.len() + 1;
+                let line = buf.as_slice();
                 let line = std::str::from_utf8(line).map_err(|e| corrupt(i + 1, e.to_string()))?;
                 if i == 0 {
                     let h: Header = serde_json::from_str(line)
@@ -330,6 +355,29 @@ mod tests {
         let back = &j.done[&("roomba".into(), "generated:2@1".into(), 0)].curve;
         let bits = |v: &[f64]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
         assert_eq!(bits(back), bits(&c.curve));
+    }
+
+    #[test]
+    fn a_line_past_the_bound_is_refused_and_left_as_it_is() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut j = Journal::open(dir.path(), &fp("abc")).unwrap();
+        j.record(chunk("roomba", 0)).unwrap();
+        j.record(chunk("roomba", 1)).unwrap();
+        drop(j);
+        let path = dir.path().join(JOURNAL_FILE);
+        let text = std::fs::read(&path).unwrap();
+        let longest = text.split(|&b| b == b'\n').map(<[u8]>::len).max().unwrap();
+        Journal::open_capped(dir.path(), &fp("abc"), longest).unwrap();
+        let e = Journal::open_capped(dir.path(), &fp("abc"), longest - 1).unwrap_err();
+        assert!(
+            e.to_string().ends_with(&format!(
+                "{}:2: a line of more than {} bytes, longer than any chunk's",
+                path.display(),
+                longest - 1
+            )),
+            "{e}"
+        );
+        assert_eq!(std::fs::read(&path).unwrap(), text);
     }
 
     #[test]

@@ -679,8 +679,9 @@ pub fn line_is_kind(line: &[u8], kind: &str) -> bool {
 }
 
 /// The longest metrics line read back as a possible episode line (they are
-/// about 250 bytes); longer ones (accounting) are passed over unread.
-const MAX_EPISODE_LINE: usize = 64 << 10;
+/// about 250 bytes, training lines less); longer ones (accounting) are
+/// passed over unread.
+pub const MAX_EPISODE_LINE: usize = 64 << 10;
 
 /// How `file`'s first `end` bytes end, read backwards.
 fn last_episode_line(file: &mut std::fs::File, end: u64) -> std::io::Result<MetricsEnd> {
