@@ -16,6 +16,10 @@ struct Cli {
 fn main() -> ExitCode {
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
+        Err(e) if e.kind() == clap::error::ErrorKind::InvalidUtf8 => {
+            eprintln!("{}", shared::error_text::not_utf8(std::env::args_os()));
+            return ExitCode::from(64);
+        }
         Err(e) => {
             let _ = e.print();
             // Bad arguments are EX_USAGE, as `sweep`'s are (clap's own is 2).

@@ -161,6 +161,10 @@ fn exit_code(err: &anyhow::Error) -> u8 {
 pub fn main() -> ExitCode {
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
+        Err(e) if e.kind() == clap::error::ErrorKind::InvalidUtf8 => {
+            eprintln!("{}", shared::error_text::not_utf8(std::env::args_os()));
+            return ExitCode::from(EXIT_USAGE);
+        }
         Err(e) => {
             let _ = e.print();
             // Help and version go to stdout and are a success; bad arguments

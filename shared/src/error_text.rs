@@ -1,4 +1,7 @@
-//! An error and its causes as one line, each cause said once.
+//! An error and its causes as one line, each cause said once; and which
+//! command-line argument was not UTF-8.
+
+use std::ffi::OsString;
 
 /// `e` and its sources, joined by ": ". Some errors (hyper's) repeat their
 /// source's text in their own, which a plain join prints twice ("tcp
@@ -20,6 +23,34 @@ pub fn chain(e: &dyn std::error::Error) -> String {
         cur = cause.source();
     }
     text
+}
+
+/// The first of `args` (the program's name first) that is not UTF-8, with
+/// the flag it is the value of: clap only says that one of them is not.
+pub fn non_utf8_argument(args: impl IntoIterator<Item = OsString>) -> Option<String> {
+    let mut before: Option<OsString> = None;
+    for (i, arg) in args.into_iter().enumerate() {
+        if i > 0 && arg.to_str().is_none() {
+            let flag = before
+                .filter(|b| b.to_str().is_some_and(|b| b.starts_with('-')))
+                .filter(|_| !arg.to_string_lossy().starts_with('-'));
+            return Some(match flag {
+                Some(flag) => format!("{} {arg:?}", flag.to_string_lossy()),
+                None => format!("{arg:?}"),
+            });
+        }
+        before = Some(arg);
+    }
+    None
+}
+
+/// What to say when clap found an argument that is not UTF-8.
+pub fn not_utf8(args: impl IntoIterator<Item = OsString>) -> String {
+    let which = non_utf8_argument(args).unwrap_or_else(|| "an argument".into());
+    format!(
+        "error: {which} is not UTF-8: this argument is read as text (room sets, agents and \
+         names are; give a path in UTF-8, or a link to it with a UTF-8 name)"
+    )
 }
 
 #[cfg(test)]
@@ -48,5 +79,26 @@ mod tests {
         );
         let alone = std::io::Error::other("a: cannot create the run directory");
         assert_eq!(chain(&alone), "a: cannot create the run directory");
+    }
+
+    #[test]
+    fn the_argument_not_utf8_is_named_with_its_flag() {
+        use std::os::unix::ffi::OsStringExt;
+        let os = |s: &[u8]| OsString::from_vec(s.to_vec());
+        let args = |v: &[&[u8]]| v.iter().map(|a| os(a)).collect::<Vec<_>>();
+        assert_eq!(
+            non_utf8_argument(args(&[b"sweep", b"eval", b"--rooms", b"/tmp/\xff.room"])).unwrap(),
+            r#"--rooms "/tmp/\xFF.room""#
+        );
+        assert_eq!(
+            non_utf8_argument(args(&[b"sweep", b"eval", b"--rooms=a\xff"])).unwrap(),
+            r#""--rooms=a\xFF""#
+        );
+        assert_eq!(
+            non_utf8_argument(args(&[b"sweep", b"x\xff"])).unwrap(),
+            r#""x\xFF""#
+        );
+        // The program's own name is not an argument.
+        assert_eq!(non_utf8_argument(args(&[b"\xff", b"eval"])), None);
     }
 }

@@ -109,6 +109,19 @@ fn bad_arguments_are_usage_errors() {
     let out = sweep(&["eval", "--agent", "roomba", "--rooms", "generated:3"]);
     assert_eq!(out.status.code(), Some(64));
     assert!(String::from_utf8_lossy(&out.stderr).contains("generated:N@SEED"));
+    // clap alone says only that some argument is not UTF-8.
+    use std::os::unix::ffi::OsStrExt;
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_sweep-under-test"))
+        .args(["eval", "--agent", "roomba", "--rooms"])
+        .arg(std::ffi::OsStr::from_bytes(b"/tmp/r\xff.room"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(64));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.starts_with(r#"error: --rooms "/tmp/r\xFF.room" is not UTF-8"#),
+        "{err}"
+    );
 }
 
 #[test]
