@@ -278,13 +278,19 @@ pub(super) fn with_actor_processes(
     if logged.is_ok() {
         logged = write_accounting(run, &hub);
     }
+    ended(outcome.map(|()| stopped), logged)
+}
+
+/// How the run ended, given how its loop ended and whether its last metrics
+/// were written.
+fn ended(outcome: anyhow::Result<bool>, logged: anyhow::Result<()>) -> anyhow::Result<bool> {
     match (outcome, logged) {
         // Not reported as the actors' failure: the caller would save a
         // state after a metrics line that was cut short.
         (Err(e), Err(w)) if e.downcast_ref::<super::ActorsFailed>().is_some() => {
             Err(w.context(format!("after the actors failed ({e:#})")))
         }
-        (outcome, logged) => outcome.and(logged).map(|()| stopped),
+        (outcome, logged) => outcome.and_then(|stopped| logged.map(|()| stopped)),
     }
 }
 
@@ -318,4 +324,43 @@ fn write_accounting(run: &mut Run, hub: &Hub) -> anyhow::Result<()> {
     let line = crate::serve::hub::accounting_json(&hub.stats());
     run.log(&line)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn failed() -> anyhow::Result<bool> {
+        Err(super::super::ActorsFailed("actor 1 exited with 3".into()).into())
+    }
+
+    #[test]
+    fn actors_that_failed_where_the_metrics_could_not_be_written_are_not_their_failure() {
+        // The caller saves a state after the actors' failure: not over a
+        // metrics file cut short.
+        let e = ended(
+            failed(),
+            Err(anyhow::anyhow!("metrics.jsonl: No space left")),
+        )
+        .unwrap_err();
+        assert!(
+            e.downcast_ref::<super::super::ActorsFailed>().is_none(),
+            "{e:#}"
+        );
+        assert_eq!(
+            format!("{e:#}"),
+            "after the actors failed (actor 1 exited with 3): metrics.jsonl: No space left"
+        );
+        let e = ended(failed(), Ok(())).unwrap_err();
+        assert!(e.downcast_ref::<super::super::ActorsFailed>().is_some());
+        // The loop's own failure is said over the metrics'.
+        let e = ended(
+            Err(anyhow::anyhow!("diverged")),
+            Err(anyhow::anyhow!("full")),
+        )
+        .unwrap_err();
+        assert_eq!(e.to_string(), "diverged");
+        assert!(ended(Ok(true), Err(anyhow::anyhow!("full"))).is_err());
+        assert!(ended(Ok(true), Ok(())).unwrap());
+    }
 }
