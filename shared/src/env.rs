@@ -79,7 +79,8 @@ impl std::str::FromStr for View {
             "egocentric" => Ok(View::Egocentric),
             "allocentric" => Ok(View::Allocentric),
             _ => Err(format!(
-                "unknown view {s:?}: expected egocentric or allocentric"
+                "unknown view {}: expected egocentric or allocentric",
+                crate::error_text::quoted(s)
             )),
         }
     }

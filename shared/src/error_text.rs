@@ -25,6 +25,36 @@ pub fn chain(e: &dyn std::error::Error) -> String {
     text
 }
 
+/// Longest part of a value an error message quotes.
+const QUOTED_CHARS: usize = 64;
+
+/// `s` quoted as `{:?}` does, cut to its first 64 characters (and its
+/// length said) when longer: a message that echoes what a client sent must
+/// not grow with it (gRPC carries it in a header of at most 16 KiB).
+pub fn quoted(s: &str) -> String {
+    match s.char_indices().nth(QUOTED_CHARS) {
+        None => format!("{s:?}"),
+        Some((at, _)) => format!("{:?}… ({} bytes)", &s[..at], s.len()),
+    }
+}
+
+/// Longest error message sent to a gRPC client, in bytes.
+pub const MAX_STATUS_MESSAGE: usize = 1024;
+
+/// `message`, cut at a character boundary to [`MAX_STATUS_MESSAGE`] bytes
+/// with "…" where it was longer: the last guard of the header's size.
+pub fn status_message(mut message: String) -> String {
+    if message.len() > MAX_STATUS_MESSAGE {
+        let mut at = MAX_STATUS_MESSAGE - '…'.len_utf8();
+        while !message.is_char_boundary(at) {
+            at -= 1;
+        }
+        message.truncate(at);
+        message.push('…');
+    }
+    message
+}
+
 /// The first of `args` (the program's name first) that is not UTF-8, with
 /// the flag it is the value of: clap only says that one of them is not.
 pub fn non_utf8_argument(args: impl IntoIterator<Item = OsString>) -> Option<String> {
@@ -100,5 +130,26 @@ mod tests {
         );
         // The program's own name is not an argument.
         assert_eq!(non_utf8_argument(args(&[b"\xff", b"eval"])), None);
+    }
+
+    #[test]
+    fn long_values_are_quoted_in_part_and_messages_bounded() {
+        assert_eq!(quoted("grpc"), r#""grpc""#);
+        let long = "é".repeat(100);
+        assert_eq!(
+            quoted(&long),
+            format!("{:?}… (200 bytes)", "é".repeat(QUOTED_CHARS))
+        );
+        assert_eq!(
+            quoted(&"x".repeat(QUOTED_CHARS)),
+            format!("{:?}", "x".repeat(64))
+        );
+        let m = status_message("é".repeat(2000));
+        assert!(
+            m.len() <= MAX_STATUS_MESSAGE && m.ends_with("é…"),
+            "{}",
+            m.len()
+        );
+        assert_eq!(status_message("short".into()), "short");
     }
 }

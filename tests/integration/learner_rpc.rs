@@ -180,6 +180,16 @@ fn malformed_duplicate_and_stranger_batches_are_counted_and_train_nothing() {
         let e = client.register(old).await.unwrap_err();
         assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
         assert!(e.message().contains("speaks protocol 0"), "{e:?}");
+        let long = v1::RegisterRequest {
+            transport: "t".repeat(20_000),
+            ..Default::default()
+        };
+        let e = client.register(long).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
+        assert!(
+            e.message().ends_with("… (20000 bytes) is not grpc or shm"),
+            "{e:?}"
+        );
         let again = actor::link::register(&url, &reg, Duration::from_secs(5), &|| false).await;
         assert!(again.is_ok(), "the learner serves on after bad input");
     });

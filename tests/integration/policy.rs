@@ -530,6 +530,27 @@ fn drive_sessions_are_checked_bounded_and_freed() {
             "{}",
             e.message()
         );
+        // A long value is quoted in part: the whole would not fit the
+        // header that carries the message.
+        let (_tx, mut s) = open_drive(
+            &mut c,
+            v1::DriveStart {
+                view: "x".repeat(20_000),
+                ..start.clone()
+            },
+            None,
+        )
+        .await;
+        let e = s.message().await.unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+        assert!(
+            e.message().starts_with(&format!(
+                "start.view: unknown view {:?}… (20000 bytes)",
+                "x".repeat(64)
+            )),
+            "{}",
+            &e.message()[..e.message().len().min(300)]
+        );
 
         // The call's deadline covers the whole session: the robot never
         // reports, and the call ends when its deadline does (on a slow

@@ -6,6 +6,7 @@ use actor::wire;
 use proto::v1;
 use proto::v1::learner_server::{Learner, LearnerServer};
 use shared::env::OBS_LEN;
+use shared::error_text::quoted;
 use shared::transition::{LAYOUT_VERSION, PACKED_SIZE, Transition};
 use std::pin::Pin;
 use std::sync::Arc;
@@ -93,7 +94,8 @@ fn check_registration(hub: &Hub, r: &v1::RegisterRequest) -> Result<&'static str
         }
         other => {
             return Err(Status::invalid_argument(format!(
-                "transport: {other:?} is not grpc or shm"
+                "transport: {} is not grpc or shm",
+                quoted(other)
             )));
         }
     };
@@ -107,8 +109,9 @@ fn check_registration(hub: &Hub, r: &v1::RegisterRequest) -> Result<&'static str
     }
     if !r.run_id.is_empty() && r.run_id != info.run_id {
         return Err(Status::failed_precondition(format!(
-            "run id differs: the actor wants {:?}, this learner runs {:?}",
-            r.run_id, info.run_id
+            "run id differs: the actor wants {}, this learner runs {:?}",
+            quoted(&r.run_id),
+            info.run_id
         )));
     }
     let layout = r
@@ -142,7 +145,7 @@ fn check_registration(hub: &Hub, r: &v1::RegisterRequest) -> Result<&'static str
     if !layout.view.is_empty() && layout.view != info.layout.view.name() {
         differs.push(format!(
             "view {} (learner: {})",
-            layout.view,
+            quoted(&layout.view),
             info.layout.view.name()
         ));
     }

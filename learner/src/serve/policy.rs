@@ -129,7 +129,7 @@ impl PolicyService {
 
     fn invalid(&self, why: String) -> Status {
         self.counters.count_invalid(&why);
-        Status::invalid_argument(why)
+        Status::invalid_argument(shared::error_text::status_message(why))
     }
 }
 
