@@ -78,6 +78,9 @@ pub fn watch_checkpoint(
         let mut tick = tokio::time::interval(every);
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         let mut last_error = String::new();
+        // A broken file is read again at every tick (it may be a copy still
+        // under way) but counted once as it stands.
+        let mut refused_stamp = None;
         loop {
             tick.tick().await;
             if tx.is_closed() {
@@ -113,7 +116,10 @@ pub fn watch_checkpoint(
                     tx.send_replace(Arc::new(s));
                 }
                 Err(e) => {
-                    counted.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    if refused_stamp != now {
+                        counted.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        refused_stamp.clone_from(&now);
+                    }
                     let e = format!("{e:#}");
                     if e != last_error {
                         tracing::warn!("keeping the current weights: {e}");
@@ -229,6 +235,9 @@ mod tests {
         std::fs::write(&file, &good[..good.len() / 2]).unwrap();
         refused_once_more(0).await;
         assert_eq!(rx.borrow().version, 11);
+        // Read again at each check, but counted once while it stays.
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        assert_eq!(refused.load(std::sync::atomic::Ordering::Relaxed), 1);
         // Finished copying: served.
         write(&file, 3, 12);
         version_becomes(&mut rx, 12).await;
