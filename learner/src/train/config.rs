@@ -293,6 +293,20 @@ impl TrainConfig {
         !self.deterministic && self.transport != Transport::Thread
     }
 
+    /// Why `sweep learner` refuses this configuration (its actors are
+    /// threads of its own process).
+    pub fn not_for_a_learner(&self) -> ConfigError {
+        let how = if self.deterministic {
+            "deterministic = true is lock-step"
+        } else {
+            "transport = \"thread\" runs its actors"
+        };
+        ConfigError::Value(format!(
+            "sweep learner trains on actors started elsewhere, and {how} inside one process: \
+             use sweep train for that"
+        ))
+    }
+
     /// The observation layout the run's network takes.
     pub fn layout(&self) -> ObsLayout {
         ObsLayout {
@@ -785,12 +799,8 @@ impl TrainArgs {
         } else if c.transport == Transport::Thread && self.actors.is_none() {
             c.actors = 1;
         }
-        if self.learner_defaults && c.deterministic {
-            return Err(ConfigError::Value(
-                "sweep learner trains on actors started elsewhere, and deterministic = true \
-                 is lock-step inside one process: use sweep train for that"
-                    .into(),
-            ));
+        if self.learner_defaults && !c.uses_actor_processes() {
+            return Err(c.not_for_a_learner());
         }
         // The schedule spans the run: X is the episode count.
         c.epsilon.episodes = c.episodes;
@@ -1237,7 +1247,14 @@ mod tests {
         let e = with_file("deterministic = true\n", learner("paper"))
             .unwrap_err()
             .to_string();
-        assert!(e.contains("use sweep train"), "{e}");
+        assert!(e.contains("deterministic = true is lock-step"), "{e}");
+        let e = with_file("transport = \"thread\"\n", learner("paper"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("transport = \"thread\" runs its actors inside one process"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -796,6 +796,38 @@ fn resume_hint(args: &TrainArgs, dir: &Path) -> String {
     hint
 }
 
+/// Refuses the flags of a listening learner where the run's actors are
+/// threads of its own: nothing would listen, and nothing would say so.
+fn check_listening(args: &TrainArgs, config: &TrainConfig) -> Result<(), ConfigError> {
+    if config.uses_actor_processes() {
+        return Ok(());
+    }
+    if args.learner_defaults {
+        return Err(config.not_for_a_learner());
+    }
+    let s = &args.security;
+    let given: Vec<&str> = [
+        ("--listen", args.listen.is_some()),
+        ("--tls-cert", s.tls_cert.is_some()),
+        ("--tls-key", s.tls_key.is_some()),
+        ("--token-file", s.token_file.is_some()),
+        ("--insecure", s.insecure),
+    ]
+    .into_iter()
+    .filter_map(|(flag, set)| set.then_some(flag))
+    .collect();
+    if given.is_empty() {
+        return Ok(());
+    }
+    Err(ConfigError::Value(format!(
+        "{}: this run's actors are threads of its own process (--deterministic, or \
+         transport = \"thread\"), so it listens for none; leave {} out, or train with \
+         actor processes",
+        given.join(", "),
+        if given.len() == 1 { "it" } else { "them" }
+    )))
+}
+
 /// `sweep train`.
 pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     let listen = args
@@ -811,6 +843,9 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     } else {
         Some(args.resolve()?)
     };
+    if let Some(config) = &fresh {
+        check_listening(args, config)?;
+    }
     if let (true, Some(config)) = (args.dry_run, &fresh) {
         crate::stdout::write(&toml::to_string(config)?)?;
         return Ok(());
@@ -878,6 +913,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
             resumed => resumed?,
         }
     };
+    check_listening(args, &run.config)?;
     let mut remote = remote::Remote {
         listen,
         bound,
@@ -1486,6 +1522,47 @@ mod checkpoint_and_hint_tests {
             "{e}"
         );
         assert!(!dir.exists());
+    }
+
+    #[test]
+    fn the_flags_of_a_listening_learner_are_refused_where_nothing_listens() {
+        let check = |args: TrainArgs| {
+            let config = args.resolve().unwrap();
+            check_listening(&args, &config).map_err(|e| e.to_string())
+        };
+        let listen = || Some("127.0.0.1:52112".to_string());
+        let e = check(TrainArgs {
+            deterministic: true,
+            listen: listen(),
+            ..TrainArgs::default()
+        })
+        .unwrap_err();
+        assert!(
+            e.starts_with("--listen: this run's actors are threads"),
+            "{e}"
+        );
+        let e = check(TrainArgs {
+            transport: Some(Transport::Thread),
+            listen: listen(),
+            security: crate::serve::security::SecurityArgs {
+                token_file: Some("t".into()),
+                ..Default::default()
+            },
+            ..TrainArgs::default()
+        })
+        .unwrap_err();
+        assert!(e.starts_with("--listen, --token-file: "), "{e}");
+        assert!(e.contains("leave them out"), "{e}");
+        check(TrainArgs {
+            listen: listen(),
+            ..TrainArgs::default()
+        })
+        .unwrap();
+        check(TrainArgs {
+            deterministic: true,
+            ..TrainArgs::default()
+        })
+        .unwrap();
     }
 
     #[test]
