@@ -290,6 +290,16 @@ fn serve_answers_refuses_bad_input_and_reloads() {
             h.status,
             tonic_health::pb::health_check_response::ServingStatus::Serving as i32
         );
+        // Reflection, in both versions, lists what this server serves: no
+        // Learner, though its descriptor is in the same set.
+        let want = [
+            "grpc.health.v1.Health",
+            "grpc.reflection.v1.ServerReflection",
+            "grpc.reflection.v1alpha.ServerReflection",
+            "sweep.v1.Policy",
+        ];
+        assert_eq!(reflected_services(ch.clone()).await, want);
+        assert_eq!(reflected_services_v1alpha(ch.clone()).await, want);
 
         // The checkpoint is replaced: new calls use the new weights.
         write_checkpoint(&ckpt, 4, 42);
@@ -389,6 +399,40 @@ fn a_watcher_of_health_does_not_hold_a_stopping_server_open() {
 }
 
 type Outbox = tokio::sync::mpsc::Sender<v1::DriveRequest>;
+
+/// `async fn $name(ch) -> Vec<String>`: the services reflection of
+/// version `$v` lists, sorted (the two versions' types are alike, not one).
+macro_rules! reflected_services {
+    ($name:ident, $v:ident) => {
+        async fn $name(ch: Channel) -> Vec<String> {
+            use tonic_reflection::pb::$v::{
+                ServerReflectionRequest, server_reflection_client::ServerReflectionClient,
+                server_reflection_request::MessageRequest,
+                server_reflection_response::MessageResponse,
+            };
+            let ask = ServerReflectionRequest {
+                message_request: Some(MessageRequest::ListServices(String::new())),
+                ..Default::default()
+            };
+            let mut answers = ServerReflectionClient::new(ch)
+                .server_reflection_info(tokio_stream::iter([ask]))
+                .await
+                .unwrap()
+                .into_inner();
+            let answer = answers.message().await.unwrap().unwrap();
+            let Some(MessageResponse::ListServicesResponse(list)) = answer.message_response else {
+                panic!("{answer:?}");
+            };
+            let mut names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+            names.sort();
+            names
+        }
+    };
+}
+
+reflected_services!(reflected_services, v1);
+// grpcio's clients ask v1alpha.
+reflected_services!(reflected_services_v1alpha, v1alpha);
 
 async fn open_drive(
     c: &mut PolicyClient<Channel>,

@@ -202,7 +202,7 @@ async fn serve(c: ServeConfig, security: super::security::Security) -> anyhow::R
         let window = Duration::from_secs_f64(c.spin_ms / 1e3);
         policy = policy.with_spinner(super::spin::Spinner::start(window)?);
     }
-    let (health, reflection, reporter) = health_and_reflection(&[
+    let (health, reflection, reflection_alpha, reporter) = health_and_reflection(&[
         "",
         proto::v1::policy_server::PolicyServer::<PolicyService>::NAME,
     ])
@@ -219,6 +219,7 @@ async fn serve(c: ServeConfig, security: super::security::Security) -> anyhow::R
     let server = server
         .add_service(health)
         .add_service(InterceptedService::new(reflection, auth.clone()))
+        .add_service(InterceptedService::new(reflection_alpha, auth.clone()))
         .add_service(InterceptedService::new(policy.server(), auth))
         .serve_with_incoming_shutdown(incoming(listener), async move {
             stop_signal().await;

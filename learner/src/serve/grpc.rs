@@ -578,13 +578,19 @@ impl HealthReporter {
     }
 }
 
-/// Health and reflection for `services`, all reported serving.
+/// Health and reflection for `services`, all reported serving. Reflection
+/// lists these services (and health and itself) only: the descriptor set
+/// holds every service sweep has, and `sweep serve` runs no learner.
 pub async fn health_and_reflection(
     services: &[&str],
 ) -> (
     tonic_health::pb::health_server::HealthServer<impl tonic_health::pb::health_server::Health>,
     tonic_reflection::server::v1::ServerReflectionServer<
         impl tonic_reflection::server::v1::ServerReflection,
+    >,
+    // For clients (grpcio's among them) that ask the older version.
+    tonic_reflection::server::v1alpha::ServerReflectionServer<
+        impl tonic_reflection::server::v1alpha::ServerReflection,
     >,
     HealthReporter,
 ) {
@@ -598,12 +604,25 @@ pub async fn health_and_reflection(
         reporter: health,
         services: services.iter().map(|s| s.to_string()).collect(),
     };
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    let builder = || {
+        let mut b = tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+            .with_service_name("grpc.health.v1.Health")
+            .with_service_name("grpc.reflection.v1.ServerReflection")
+            .with_service_name("grpc.reflection.v1alpha.ServerReflection");
+        for s in services.iter().filter(|s| !s.is_empty()) {
+            b = b.with_service_name(*s);
+        }
+        b
+    };
+    let v1 = builder()
         .build_v1()
         .expect("the embedded descriptor sets are valid");
-    (health_service, reflection, reporter)
+    let v1alpha = builder()
+        .build_v1alpha()
+        .expect("the embedded descriptor sets are valid");
+    (health_service, v1, v1alpha, reporter)
 }
 
 /// Serves the learner and, with its live weights, the Policy service on
@@ -620,7 +639,7 @@ pub async fn serve(
     let served = super::live::follow_training(hub.weights.subscribe(), hub.info.layout);
     let (stop_tx, stopping) = tokio::sync::watch::channel(false);
     let policy = super::policy::PolicyService::new(served, Default::default(), stopping.clone());
-    let (health, reflection, reporter) = health_and_reflection(&[
+    let (health, reflection, reflection_alpha, reporter) = health_and_reflection(&[
         "",
         LearnerServer::<LearnerService>::NAME,
         v1::policy_server::PolicyServer::<super::policy::PolicyService>::NAME,
@@ -630,6 +649,7 @@ pub async fn serve(
     let server = server
         .add_service(health)
         .add_service(InterceptedService::new(reflection, auth.clone()))
+        .add_service(InterceptedService::new(reflection_alpha, auth.clone()))
         .add_service(InterceptedService::new(
             LearnerService::server(hub, stopping.clone()),
             auth.clone(),
