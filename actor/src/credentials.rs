@@ -35,6 +35,50 @@ pub enum CredentialsError {
     Empty { path: String },
     #[error("{origin}: the token must be at least 16 printable characters, without spaces")]
     Weak { origin: String },
+    #[error("{path}: no PEM {what} in it (a line \"-----BEGIN {label}-----\")")]
+    NotPem {
+        path: String,
+        what: &'static str,
+        label: &'static str,
+    },
+}
+
+/// What a PEM file must hold: its description, and the label of a block.
+#[derive(Debug, Clone, Copy)]
+pub enum Pem {
+    Certificate,
+    PrivateKey,
+}
+
+impl Pem {
+    fn what(self) -> (&'static str, &'static str) {
+        match self {
+            Pem::Certificate => ("certificate", "CERTIFICATE"),
+            Pem::PrivateKey => ("private key", "PRIVATE KEY"),
+        }
+    }
+
+    /// `bytes`, if they hold a block of this kind (a key's label may say
+    /// its algorithm: `EC PRIVATE KEY`, `RSA PRIVATE KEY`). rustls and
+    /// tonic say only "no certificates" of anything else, or worse.
+    pub fn check(self, path: &Path, bytes: Vec<u8>) -> Result<Vec<u8>, CredentialsError> {
+        let (what, label) = self.what();
+        let holds = bytes.split(|&b| b == b'\n').any(|line| {
+            let line = line.trim_ascii();
+            line.strip_prefix(b"-----BEGIN ")
+                .and_then(|l| l.strip_suffix(b"-----"))
+                .is_some_and(|l| l.ends_with(label.as_bytes()))
+        });
+        if holds {
+            Ok(bytes)
+        } else {
+            Err(CredentialsError::NotPem {
+                path: path.display().to_string(),
+                what,
+                label,
+            })
+        }
+    }
 }
 
 /// The largest token file read: a token is one line.
@@ -92,12 +136,15 @@ pub fn read_token(file: Option<&Path>) -> Result<Option<Arc<str>>, CredentialsEr
 pub fn set(token_file: Option<&Path>, ca_file: Option<&Path>) -> Result<(), CredentialsError> {
     let token = read_token(token_file)?;
     let ca = match ca_file {
-        Some(p) => Some(shared::bounded_read::read(p, MAX_PEM_BYTES).map_err(|e| {
-            CredentialsError::Read {
-                path: p.display().to_string(),
-                reason: e.to_string(),
-            }
-        })?),
+        Some(p) => {
+            let bytes = shared::bounded_read::read(p, MAX_PEM_BYTES).map_err(|e| {
+                CredentialsError::Read {
+                    path: p.display().to_string(),
+                    reason: e.to_string(),
+                }
+            })?;
+            Some(Pem::Certificate.check(p, bytes)?)
+        }
         None => None,
     };
     let _ = TOKEN.set(token);
@@ -130,4 +177,27 @@ pub fn request<T>(msg: T) -> tonic::Request<T> {
         r.metadata_mut().insert("authorization", v);
     }
     r
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_pem_file_is_told_from_what_is_not_one() {
+        let p = Path::new("ca.pem");
+        let cert = b"junk\n-----BEGIN CERTIFICATE-----\nAAAA\n-----END CERTIFICATE-----\n";
+        assert!(Pem::Certificate.check(p, cert.to_vec()).is_ok());
+        assert!(Pem::PrivateKey.check(p, cert.to_vec()).is_err());
+        let key = b"  -----BEGIN RSA PRIVATE KEY-----  \r\nAAAA\n";
+        assert!(Pem::PrivateKey.check(p, key.to_vec()).is_ok());
+        let e = Pem::Certificate
+            .check(p, b"width 3\n".to_vec())
+            .unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "ca.pem: no PEM certificate in it (a line \"-----BEGIN CERTIFICATE-----\")"
+        );
+        assert!(Pem::Certificate.check(p, Vec::new()).is_err());
+    }
 }

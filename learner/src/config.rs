@@ -6,8 +6,13 @@ use thiserror::Error;
 
 #[derive(Debug, Error)]
 pub enum ConfigError {
-    #[error("{path}: cannot read the configuration: {reason}")]
-    Read { path: String, reason: String },
+    /// A file that cannot be read; `what` says what it is to be.
+    #[error("{path}: cannot read {what}: {reason}")]
+    Read {
+        path: String,
+        what: &'static str,
+        reason: String,
+    },
     #[error("{path}:{line}:{col}: {message}")]
     Parse {
         path: String,
@@ -34,6 +39,7 @@ pub fn load_toml<T: DeserializeOwned>(path: &Path) -> Result<T, ConfigError> {
         } else {
             ConfigError::Read {
                 path: name.clone(),
+                what: "the configuration",
                 reason: e.to_string(),
             }
         }

@@ -126,10 +126,10 @@ impl ServeArgs {
                 c.max_batch
             )));
         }
-        if c.max_sessions == 0 || c.workers == 0 {
-            return Err(ConfigError::Value(
-                "max_sessions and workers must be at least 1".into(),
-            ));
+        for (name, v) in [("max_sessions", c.max_sessions), ("workers", c.workers)] {
+            if v == 0 {
+                return Err(ConfigError::Value(format!("{name}: 0, must be at least 1")));
+            }
         }
         if c.max_sessions > MAX_SESSIONS {
             return Err(ConfigError::Value(format!(

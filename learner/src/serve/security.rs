@@ -54,7 +54,11 @@ pub fn read_token(file: Option<&PathBuf>) -> Result<Option<Arc<str>>, ConfigErro
     use actor::credentials::CredentialsError;
     actor::credentials::read_token(file.map(PathBuf::as_path)).map_err(|e| match e {
         // A file that cannot be read is EX_IOERR, as every file's.
-        CredentialsError::Read { path, reason } => ConfigError::Read { path, reason },
+        CredentialsError::Read { path, reason } => ConfigError::Read {
+            path,
+            what: "the token file",
+            reason,
+        },
         e => ConfigError::Value(e.to_string()),
     })
 }
@@ -79,18 +83,27 @@ impl SecurityArgs {
         let token = read_token(self.token_file.as_ref())?;
         let tls = match (&self.tls_cert, &self.tls_key) {
             (Some(cert), Some(key)) => {
-                let read = |p: &PathBuf| {
-                    shared::bounded_read::read(p, actor::credentials::MAX_PEM_BYTES).map_err(|e| {
-                        ConfigError::Read {
+                let read = |p: &PathBuf, what, pem: actor::credentials::Pem| {
+                    let bytes = shared::bounded_read::read(p, actor::credentials::MAX_PEM_BYTES)
+                        .map_err(|e| ConfigError::Read {
                             path: p.display().to_string(),
+                            what,
                             reason: e.to_string(),
-                        }
-                    })
+                        })?;
+                    pem.check(p, bytes)
+                        .map_err(|e| ConfigError::Value(e.to_string()))
                 };
                 // A connection that never finishes its handshake is let go,
                 // not held (and its descriptor with it) for good.
                 let config = ServerTlsConfig::new()
-                    .identity(Identity::from_pem(read(cert)?, read(key)?))
+                    .identity(Identity::from_pem(
+                        read(
+                            cert,
+                            "the TLS certificate",
+                            actor::credentials::Pem::Certificate,
+                        )?,
+                        read(key, "the TLS key", actor::credentials::Pem::PrivateKey)?,
+                    ))
                     .timeout(TLS_HANDSHAKE);
                 // Checked now, so that a bad file stops the server before it
                 // says it is serving, and the message names the files.
@@ -127,7 +140,7 @@ impl SecurityArgs {
                     return Err(ConfigError::Value(format!(
                         "--listen {listen} is not a loopback address, and serving it needs {}; \
                          or give --insecure to serve it without (anyone who can reach it could \
-                         then feed the learner or query the policy)",
+                         then call every service it serves)",
                         missing.join(" and ")
                     )));
                 }
@@ -262,14 +275,54 @@ mod tests {
             ..Default::default()
         };
         let e = args.resolve("127.0.0.1:1").unwrap_err().to_string();
-        assert!(e.contains("junk.pem") && e.contains("--tls-key"), "{e}");
+        assert_eq!(
+            e,
+            format!(
+                "{}: no PEM certificate in it (a line \"-----BEGIN CERTIFICATE-----\")",
+                junk.display()
+            )
+        );
+        // PEM in form, not in content: what rustls says, with both files.
+        let cert = dir.path().join("cert.pem");
+        std::fs::write(
+            &cert,
+            "-----BEGIN CERTIFICATE-----\nAAAA\n-----END CERTIFICATE-----\n",
+        )
+        .unwrap();
+        let with = |key: &std::path::Path| SecurityArgs {
+            tls_cert: Some(cert.clone()),
+            tls_key: Some(key.to_path_buf()),
+            ..Default::default()
+        };
+        let e = with(&junk).resolve("127.0.0.1:1").unwrap_err().to_string();
+        assert!(e.contains("junk.pem: no PEM private key in it"), "{e}");
+        let key = dir.path().join("key.pem");
+        std::fs::write(
+            &key,
+            "-----BEGIN EC PRIVATE KEY-----\nAAAA\n-----END EC PRIVATE KEY-----\n",
+        )
+        .unwrap();
+        let e = with(&key).resolve("127.0.0.1:1").unwrap_err().to_string();
+        assert!(
+            e.starts_with("--tls-cert ") && e.contains(" with --tls-key "),
+            "{e}"
+        );
         let missing = SecurityArgs {
             tls_cert: Some(dir.path().join("nope.pem")),
             tls_key: Some(junk),
             ..Default::default()
         };
         let e = missing.resolve("127.0.0.1:1").unwrap_err().to_string();
-        assert!(e.contains("nope.pem"), "{e}");
+        assert!(
+            e.contains("nope.pem: cannot read the TLS certificate"),
+            "{e}"
+        );
+        let no_token = SecurityArgs {
+            token_file: Some(dir.path().join("nope.token")),
+            ..Default::default()
+        };
+        let e = no_token.resolve("127.0.0.1:1").unwrap_err().to_string();
+        assert!(e.contains("nope.token: cannot read the token file"), "{e}");
     }
 
     #[test]
