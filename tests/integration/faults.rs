@@ -812,10 +812,17 @@ fn stop_with_an_outside_actor(transport: &str) {
     });
     let int = |pid: u32| crate::signal(pid, "-INT");
     int(learner.id());
+    let asked = Instant::now();
     let status = wait(&mut learner, Duration::from_secs(30));
     assert!(
         status.success(),
         "{transport}: stopped, saving its state: {status}"
+    );
+    // Not after its drain (10 s) for an actor that never says goodbye.
+    assert!(
+        asked.elapsed() < Duration::from_secs(5),
+        "{transport}: stopped {:?} after the signal",
+        asked.elapsed()
     );
     assert!(run.join("checkpoints/resume.state").exists(), "{transport}");
     std::thread::sleep(Duration::from_millis(500));

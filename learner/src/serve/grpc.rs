@@ -405,6 +405,13 @@ impl Learner for LearnerService {
                         let _ = tx
                             .send(Err(Status::unavailable("the learner is shutting down")))
                             .await;
+                        // In a session of its next registration: this one
+                        // is over, or a stopping learner would wait for a
+                        // shared-memory actor to say goodbye (it never does
+                        // when told this) until its drain ran out.
+                        if control_only {
+                            hub.session_ended(actor_id);
+                        }
                         return;
                     }
                 }
