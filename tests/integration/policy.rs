@@ -396,6 +396,30 @@ fn a_watcher_of_health_does_not_hold_a_stopping_server_open() {
         ServingStatus::NotServing as i32
     );
     assert!(wait(&mut server.child, Duration::from_secs(15)).success());
+
+    // A second signal, later, does not wait out the grace.
+    let mut server = serve(&ckpt, &[]);
+    let _watch = rt.block_on(async {
+        let mut h = tonic_health::pb::health_client::HealthClient::new(connect(&server.addr).await);
+        let mut w = h
+            .watch(tonic_health::pb::HealthCheckRequest::default())
+            .await
+            .unwrap()
+            .into_inner();
+        w.message().await.unwrap().unwrap();
+        w
+    });
+    crate::signal(server.child.id(), "-INT");
+    std::thread::sleep(Duration::from_millis(1500));
+    let again = Instant::now();
+    crate::signal(server.child.id(), "-INT");
+    let status = wait(&mut server.child, Duration::from_secs(15));
+    assert_eq!(status.code(), Some(130), "{status}");
+    assert!(
+        again.elapsed() < Duration::from_secs(3),
+        "{:?}",
+        again.elapsed()
+    );
 }
 
 type Outbox = tokio::sync::mpsc::Sender<v1::DriveRequest>;

@@ -223,7 +223,19 @@ async fn serve(c: ServeConfig, security: super::security::Security) -> anyhow::R
         .add_service(InterceptedService::new(policy.server(), auth))
         .serve_with_incoming_shutdown(incoming(listener), async move {
             stop_signal().await;
-            eprintln!("stopping: ending open Drive sessions");
+            eprintln!("stopping: ending open Drive sessions (a second signal quits at once)");
+            // As every sweep command: one more, later, does not wait out the
+            // drain (Health watchers hold it for its whole grace).
+            let first = std::time::Instant::now();
+            tokio::spawn(async move {
+                loop {
+                    stop_signal().await;
+                    if first.elapsed() >= actor::signals::SAME_SIGNAL {
+                        eprintln!("a second signal: quitting at once");
+                        std::process::exit(actor::signals::EXIT_SIGNALLED);
+                    }
+                }
+            });
             reporter.stopping().await;
             let _ = stop_tx.send(true);
         });
