@@ -409,6 +409,20 @@ impl Run {
             None => best_from_dir(&dir),
         };
         tracing::info!(episodes = s.counters.episodes, "resuming");
+        let later = checkpoints_after(&dir.join("checkpoints"), s.counters.episodes);
+        if !later.is_empty() {
+            // Left, not removed: they are sound networks of the undone part,
+            // and the run writes each again as it comes back to it.
+            eprintln!(
+                "warning: {} in {} {} of the undone part of the run (after episode {}): \
+                 the run writes {} again when it gets there",
+                later.join(", "),
+                dir.join("checkpoints").display(),
+                if later.len() == 1 { "is" } else { "are" },
+                s.counters.episodes,
+                if later.len() == 1 { "it" } else { "them" }
+            );
+        }
         Ok(Run {
             layout: config.layout(),
             dqn: s.dqn,
@@ -576,6 +590,26 @@ impl Run {
         )
         .map(drop)
     }
+}
+
+/// The checkpoints in `dir` written after `episodes` episodes (by their
+/// notes), in natural order; `best` is the state's own, restored.
+fn checkpoints_after(dir: &Path, episodes: u64) -> Vec<String> {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return Vec::new();
+    };
+    let mut later: Vec<String> = entries
+        .flatten()
+        .filter_map(|e| {
+            let name = e.file_name().into_string().ok()?;
+            let note = std::fs::read(e.path().join("checkpoint.json")).ok()?;
+            let at =
+                serde_json::from_slice::<serde_json::Value>(&note).ok()?["episode"].as_u64()?;
+            (name != "best" && at > episodes).then_some(name)
+        })
+        .collect();
+    later.sort_by(|a, b| crate::campaign::spec::natural_cmp(a, b));
+    later
 }
 
 /// A run's `checkpoints/best` as its files hold it, if they can be read
@@ -1522,6 +1556,34 @@ mod checkpoint_and_hint_tests {
             "{e}"
         );
         assert!(!dir.exists());
+    }
+
+    #[test]
+    fn the_checkpoints_of_an_undone_part_are_found_by_their_notes() {
+        let dir = tempfile::tempdir().unwrap();
+        for (name, episode) in [
+            ("initial", 0),
+            ("e1", 500),
+            ("e2", 751),
+            ("e10", 900),
+            ("ep-0001000", 1000),
+            ("best", 900),
+        ] {
+            let d = dir.path().join(name);
+            std::fs::create_dir(&d).unwrap();
+            std::fs::write(
+                d.join("checkpoint.json"),
+                format!(r#"{{"episode":{episode}}}"#),
+            )
+            .unwrap();
+        }
+        std::fs::write(dir.path().join("resume.state"), "x").unwrap();
+        assert_eq!(
+            checkpoints_after(dir.path(), 600),
+            ["e2", "e10", "ep-0001000"]
+        );
+        assert!(checkpoints_after(dir.path(), 1000).is_empty());
+        assert!(checkpoints_after(&dir.path().join("none"), 0).is_empty());
     }
 
     #[test]
