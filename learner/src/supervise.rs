@@ -119,7 +119,10 @@ impl Supervisor {
             .stderr(Stdio::inherit())
             .spawn()
             .map_err(|e| {
-                anyhow::anyhow!("cannot start actor process {i} ({}): {e}", exe.display())
+                anyhow::anyhow!(
+                    "cannot start actor process local-{i} ({}): {e}",
+                    exe.display()
+                )
             })?;
         let stdout = child.stdout.take().expect("piped");
         let sessions = self.sessions.clone();
@@ -136,7 +139,7 @@ impl Supervisor {
                 }
             }
         });
-        tracing::info!(actor = i, pid = child.id(), "actor process started");
+        tracing::info!(actor = %format!("local-{i}"), pid = child.id(), "actor process started");
         Ok((child, reader))
     }
 
@@ -179,9 +182,10 @@ impl Supervisor {
                 slot.restarts = 0;
             }
             if slot.restarts >= MAX_RESTARTS {
-                anyhow::bail!("actor process {i} keeps failing ({status}); giving up");
+                anyhow::bail!("actor process local-{i} keeps failing ({status}); giving up");
             }
-            tracing::warn!(actor = i, %status, "actor process exited; restarting it");
+            let name = format!("local-{i}");
+            tracing::warn!(actor = %name, %status, "actor process exited; restarting it");
             slot.restarts += 1;
             self.restarts += 1;
             // A crash loop should not spin: wait a little more each time.

@@ -285,6 +285,8 @@ pub struct Hub {
     pub ingress: mpsc::Sender<Ingress>,
     pub weights: watch::Sender<Published>,
     progress: Mutex<Progress>,
+    /// Set once the run is ending: actors leaving then are expected.
+    ending: std::sync::atomic::AtomicBool,
 }
 
 /// Batches waiting between the transports and the trainer.
@@ -302,6 +304,7 @@ impl Hub {
             ingress: tx,
             weights,
             progress: Mutex::new(Progress::default()),
+            ending: std::sync::atomic::AtomicBool::new(false),
         };
         (Arc::new(hub), rx)
     }
@@ -483,9 +486,29 @@ impl Hub {
         }
     }
 
+    /// The run is ending (over, stopped or failed): the actors that leave
+    /// from now on are not reported lost.
+    pub fn ending(&self) {
+        self.ending.store(true, Ordering::SeqCst);
+    }
+
+    /// Says that `a`, connected until now, is not, while the run goes on:
+    /// an outside actor has no supervisor to say it.
+    fn lost(&self, id: u32, a: &Account) {
+        if a.connected && !self.ending.load(Ordering::SeqCst) {
+            tracing::warn!(
+                actor_id = id,
+                name = %a.name,
+                transport = a.transport,
+                "an actor disconnected; the run goes on without it until it comes back"
+            );
+        }
+    }
+
     /// A shared-memory actor's session is over: disconnected for good.
     pub fn session_ended(&self, actor_id: u32) {
         self.update_registered(actor_id, |a| {
+            self.lost(actor_id, a);
             a.connected = false;
             a.ended = true;
             a.last_seen = Some(std::time::Instant::now());
@@ -502,6 +525,7 @@ impl Hub {
         self.update_registered(actor_id, |a| {
             a.streams = a.streams.saturating_sub(1);
             if a.streams == 0 {
+                self.lost(actor_id, a);
                 a.connected = false;
             }
             a.last_seen = Some(std::time::Instant::now());
@@ -835,6 +859,54 @@ mod tests {
         assert!(!books.contains_key(&first) && !books.contains_key(&second));
         assert_eq!(books[&RETIRED].received, 2);
         assert_eq!(books.len(), TIDY_ABOVE);
+    }
+
+    /// What `f` logs at warn and above.
+    fn warnings(f: impl FnOnce()) -> String {
+        #[derive(Clone, Default)]
+        struct Log(Arc<Mutex<Vec<u8>>>);
+        impl std::io::Write for Log {
+            fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+                self.0.lock().unwrap().extend_from_slice(b);
+                Ok(b.len())
+            }
+            fn flush(&mut self) -> std::io::Result<()> {
+                Ok(())
+            }
+        }
+        let log = Log::default();
+        let writer = log.clone();
+        let subscriber = tracing_subscriber::fmt()
+            .with_max_level(tracing::Level::WARN)
+            .with_ansi(false)
+            .with_writer(move || writer.clone())
+            .finish();
+        tracing::subscriber::with_default(subscriber, f);
+        String::from_utf8(log.0.lock().unwrap().clone()).unwrap()
+    }
+
+    #[test]
+    fn an_actor_lost_while_the_run_goes_on_is_said_and_one_leaving_at_its_end_is_not() {
+        let hub = hub();
+        let connected = |name: &str, transport| {
+            let id = hub.register(name, transport).unwrap().actor_id;
+            received(&hub, id, 0, 1).unwrap();
+            id
+        };
+        let (g, s) = (connected("far-1", "grpc"), connected("near-1", "shm"));
+        hub.stream_opened(g);
+        let said = warnings(|| {
+            hub.stream_closed(g);
+            hub.session_ended(s);
+            // Already gone: said once.
+            hub.session_ended(s);
+        });
+        assert_eq!(said.matches("an actor disconnected").count(), 2, "{said}");
+        assert!(said.contains("far-1") && said.contains("near-1"), "{said}");
+        let late = connected("late", "grpc");
+        hub.stream_opened(late);
+        hub.ending();
+        assert_eq!(warnings(|| hub.stream_closed(late)), "");
     }
 
     #[test]

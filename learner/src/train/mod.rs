@@ -960,10 +960,18 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
             // Keep what was trained since the last periodic state, where the
             // actors failed; a learner's own failure (a write, divergence)
             // may have left it mid-way, and its last sound state stands.
-            if e.downcast_ref::<ActorsFailed>().is_some()
-                && let Err(why) = run.save_state()
-            {
-                tracing::warn!(%why, "the state at the failure was not saved");
+            if e.downcast_ref::<ActorsFailed>().is_some() {
+                match run.save_state() {
+                    Err(why) => tracing::warn!(%why, "the state at the failure was not saved"),
+                    // Said as every other stop says it (a campaign says its own).
+                    Ok(()) if !args.caller_resumes => eprintln!(
+                        "the state after {} episodes is saved; once the actors can run, \
+                         continue with: {}",
+                        run.counters.episodes,
+                        resume_hint(args, &run.dir)
+                    ),
+                    Ok(()) => {}
+                }
             }
             return Err(e);
         }

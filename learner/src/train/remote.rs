@@ -209,6 +209,7 @@ pub(super) fn with_actor_processes(
     })();
     // Tell the actors (they stop at once), then count what is still coming.
     // A run that failed (a full disk) is not over: it can be resumed.
+    hub.ending();
     if !stopped && outcome.is_ok() {
         let last = hub.weights.borrow().clone();
         hub.publish(Published {
