@@ -246,7 +246,19 @@ pub fn refusal(addr: &str, status: &tonic::Status) -> String {
             status.message()
         );
     }
-    with_tls_hint(addr, status.message())
+    // tonic says "transport error" of a broken connection, and what broke
+    // it (hyper's "h2 protocol error" against TLS) only in its sources.
+    let mut text = status.message().to_string();
+    let mut cause = std::error::Error::source(status);
+    while let Some(c) = cause {
+        let said = c.to_string();
+        if !text.contains(&said) {
+            text.push_str(": ");
+            text.push_str(&said);
+        }
+        cause = c.source();
+    }
+    with_tls_hint(addr, &text)
 }
 
 /// Codes that say "not now" rather than "not you": the learner is starting,
@@ -476,6 +488,14 @@ mod tests {
         assert!(with_tls_hint("http://l:1", h2).ends_with("and --tls-ca)"));
         assert!(with_tls_hint("l:1", h2).contains("https://HOST:PORT"));
         assert_eq!(with_tls_hint("https://l:1", h2), h2);
+        // tonic's own message says only "transport error"; its source says why.
+        let mut status = tonic::Status::internal("transport error");
+        status.set_source(std::sync::Arc::new(std::io::Error::other(h2)));
+        assert_eq!(
+            refusal("http://l:1", &status),
+            "transport error: h2 protocol error: http2 error \
+             (a learner with TLS takes https://HOST:PORT and --tls-ca)"
+        );
         assert_eq!(
             with_tls_hint("http://l:1", "missing token"),
             "missing token"
