@@ -480,7 +480,10 @@ fn resume_and_configuration_errors_exit_as_the_readme_says() {
     std::fs::write(&file, b"").unwrap();
     let err = crate::sweep_fails(&["train", "--run-dir", path_str(&file)], 74);
     assert!(
-        err.contains("a-file: cannot create the run directory"),
+        err.contains(&format!(
+            "a-file: cannot create the run directory ({} is a file)",
+            file.display()
+        )),
         "{err}"
     );
     // A busy port fails before the run is made (it used to leave a run that

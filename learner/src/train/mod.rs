@@ -103,8 +103,15 @@ fn remove_stale_temporaries(checkpoints: &Path) {
 /// learners in one directory would truncate each other's metrics and
 /// overwrite each other's states and checkpoints.
 pub fn lock_run_dir(dir: &Path) -> anyhow::Result<std::fs::File> {
-    std::fs::create_dir_all(dir)
-        .with_context(|| format!("{}: cannot create the run directory", dir.display()))?;
+    std::fs::create_dir_all(dir).with_context(|| {
+        // "File exists" alone does not say which: the path or one above it.
+        let file = dir
+            .ancestors()
+            .find(|a| a.is_file())
+            .map(|f| format!(" ({} is a file)", f.display()))
+            .unwrap_or_default();
+        format!("{}: cannot create the run directory{file}", dir.display())
+    })?;
     let path = dir.join(LOCK_FILE);
     let file = std::fs::OpenOptions::new()
         .create(true)
