@@ -490,7 +490,7 @@ mod tests {
         assert_eq!(with_tls_hint("https://l:1", h2), h2);
         // tonic's own message says only "transport error"; its source says why.
         let mut status = tonic::Status::internal("transport error");
-        status.set_source(std::sync::Arc::new(std::io::Error::other(h2)));
+        status.set_source(Arc::new(std::io::Error::other(h2)));
         assert_eq!(
             refusal("http://l:1", &status),
             "transport error: h2 protocol error: http2 error \
