@@ -827,6 +827,13 @@ fn a_hybrid_network_drives_a_robot_as_eval_runs_it_and_act_refuses_it() {
         let mut c = PolicyClient::new(connect(&server.addr).await);
         let info = c.info(v1::InfoRequest {}).await.unwrap().into_inner();
         assert_eq!(info.view, layout.name());
+        // Info.view passed on as the session's view is the served one.
+        let start = v1::DriveStart {
+            view: info.view.clone(),
+            ..Default::default()
+        };
+        let (_tx, mut s) = open_drive(&mut c, start, None).await;
+        assert_eq!(next_command(&mut s).await.step, 1);
         // Act and ActBatch carry only the paper's observation.
         let e = act(&mut c, observation(0)).await.unwrap_err();
         assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
@@ -892,5 +899,12 @@ fn a_hybrid_network_drives_a_robot_as_eval_runs_it_and_act_refuses_it() {
                 .invalid_requests,
             0
         );
+        let wrong = v1::DriveStart {
+            view: format!("{}+x", info.view),
+            ..Default::default()
+        };
+        let (_tx, mut s) = open_drive(&mut c, wrong, None).await;
+        let e = s.message().await.unwrap_err();
+        assert!(e.message().contains("or the served layout"), "{e:?}");
     });
 }

@@ -167,9 +167,14 @@ impl Session {
         let layout = served.layout;
         let view = match start.view.as_str() {
             "" => served.layout.view,
-            v => v
-                .parse::<View>()
-                .map_err(|e| self.invalid(format!("start.view: {e}")))?,
+            // Info.view, as a client may pass it on: the whole layout.
+            v if v == layout.to_string() => served.layout.view,
+            v => v.parse::<View>().map_err(|e| {
+                self.invalid(format!(
+                    "start.view: {e}, or the served layout {:?} (Info.view)",
+                    layout.to_string()
+                ))
+            })?,
         };
         if view != served.layout.view {
             return Err(Status::failed_precondition(format!(
