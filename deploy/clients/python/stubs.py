@@ -1,5 +1,6 @@
 """The sweep.v1 stubs, generated from the checkout's .proto files at start."""
 
+import argparse
 import atexit
 import importlib
 import os
@@ -9,6 +10,20 @@ import tempfile
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 PROTO_ROOT = os.path.normpath(os.path.join(HERE, "..", "..", "..", "proto", "proto"))
+
+
+def int_in(lo, hi):
+    """An argparse type: an integer in lo..=hi, or a usage error naming the range
+    (protobuf would raise on a value its field cannot hold)."""
+    def parse(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer")
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{v} is not in {lo}..{hi}")
+        return v
+    return parse
 
 
 def load_stubs(proto_root):

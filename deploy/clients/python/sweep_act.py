@@ -14,7 +14,7 @@ import sys
 
 import grpc
 
-from stubs import PROTO_ROOT, load_stubs, open_channel, token_metadata
+from stubs import PROTO_ROOT, int_in, load_stubs, open_channel, token_metadata
 
 ACTIONS = ["forward", "left", "right"]
 
@@ -22,7 +22,8 @@ ACTIONS = ["forward", "left", "right"]
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--server", default="127.0.0.1:50061", help="host:port of sweep serve")
-    ap.add_argument("--cells", type=int, default=81, help="how many cells to send (81 is right)")
+    ap.add_argument("--cells", type=int_in(0, 1 << 20), default=81,
+                    help="how many cells to send (81 is right)")
     ap.add_argument("--set", action="append", default=[], metavar="I=V",
                     help="cell I (0..80, row by row) gets value V; repeatable")
     ap.add_argument("--time", type=float, default=0.0, help="t / max_steps; 'nan' and 'inf' are sent as given")
@@ -41,7 +42,11 @@ def main():
             if index < 0:
                 # Python would count it from the end: refuse it instead.
                 raise IndexError(index)
-            cells[index] = int(v)
+            value = int(v)
+            if not -(2**31) <= value < 2**31:
+                # The field is sint32: protobuf would raise on it.
+                sys.exit(f"error: --set {s}: {value} does not fit a cell (a 32-bit integer)")
+            cells[index] = value
         except (ValueError, IndexError):
             sys.exit(f"error: --set {s}: expected I=V with I in 0..{args.cells - 1}")
     pb, rpc = load_stubs(args.proto)

@@ -17,7 +17,7 @@ import sys
 import grpc
 
 from room import Room, RoomError, Robot, HEADINGS
-from stubs import PROTO_ROOT, load_stubs, open_channel, token_metadata
+from stubs import PROTO_ROOT, int_in, load_stubs, open_channel, token_metadata
 
 
 def drive(stub, pb, room, max_steps, timeout, metadata=()):
@@ -64,7 +64,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("room", help="the .room file the simulated robot drives in")
     ap.add_argument("--server", default="127.0.0.1:50061", help="host:port of sweep serve")
-    ap.add_argument("--max-steps", type=int, default=1800, help="episode length (default 1800)")
+    ap.add_argument("--max-steps", type=int_in(0, 2**32 - 1), default=1800,
+                    help="episode length (default 1800; 0: the server's default)")
     ap.add_argument("--timeout", type=float, default=600, help="deadline of the whole episode, seconds")
     ap.add_argument("--proto", default=PROTO_ROOT, help="the directory holding sweep/v1/*.proto")
     ap.add_argument("--token-file", help="file holding the server's shared token (default: $SWEEP_TOKEN)")
