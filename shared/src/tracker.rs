@@ -50,8 +50,21 @@ impl Outcome {
 pub enum TrackError {
     #[error("the episode has ended ({0:?})")]
     Finished(Status),
-    #[error("{action:?} cannot have {}: a forward moves or bumps, a turn turns", outcome.name())]
+    #[error(
+        "a {} cannot have {}: a forward moves or bumps, a turn turns",
+        command_name(*action),
+        outcome.name()
+    )]
     Mismatch { action: Action, outcome: Outcome },
+}
+
+/// An action as a robot's command is said.
+fn command_name(a: Action) -> &'static str {
+    match a {
+        Action::Forward => "forward",
+        Action::Left => "turn left",
+        Action::Right => "turn right",
+    }
 }
 
 /// One known cell.

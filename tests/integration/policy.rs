@@ -899,6 +899,17 @@ fn a_hybrid_network_drives_a_robot_as_eval_runs_it_and_act_refuses_it() {
                 .invalid_requests,
             0
         );
+        let (_tx, mut s) = open_drive(
+            &mut c,
+            v1::DriveStart {
+                free_cells: 65_537,
+                ..Default::default()
+            },
+            None,
+        )
+        .await;
+        let e = s.message().await.unwrap_err();
+        assert!(e.message().starts_with("start.free_cells: 65537"), "{e:?}");
         let wrong = v1::DriveStart {
             view: format!("{}+x", info.view),
             ..Default::default()

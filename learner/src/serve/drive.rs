@@ -197,6 +197,12 @@ impl Session {
                 start.start_heading
             ))
         })?;
+        if start.free_cells as usize > MAX_KNOWN_CELLS {
+            return Err(self.invalid(format!(
+                "start.free_cells: {}, but a session knows at most {MAX_KNOWN_CELLS} cells",
+                start.free_cells
+            )));
+        }
         let free = (start.free_cells > 0).then_some(start.free_cells);
         let mut tracker = Tracker::new(heading(h), max_steps, free);
         // The observer is the simulator's: the same window, bump flag and
