@@ -10,7 +10,7 @@ secs=${2:-600}
 transport=${3:-shm}
 here=$(cd "$(dirname "$0")/../.." && pwd)
 run_dir=${4:-$(mktemp -d)/soak}
-sweep=${SWEEP:-$here/target/release/sweep}
+sweep=${SWEEP:-$(command -v sweep || echo "$here/target/release/sweep")}
 [ -x "$sweep" ] || { echo "$0: build first: cargo build --release --bin sweep" >&2; exit 69; }
 mkdir -p "$(dirname "$run_dir")"
 log=$(dirname "$run_dir")/soak.log
