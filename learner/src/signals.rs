@@ -10,10 +10,18 @@ use std::sync::{Arc, OnceLock};
 #[error("stopped by a signal: {0}")]
 pub struct Stopped(pub &'static str);
 
+static FLAG: OnceLock<Arc<AtomicBool>> = OnceLock::new();
+
+/// Whether a signal has asked this process to stop (false where nothing
+/// watches for one: no handler is installed by asking).
+pub fn stop_requested() -> bool {
+    FLAG.get()
+        .is_some_and(|f| f.load(std::sync::atomic::Ordering::SeqCst))
+}
+
 /// The process's stop flag, set by SIGINT or SIGTERM; the handler is
 /// installed on the first call.
 pub fn stop_flag() -> Arc<AtomicBool> {
-    static FLAG: OnceLock<Arc<AtomicBool>> = OnceLock::new();
     FLAG.get_or_init(|| {
         let flag = Arc::new(AtomicBool::new(false));
         let f = flag.clone();

@@ -495,7 +495,9 @@ impl Hub {
     /// Says that `a`, connected until now, is not, while the run goes on:
     /// an outside actor has no supervisor to say it.
     fn lost(&self, id: u32, a: &Account) {
-        if a.connected && !self.ending.load(Ordering::SeqCst) {
+        // A Ctrl-C reaches the actors of a terminal too, and they may leave
+        // before the loop has seen it.
+        if a.connected && !self.ending.load(Ordering::SeqCst) && !crate::signals::stop_requested() {
             tracing::warn!(
                 actor_id = id,
                 name = %a.name,
