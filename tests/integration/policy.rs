@@ -425,7 +425,8 @@ fn a_watcher_of_health_does_not_hold_a_stopping_server_open() {
 type Outbox = tokio::sync::mpsc::Sender<v1::DriveRequest>;
 
 /// `async fn $name(ch) -> Vec<String>`: the services reflection of
-/// version `$v` lists, sorted (the two versions' types are alike, not one).
+/// version `$v` lists, sorted, each of them described by it (the two
+/// versions' types are alike, not one).
 macro_rules! reflected_services {
     ($name:ident, $v:ident) => {
         async fn $name(ch: Channel) -> Vec<String> {
@@ -438,7 +439,7 @@ macro_rules! reflected_services {
                 message_request: Some(MessageRequest::ListServices(String::new())),
                 ..Default::default()
             };
-            let mut answers = ServerReflectionClient::new(ch)
+            let mut answers = ServerReflectionClient::new(ch.clone())
                 .server_reflection_info(tokio_stream::iter([ask]))
                 .await
                 .unwrap()
@@ -449,6 +450,26 @@ macro_rules! reflected_services {
             };
             let mut names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
             names.sort();
+            // What a client (grpcurl describe) asks next: each one described.
+            let asks = names.iter().map(|n| ServerReflectionRequest {
+                message_request: Some(MessageRequest::FileContainingSymbol(n.clone())),
+                ..Default::default()
+            });
+            let mut answers = ServerReflectionClient::new(ch)
+                .server_reflection_info(tokio_stream::iter(asks.collect::<Vec<_>>()))
+                .await
+                .unwrap()
+                .into_inner();
+            for n in &names {
+                let answer = answers.message().await.unwrap().unwrap();
+                assert!(
+                    matches!(
+                        answer.message_response,
+                        Some(MessageResponse::FileDescriptorResponse(_))
+                    ),
+                    "{n}: {answer:?}"
+                );
+            }
             names
         }
     };

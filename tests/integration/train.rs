@@ -472,6 +472,40 @@ fn resume_and_configuration_errors_exit_as_the_readme_says() {
         "--run-dir",
         path_str(&run),
     ]);
+    // The flags of a listening learner on a lock-step run, which listens for
+    // no actor: refused before anything else is asked of them (a run beyond
+    // loopback needs TLS) and before the run is touched.
+    let metrics = std::fs::read(run.join("metrics.jsonl")).unwrap();
+    let err = crate::sweep_fails(
+        &[
+            "train",
+            "--resume",
+            "--run-dir",
+            path_str(&run),
+            "--listen",
+            "127.0.0.1:1",
+        ],
+        64,
+    );
+    assert!(
+        err.contains("--listen: this run's actors are threads"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read(run.join("metrics.jsonl")).unwrap(), metrics);
+    let err = crate::sweep_fails(
+        &[
+            "train",
+            "--deterministic",
+            "--dry-run",
+            "--listen",
+            "0.0.0.0:1",
+        ],
+        64,
+    );
+    assert!(
+        err.contains("--listen: this run's actors are threads"),
+        "{err}"
+    );
     std::fs::remove_file(run.join("checkpoints/resume.state")).unwrap();
     let err = crate::sweep_fails(&["train", "--resume", "--run-dir", path_str(&run)], 74);
     assert!(err.contains("resume.state"), "{err}");

@@ -172,7 +172,8 @@ fn check_registration(hub: &Hub, r: &v1::RegisterRequest) -> Result<&'static str
         && *v != layout.view
     {
         differs.push(format!(
-            "settings.view {v} (learner: {})",
+            "settings.view {} (learner: {})",
+            quoted(v),
             info.layout.view.name()
         ));
     }
@@ -224,7 +225,14 @@ impl Learner for LearnerService {
         request: Request<v1::RegisterRequest>,
     ) -> Result<Response<v1::RegisterResponse>, Status> {
         let r = request.into_inner();
-        let transport = check_registration(&self.hub, &r)?;
+        // Bounded as every message the Policy service sends: a refusal
+        // lists what differs, and a value sent can be long.
+        let transport = check_registration(&self.hub, &r).map_err(|s| {
+            Status::new(
+                s.code(),
+                shared::error_text::status_message(s.message().to_string()),
+            )
+        })?;
         let info = &self.hub.info;
         let session = self
             .hub
@@ -615,6 +623,12 @@ pub async fn health_and_reflection(
         let mut b = tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+            // Each version adds its own descriptors only: both are listed, so
+            // both are described, in either.
+            .register_encoded_file_descriptor_set(tonic_reflection::pb::v1::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(
+                tonic_reflection::pb::v1alpha::FILE_DESCRIPTOR_SET,
+            )
             .with_service_name("grpc.health.v1.Health")
             .with_service_name("grpc.reflection.v1.ServerReflection")
             .with_service_name("grpc.reflection.v1alpha.ServerReflection");

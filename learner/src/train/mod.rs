@@ -608,7 +608,12 @@ fn checkpoints_after(dir: &Path, episodes: u64) -> Vec<String> {
     let mut later: Vec<String> = entries
         .flatten()
         .filter_map(|e| {
-            let name = e.file_name().into_string().ok()?;
+            // Hidden ones are set aside or half-written, not the run's.
+            let name = e
+                .file_name()
+                .into_string()
+                .ok()
+                .filter(|n| !n.starts_with('.'))?;
             let note = std::fs::read(e.path().join("checkpoint.json")).ok()?;
             let at =
                 serde_json::from_slice::<serde_json::Value>(&note).ok()?["episode"].as_u64()?;
@@ -875,8 +880,6 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         .listen
         .clone()
         .unwrap_or_else(|| "127.0.0.1:0".to_string());
-    // Before anything is written: a refused address leaves no half-made run.
-    let security = args.security.resolve(&listen)?;
     // A resumed run's configuration is its own; a fresh one's is resolved
     // here, once (its preset names the default run directory).
     let fresh = if args.resume {
@@ -884,9 +887,20 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     } else {
         Some(args.resolve()?)
     };
-    if let Some(config) = &fresh {
-        check_listening(args, config)?;
+    // Before the flags of listening are read (a missing certificate is not
+    // the point where nothing listens), and before a resume changes a file.
+    match (&fresh, &args.run_dir) {
+        (Some(config), _) => check_listening(args, config)?,
+        (None, Some(dir)) => {
+            // One that cannot be read is refused by the resume itself.
+            if let Ok(saved) = crate::config::load_toml::<TrainConfig>(&dir.join(CONFIG_FILE)) {
+                check_listening(args, &saved)?;
+            }
+        }
+        (None, None) => {}
     }
+    // Before anything is written: a refused address leaves no half-made run.
+    let security = args.security.resolve(&listen)?;
     if let (true, Some(config)) = (args.dry_run, &fresh) {
         crate::stdout::write(&toml::to_string(config)?)?;
         return Ok(());
@@ -954,7 +968,6 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
             resumed => resumed?,
         }
     };
-    check_listening(args, &run.config)?;
     let mut remote = remote::Remote {
         listen,
         bound,
@@ -1583,6 +1596,7 @@ mod checkpoint_and_hint_tests {
             ("e10", 900),
             ("ep-0001000", 1000),
             ("best", 900),
+            (".e2.old", 751),
         ] {
             let d = dir.path().join(name);
             std::fs::create_dir(&d).unwrap();
