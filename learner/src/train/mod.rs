@@ -893,7 +893,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         (Some(config), _) => check_listening(args, config)?,
         (None, Some(dir)) => {
             // One that cannot be read is refused by the resume itself.
-            if let Ok(saved) = crate::config::load_toml::<TrainConfig>(&dir.join(CONFIG_FILE)) {
+            if let Ok(saved) = load_toml::<TrainConfig>(&dir.join(CONFIG_FILE)) {
                 check_listening(args, &saved)?;
             }
         }
