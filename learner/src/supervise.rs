@@ -59,6 +59,11 @@ impl std::fmt::Debug for Supervisor {
     }
 }
 
+/// The name the supervisor's actor `i` registers with (and is logged by).
+pub fn actor_name(i: usize) -> String {
+    format!("local-{i}")
+}
+
 /// Restarts allowed per actor in a row before the run gives up on it.
 const MAX_RESTARTS: u32 = 20;
 /// An actor that ran this long before it exited was not crash-looping: its
@@ -104,7 +109,7 @@ impl Supervisor {
                 "--run-id",
                 &c.run_id,
                 "--name",
-                &format!("local-{i}"),
+                &actor_name(i),
                 "--retry-for",
                 "20",
                 "--exit-with-stdin",
@@ -120,7 +125,8 @@ impl Supervisor {
             .spawn()
             .map_err(|e| {
                 anyhow::anyhow!(
-                    "cannot start actor process local-{i} ({}): {e}",
+                    "cannot start actor process {} ({}): {e}",
+                    actor_name(i),
                     exe.display()
                 )
             })?;
@@ -139,7 +145,7 @@ impl Supervisor {
                 }
             }
         });
-        tracing::info!(actor = %format!("local-{i}"), pid = child.id(), "actor process started");
+        tracing::info!(actor = %actor_name(i), pid = child.id(), "actor process started");
         Ok((child, reader))
     }
 
@@ -182,9 +188,12 @@ impl Supervisor {
                 slot.restarts = 0;
             }
             if slot.restarts >= MAX_RESTARTS {
-                anyhow::bail!("actor process local-{i} keeps failing ({status}); giving up");
+                anyhow::bail!(
+                    "actor process {} keeps failing ({status}); giving up",
+                    actor_name(i)
+                );
             }
-            let name = format!("local-{i}");
+            let name = actor_name(i);
             tracing::warn!(actor = %name, %status, "actor process exited; restarting it");
             slot.restarts += 1;
             self.restarts += 1;

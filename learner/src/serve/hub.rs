@@ -287,6 +287,9 @@ pub struct Hub {
     progress: Mutex<Progress>,
     /// Set once the run is ending: actors leaving then are expected.
     ending: std::sync::atomic::AtomicBool,
+    /// The names of the actors this process starts, whose supervisor says
+    /// what becomes of them.
+    supervised: Mutex<std::collections::BTreeSet<String>>,
 }
 
 /// Batches waiting between the transports and the trainer.
@@ -305,6 +308,7 @@ impl Hub {
             weights,
             progress: Mutex::new(Progress::default()),
             ending: std::sync::atomic::AtomicBool::new(false),
+            supervised: Mutex::default(),
         };
         (Arc::new(hub), rx)
     }
@@ -492,17 +496,32 @@ impl Hub {
         self.ending.store(true, Ordering::SeqCst);
     }
 
+    /// The actors registering under these names are this process's own.
+    pub fn supervises(&self, names: impl IntoIterator<Item = String>) {
+        self.supervised
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .extend(names);
+    }
+
     /// Says that `a`, connected until now, is not, while the run goes on:
     /// an outside actor has no supervisor to say it.
     fn lost(&self, id: u32, a: &Account) {
         // A Ctrl-C reaches the actors of a terminal too, and they may leave
         // before the loop has seen it.
-        if a.connected && !self.ending.load(Ordering::SeqCst) && !crate::signals::stop_requested() {
+        let expected = self.ending.load(Ordering::SeqCst)
+            || crate::signals::stop_requested()
+            || self
+                .supervised
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .contains(&a.name);
+        if a.connected && !expected {
             tracing::warn!(
                 actor_id = id,
                 name = %a.name,
                 transport = a.transport,
-                "an actor disconnected; the run goes on without it until it comes back"
+                "an actor disconnected; the run goes on without it"
             );
         }
     }
@@ -905,6 +924,10 @@ mod tests {
         });
         assert_eq!(said.matches("an actor disconnected").count(), 2, "{said}");
         assert!(said.contains("far-1") && said.contains("near-1"), "{said}");
+        // One of this process's own: its supervisor speaks for it.
+        hub.supervises(["local-0".to_string()]);
+        let own = connected("local-0", "shm");
+        assert_eq!(warnings(|| hub.session_ended(own)), "");
         let late = connected("late", "grpc");
         hub.stream_opened(late);
         hub.ending();

@@ -146,6 +146,7 @@ pub(super) fn with_actor_processes(
     } else {
         addr
     };
+    hub.supervises((0..remote.spawn).map(crate::supervise::actor_name));
     let mut supervisor = if remote.spawn > 0 {
         Some(Supervisor::start(
             ActorCommand {
