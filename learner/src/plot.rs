@@ -422,8 +422,12 @@ mod tests {
         };
         let long = "x".repeat(crate::train::MAX_EPISODE_LINE * 3);
         let metrics = dir.path().join(METRICS_FILE);
-        let accounting = format!(r#"{{"kind":"accounting","actors":"{long}"}}"#);
-        std::fs::write(&metrics, format!("{}\n{accounting}\n{}\n", ep(1), ep(2))).unwrap();
+        // Longer than any line sweep writes but accounting ones, of a kind
+        // that is drawn: read whole, it would be a third point.
+        let padded = format!(
+            r#"{{"kind":"episode","episode":9,"coverage":0.5,"collisions":3,"epsilon":0.9,"pad":"{long}"}}"#
+        );
+        std::fs::write(&metrics, format!("{}\n{padded}\n{}\n", ep(1), ep(2))).unwrap();
         plot(dir.path()).unwrap();
         let svg = std::fs::read_to_string(dir.path().join("plots/coverage.svg")).unwrap();
         let points = svg

@@ -1,4 +1,5 @@
-//! An error and its causes as one line, each cause said once; and which
+//! Error text: an error and its causes as one line, each cause said once;
+//! a client's values quoted in part and gRPC messages bounded; and which
 //! command-line argument was not UTF-8.
 
 use std::ffi::OsString;
@@ -78,8 +79,8 @@ pub fn non_utf8_argument(args: impl IntoIterator<Item = OsString>) -> Option<Str
 pub fn not_utf8(args: impl IntoIterator<Item = OsString>) -> String {
     let which = non_utf8_argument(args).unwrap_or_else(|| "an argument".into());
     format!(
-        "error: {which} is not UTF-8: this argument is read as text (room sets, agents and \
-         names are; give a path in UTF-8, or a link to it with a UTF-8 name)"
+        "error: an argument is not UTF-8 (the first such: {which}); room sets, agents and \
+         names are read as text: give a path in UTF-8, or a link to it with a UTF-8 name"
     )
 }
 

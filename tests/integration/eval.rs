@@ -119,7 +119,9 @@ fn bad_arguments_are_usage_errors() {
     assert_eq!(out.status.code(), Some(64));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        err.starts_with(r#"error: --rooms "/tmp/r\xFF.room" is not UTF-8"#),
+        err.starts_with(
+            r#"error: an argument is not UTF-8 (the first such: --rooms "/tmp/r\xFF.room")"#
+        ),
         "{err}"
     );
 }
