@@ -96,6 +96,36 @@ pub fn episode_from_wire(e: &v1::EpisodeStats) -> Result<EpisodeReport, String> 
     })
 }
 
+/// Whether `r` can be an episode of a run of `max_steps`: one ends complete
+/// (every free cell visited) or at `max_steps`, visits at most one new cell
+/// a step, and bumps at most once a step. A buggy actor's report (or one
+/// made up) must not count as training.
+pub fn check_episode(r: &EpisodeReport, max_steps: u32) -> Result<(), String> {
+    let bad = |why: String| {
+        Err(format!(
+            "episode of {} steps, {} of {} cells, {} collisions{}: {why}",
+            r.steps,
+            r.covered,
+            r.free,
+            r.collisions,
+            if r.complete { ", complete" } else { "" }
+        ))
+    };
+    if r.steps > max_steps {
+        return bad(format!("the run's episodes end by step {max_steps}"));
+    }
+    if r.complete != (r.covered == r.free) {
+        return bad("complete is every free cell visited, and only that".into());
+    }
+    if !r.complete && r.steps != max_steps {
+        return bad(format!("an episode not complete ends at step {max_steps}"));
+    }
+    if r.collisions > r.steps || u64::from(r.covered) > u64::from(r.steps) + 1 {
+        return bad("more collisions or cells than its steps allow".into());
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -139,5 +169,65 @@ mod tests {
         let mut bad = episode_to_wire(&r);
         bad.covered = 101;
         assert!(episode_from_wire(&bad).is_err());
+    }
+
+    #[test]
+    fn an_episode_is_checked_against_what_an_episode_can_be() {
+        let r = EpisodeReport {
+            free: 100,
+            covered: 40,
+            collisions: 3,
+            steps: 1800,
+            complete: false,
+            epsilon: 0.5,
+            weights_version: 7,
+            reward: 37.0,
+        };
+        assert_eq!(check_episode(&r, 1800), Ok(()));
+        let done = EpisodeReport {
+            covered: 100,
+            steps: 700,
+            complete: true,
+            ..r
+        };
+        assert_eq!(check_episode(&done, 1800), Ok(()));
+        for (bad, says) in [
+            (EpisodeReport { steps: 1801, ..r }, "end by step 1800"),
+            (EpisodeReport { steps: 10, ..r }, "ends at step 1800"),
+            (
+                EpisodeReport {
+                    complete: true,
+                    ..r
+                },
+                "only that",
+            ),
+            (
+                EpisodeReport {
+                    complete: false,
+                    ..done
+                },
+                "only that",
+            ),
+            (
+                EpisodeReport {
+                    collisions: 1801,
+                    ..r
+                },
+                "than its steps allow",
+            ),
+            (
+                EpisodeReport {
+                    covered: 100,
+                    free: 100,
+                    steps: 1,
+                    complete: true,
+                    ..r
+                },
+                "than its steps allow",
+            ),
+        ] {
+            let e = check_episode(&bad, 1800).unwrap_err();
+            assert!(e.ends_with(says), "{bad:?}: {e}");
+        }
     }
 }

@@ -28,6 +28,19 @@ fn good() -> Transition {
     }
 }
 
+/// An episode report of `free` cells, `steps` long, covering them all or
+/// one.
+fn episode(free: u32, steps: u32, complete: bool) -> v1::EpisodeStats {
+    v1::EpisodeStats {
+        free,
+        covered: if complete { free } else { 1 },
+        steps,
+        complete,
+        epsilon: 0.5,
+        ..Default::default()
+    }
+}
+
 fn batch(
     (actor_id, session_key): (u32, u64),
     seq: u64,
@@ -100,6 +113,16 @@ fn malformed_duplicate_and_stranger_batches_are_counted_and_train_nothing() {
             batch((id, r.session_key ^ 1), 7, |_, _| {}),
             batch((id, 0), 7, |_, _| {}),
             batch(me, 7, |_, _| {}),
+            // An episode no transition of it ended (made up), and one that no
+            // episode of a run can be: each batch dropped whole.
+            batch(me, 8, |_, b| b.episodes = vec![episode(1, 1, true)]),
+            batch(me, 9, |_, b| b.episodes = vec![episode(100, 10, false)]),
+            // No records, whatever the count says; or records the count hides.
+            batch(me, 10, |bytes, b| {
+                bytes.clear();
+                b.count = u32::MAX;
+            }),
+            batch(me, 11, |_, b| b.count = 0),
         ];
         let summary = client
             .stream_transitions(tokio_stream::iter(batches))
@@ -107,7 +130,7 @@ fn malformed_duplicate_and_stranger_batches_are_counted_and_train_nothing() {
             .unwrap()
             .into_inner();
         let n = u64::from(N);
-        assert_eq!(summary.received, 12 * n + 1, "{summary:?}");
+        assert_eq!(summary.received, 15 * n, "{summary:?}");
         assert_eq!(summary.inserted, 3 * n, "{summary:?}");
 
         // The learner's books say why, per actor, and it still serves.
@@ -137,9 +160,10 @@ fn malformed_duplicate_and_stranger_batches_are_counted_and_train_nothing() {
         };
         let (a, stranger) = account;
         assert_eq!(a.inserted, 3 * n, "{a:?}");
-        assert_eq!(a.dropped.get("malformed"), Some(&(4 * n + n + 1)), "{a:?}");
+        assert_eq!(a.dropped.get("malformed"), Some(&(8 * n)), "{a:?}");
         assert_eq!(a.dropped.get("duplicate"), Some(&n), "{a:?}");
-        assert_eq!(a.received, 9 * n + 1, "{a:?}");
+        assert_eq!(a.received, 12 * n, "{a:?}");
+        assert_eq!(a.episodes, 0, "{a:?}");
         let stranger = stranger.expect("the stranger's batch is on the books");
         assert_eq!(stranger.dropped.get("unknown_actor"), Some(&(3 * n)));
         assert_eq!(stranger.inserted, 0);

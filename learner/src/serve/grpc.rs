@@ -65,8 +65,13 @@ impl Drop for Pending<'_> {
 /// HTTP/2 flow-control window per stream, in bytes.
 pub const STREAM_WINDOW: u32 = 256 << 10;
 
-/// Largest message accepted: a transition batch of 64 Ki records is 11 MiB.
+/// Largest message sent or (but by the Learner service) accepted.
 pub const MAX_MESSAGE: usize = 16 << 20;
+
+/// Largest message the Learner service accepts: an actor's largest (32 Ki
+/// transitions of 176 bytes, 16 Ki episode reports) is under 7 MiB, and
+/// each open stream may hold one while the trainer is behind.
+pub const MAX_ACTOR_MESSAGE: usize = 8 << 20;
 
 impl LearnerService {
     /// The service over `hub`; its streams end when `stopping` turns true
@@ -76,7 +81,7 @@ impl LearnerService {
         stopping: tokio::sync::watch::Receiver<bool>,
     ) -> LearnerServer<LearnerService> {
         LearnerServer::new(LearnerService { hub, stopping })
-            .max_decoding_message_size(MAX_MESSAGE)
+            .max_decoding_message_size(MAX_ACTOR_MESSAGE)
             .max_encoding_message_size(MAX_MESSAGE)
     }
 }
@@ -186,8 +191,9 @@ fn check_registration(hub: &Hub, r: &v1::RegisterRequest) -> Result<&'static str
     Ok(transport)
 }
 
-/// Checks and unpacks one batch; `Err` says what is wrong.
-fn unpack(b: &v1::TransitionBatch) -> Result<Ingress, String> {
+/// Checks and unpacks one batch of a run of `max_steps`; `Err` says what
+/// is wrong.
+fn unpack(b: &v1::TransitionBatch, max_steps: u32) -> Result<Ingress, String> {
     if b.layout_version != LAYOUT_VERSION {
         return Err(format!(
             "layout_version {} (expected {LAYOUT_VERSION})",
@@ -201,12 +207,28 @@ fn unpack(b: &v1::TransitionBatch) -> Result<Ingress, String> {
             b.transitions.len()
         ));
     }
+    // What an actor puts in one message at most (a batch is sent in parts).
+    let (most, most_episodes) = (
+        actor::sink::MESSAGE_TRANSITIONS,
+        actor::sink::MESSAGE_EPISODES,
+    );
+    if b.count as usize > most || b.episodes.len() > most_episodes {
+        return Err(format!(
+            "{} transitions and {} episodes, where a message carries at most {most} and \
+             {most_episodes}",
+            b.count,
+            b.episodes.len()
+        ));
+    }
     let mut transitions = Vec::new();
     Transition::unpack_all(&b.transitions, &mut transitions).map_err(|e| e.to_string())?;
     let episodes = b
         .episodes
         .iter()
-        .map(wire::episode_from_wire)
+        .map(|e| {
+            let r = wire::episode_from_wire(e)?;
+            wire::check_episode(&r, max_steps).map(|()| r)
+        })
         .collect::<Result<Vec<_>, _>>()?;
     Ok(Ingress {
         actor_id: b.actor_id,
@@ -238,7 +260,9 @@ impl Learner for LearnerService {
             .hub
             .register(&r.actor_name, transport)
             .map_err(|e| match e {
-                RegisterError::NameTooLong(_) => Status::invalid_argument(e.to_string()),
+                RegisterError::NameTooLong(_) | RegisterError::NameControl(_) => {
+                    Status::invalid_argument(e.to_string())
+                }
                 RegisterError::Full => Status::resource_exhausted(e.to_string()),
                 RegisterError::NoRandomness => Status::unavailable(e.to_string()),
             })?;
@@ -299,7 +323,9 @@ impl Learner for LearnerService {
                 Ok(None) => break Ok(()),
                 Err(s) => break Err(s),
             };
-            let n = u64::from(b.count);
+            // Counted by what came, not by what the batch says came (a
+            // count of 0 would hide real records, a huge one invent some).
+            let n = (b.transitions.len() / PACKED_SIZE) as u64;
             summary.received += n;
             // From here on, a batch without its actor's key is a stranger's.
             let (id, counted) = hub.received(b.actor_id, b.session_key, b.seq, n);
@@ -318,7 +344,7 @@ impl Learner for LearnerService {
             }
             // `received` marked it connected; the guard marks the end.
             actor.named(id);
-            match unpack(&b) {
+            match unpack(&b, hub.info.max_steps).and_then(|i| hub.backed(id, i)) {
                 Ok(ingress) => {
                     // Waits while the trainer is behind: HTTP/2 flow control
                     // then holds the actor back, and nothing is lost. If the

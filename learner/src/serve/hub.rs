@@ -64,6 +64,10 @@ pub const MAX_NAME: usize = 256;
 pub enum RegisterError {
     #[error("actor_name: {0} bytes, at most {MAX_NAME}")]
     NameTooLong(usize),
+    /// A name is printed in `sweep status`'s table and the logs: a newline
+    /// or an escape sequence there would be the actor's to write.
+    #[error("actor_name: a control character (U+{0:04X}); names are printable text")]
+    NameControl(u32),
     #[error("this run has {MAX_ACTORS} actors at once, as many as it takes")]
     Full,
     #[error("the operating system gave no random bytes for a session key")]
@@ -137,6 +141,11 @@ pub struct Account {
     pub staleness_sum: f64,
     pub staleness_max: u64,
     pub episodes: u64,
+    /// Transitions accepted that end an episode (terminal or truncated),
+    /// and the episode reports accepted against them: every episode ends
+    /// in at least one, sent before its report.
+    pub ends: u64,
+    pub reports: u64,
     /// The sequence number expected next, to notice lost batches.
     pub next_seq: u64,
     pub lost_batches: u64,
@@ -324,6 +333,9 @@ impl Hub {
         if name.len() > MAX_NAME {
             return Err(RegisterError::NameTooLong(name.len()));
         }
+        if let Some(c) = name.chars().find(|c| c.is_control()) {
+            return Err(RegisterError::NameControl(u32::from(c)));
+        }
         let key = SessionKey::new()?;
         let mut accounts = self.accounts();
         if accounts.len() >= MAX_ACTORS {
@@ -481,6 +493,41 @@ impl Hub {
         a.episodes += episodes;
         a.staleness_sum += stale as f64 * n as f64;
         a.staleness_max = a.staleness_max.max(stale);
+    }
+
+    /// Whether a batch of `actor_id` with `ends` transitions that end an
+    /// episode and `reports` episode reports fits what the actor sent
+    /// before (a report without the end of its episode is made up, or an
+    /// actor's bug); counted if it does.
+    fn reports_fit(&self, actor_id: u32, ends: u64, reports: u64) -> bool {
+        let mut accounts = self.accounts();
+        let Some(a) = accounts.get_mut(&actor_id) else {
+            return reports == 0;
+        };
+        if a.reports + reports > a.ends + ends {
+            return false;
+        }
+        a.ends += ends;
+        a.reports += reports;
+        true
+    }
+
+    /// `i` from actor `id`, if its episode reports have the ends of their
+    /// episodes among what the actor sent ([`Hub::reports_fit`]).
+    pub fn backed(&self, id: u32, i: Ingress) -> Result<Ingress, String> {
+        let ends = i
+            .transitions
+            .iter()
+            .filter(|t| t.terminal() || t.truncated())
+            .count() as u64;
+        let reports = i.episodes.len() as u64;
+        if self.reports_fit(id, ends, reports) {
+            Ok(i)
+        } else {
+            Err(format!(
+                "{reports} episode reports, more than the episodes its transitions ended"
+            ))
+        }
     }
 
     /// Changes the account of `actor_id` if it is a registered actor's.
@@ -805,6 +852,12 @@ mod tests {
             hub.register("one more", "grpc").map(|s| s.actor_id),
             Err(RegisterError::Full)
         );
+        let e = hub.register("a\u{1b}[31mred", "grpc").map(|s| s.actor_id);
+        assert_eq!(e, Err(RegisterError::NameControl(0x1b)));
+        assert!(
+            e.unwrap_err().to_string().contains("U+001B"),
+            "the character is named"
+        );
     }
 
     #[test]
@@ -932,6 +985,22 @@ mod tests {
         hub.stream_opened(late);
         hub.ending();
         assert_eq!(warnings(|| hub.stream_closed(late)), "");
+    }
+
+    #[test]
+    fn an_episode_report_needs_the_end_of_its_episode_first() {
+        let hub = hub();
+        let id = hub.register("a", "grpc").unwrap().actor_id;
+        assert!(!hub.reports_fit(id, 0, 1), "no episode has ended");
+        // Two episodes end in a batch whose last part reports one of them;
+        // the next part reports the other.
+        assert!(hub.reports_fit(id, 2, 1));
+        assert!(hub.reports_fit(id, 0, 1));
+        assert!(!hub.reports_fit(id, 0, 1), "a third, never ended");
+        // A refused batch counted nothing: its ends do not back later reports.
+        assert!(!hub.reports_fit(id, 1, 3));
+        assert!(hub.reports_fit(id, 1, 1));
+        assert!(!hub.reports_fit(9999, 0, 1) && hub.reports_fit(9999, 5, 0));
     }
 
     #[test]
