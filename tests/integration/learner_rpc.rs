@@ -123,6 +123,12 @@ fn malformed_duplicate_and_stranger_batches_are_counted_and_train_nothing() {
                 b.count = u32::MAX;
             }),
             batch(me, 11, |_, b| b.count = 0),
+            // Sound records, but not of this run: a reward no step gives, a
+            // 3-step return in a run of 1-step ones.
+            batch(me, 12, |bytes, _| {
+                bytes[168..172].copy_from_slice(&3e38f32.to_le_bytes())
+            }),
+            batch(me, 13, |bytes, _| bytes[159] = Transition::steps_flags(3)),
         ];
         let summary = client
             .stream_transitions(tokio_stream::iter(batches))
@@ -130,7 +136,7 @@ fn malformed_duplicate_and_stranger_batches_are_counted_and_train_nothing() {
             .unwrap()
             .into_inner();
         let n = u64::from(N);
-        assert_eq!(summary.received, 15 * n, "{summary:?}");
+        assert_eq!(summary.received, 17 * n, "{summary:?}");
         assert_eq!(summary.inserted, 3 * n, "{summary:?}");
 
         // The learner's books say why, per actor, and it still serves.
@@ -160,9 +166,9 @@ fn malformed_duplicate_and_stranger_batches_are_counted_and_train_nothing() {
         };
         let (a, stranger) = account;
         assert_eq!(a.inserted, 3 * n, "{a:?}");
-        assert_eq!(a.dropped.get("malformed"), Some(&(8 * n)), "{a:?}");
+        assert_eq!(a.dropped.get("malformed"), Some(&(10 * n)), "{a:?}");
         assert_eq!(a.dropped.get("duplicate"), Some(&n), "{a:?}");
-        assert_eq!(a.received, 12 * n, "{a:?}");
+        assert_eq!(a.received, 14 * n, "{a:?}");
         assert_eq!(a.episodes, 0, "{a:?}");
         let stranger = stranger.expect("the stranger's batch is on the books");
         assert_eq!(stranger.dropped.get("unknown_actor"), Some(&(3 * n)));

@@ -344,7 +344,7 @@ impl Learner for LearnerService {
             }
             // `received` marked it connected; the guard marks the end.
             actor.named(id);
-            match unpack(&b, hub.info.max_steps).and_then(|i| hub.backed(id, i)) {
+            match unpack(&b, hub.info.max_steps).and_then(|i| hub.admit(id, i)) {
                 Ok(ingress) => {
                     // Waits while the trainer is behind: HTTP/2 flow control
                     // then holds the actor back, and nothing is lost. If the

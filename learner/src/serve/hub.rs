@@ -512,9 +512,39 @@ impl Hub {
         true
     }
 
-    /// `i` from actor `id`, if its episode reports have the ends of their
+    /// Why `t`, sound in itself, is not a transition of this run: one that
+    /// sums more steps than the run's returns, has a reward no such sum
+    /// can have, or carries a priority the run's actors do not compute.
+    fn foreign(&self, t: &Transition) -> Option<String> {
+        let info = &self.info;
+        let n = info.n_steps.max(1);
+        if u32::from(t.steps()) > n {
+            return Some(format!("it sums {} steps, and the run {n}", t.steps()));
+        }
+        // Each step's reward is ±1 (a new cell, a bump) or 0, less the step
+        // penalty, plus the hint bonus; discounted, no sum is larger.
+        let most = n as f32 * (1.0 + info.step_penalty.abs() + info.hint_bonus.abs());
+        if t.reward.abs() > most * 1.001 + 1e-3 {
+            return Some(format!("reward {}, beyond ±{most}", t.reward));
+        }
+        if t.actor_priority().is_some() && !info.actor_priorities {
+            return Some("a priority, which this run's actors do not compute".into());
+        }
+        None
+    }
+
+    /// `i` from actor `id`, if each transition is one of this run's
+    /// ([`Hub::foreign`]) and its episode reports have the ends of their
     /// episodes among what the actor sent ([`Hub::reports_fit`]).
-    pub fn backed(&self, id: u32, i: Ingress) -> Result<Ingress, String> {
+    pub fn admit(&self, id: u32, i: Ingress) -> Result<Ingress, String> {
+        if let Some((k, why)) = i
+            .transitions
+            .iter()
+            .enumerate()
+            .find_map(|(k, t)| self.foreign(t).map(|w| (k, w)))
+        {
+            return Err(format!("transition {k}: {why}"));
+        }
         let ends = i
             .transitions
             .iter()

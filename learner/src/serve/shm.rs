@@ -65,7 +65,7 @@ fn take_record(hub: &Hub, r: &ShmRecord) -> Option<Ingress> {
     if r.flags & ShmRecord::LAST != 0 {
         hub.session_ended(id);
     }
-    match unpack(r, hub.info.max_steps).and_then(|i| hub.backed(id, i)) {
+    match unpack(r, hub.info.max_steps).and_then(|i| hub.admit(id, i)) {
         Ok(i) if i.transitions.is_empty() && i.episodes.is_empty() => None,
         Ok(i) => Some(i),
         Err(why) => {
