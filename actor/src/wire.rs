@@ -153,9 +153,9 @@ mod tests {
         assert_ne!(settings_hash(&a), settings_hash(&b));
     }
 
-    #[test]
-    fn episodes_round_trip_and_bad_ones_are_refused() {
-        let r = EpisodeReport {
+    /// A sound report of an episode cut off at step 1800.
+    fn report() -> EpisodeReport {
+        EpisodeReport {
             free: 100,
             covered: 40,
             collisions: 3,
@@ -164,7 +164,12 @@ mod tests {
             epsilon: 0.5,
             weights_version: 7,
             reward: 37.0,
-        };
+        }
+    }
+
+    #[test]
+    fn episodes_round_trip_and_bad_ones_are_refused() {
+        let r = report();
         assert_eq!(episode_from_wire(&episode_to_wire(&r)), Ok(r));
         let mut bad = episode_to_wire(&r);
         bad.covered = 101;
@@ -173,16 +178,7 @@ mod tests {
 
     #[test]
     fn an_episode_is_checked_against_what_an_episode_can_be() {
-        let r = EpisodeReport {
-            free: 100,
-            covered: 40,
-            collisions: 3,
-            steps: 1800,
-            complete: false,
-            epsilon: 0.5,
-            weights_version: 7,
-            reward: 37.0,
-        };
+        let r = report();
         assert_eq!(check_episode(&r, 1800), Ok(()));
         let done = EpisodeReport {
             covered: 100,
