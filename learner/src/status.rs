@@ -67,6 +67,12 @@ fn table(s: &v1::StatsResponse) -> String {
             ));
         }
     }
+    if s.unlisted_idle > 0 {
+        out.push_str(&format!(
+            "and {} more registered actors that have sent nothing yet\n",
+            s.unlisted_idle
+        ));
+    }
     out
 }
 

@@ -670,7 +670,21 @@ impl Hub {
 
     pub fn stats(&self) -> v1::StatsResponse {
         let p = self.progress();
+        let mut idle = 0usize;
+        let listed: Vec<(u32, Account)> = self
+            .snapshot()
+            .into_iter()
+            .filter(|(id, a)| {
+                // Such an account holds no count: leaving it out changes no
+                // sum of the books.
+                let empty =
+                    a.received == 0 && !a.connected && ![UNREGISTERED, RETIRED].contains(id);
+                idle += usize::from(empty);
+                !empty || idle <= LISTED_IDLE
+            })
+            .collect();
         v1::StatsResponse {
+            unlisted_idle: idle.saturating_sub(LISTED_IDLE) as u32,
             run_id: self.info.run_id.clone(),
             episodes: p.episodes,
             target_episodes: p.target_episodes,
@@ -678,8 +692,7 @@ impl Hub {
             env_steps: p.env_steps,
             epsilon: p.epsilon,
             replay_len: p.replay_len,
-            actors: self
-                .snapshot()
+            actors: listed
                 .into_iter()
                 .map(|(id, a)| v1::ActorStats {
                     actor_id: id,
@@ -707,6 +720,9 @@ impl Hub {
     }
 }
 
+/// Registered actors with nothing sent yet that `Stats` lists.
+const LISTED_IDLE: usize = 64;
+
 /// The accounting as one JSON object, for metrics.jsonl.
 pub fn accounting_json(stats: &v1::StatsResponse) -> serde_json::Value {
     let actors: Vec<_> = stats
@@ -728,12 +744,16 @@ pub fn accounting_json(stats: &v1::StatsResponse) -> serde_json::Value {
             })
         })
         .collect();
-    serde_json::json!({
+    let mut v = serde_json::json!({
         "kind": "actors",
         "episode": stats.episodes,
         "updates": stats.updates,
         "actors": actors,
-    })
+    });
+    if stats.unlisted_idle > 0 {
+        v["unlisted_idle"] = stats.unlisted_idle.into();
+    }
+    v
 }
 
 #[cfg(test)]
@@ -1015,6 +1035,22 @@ mod tests {
         hub.stream_opened(late);
         hub.ending();
         assert_eq!(warnings(|| hub.stream_closed(late)), "");
+    }
+
+    #[test]
+    fn registrations_that_sent_nothing_are_counted_past_the_first_few() {
+        let hub = hub();
+        let busy = hub.register("busy", "grpc").unwrap().actor_id;
+        received(&hub, busy, 0, 3).unwrap();
+        for _ in 0..LISTED_IDLE + 36 {
+            hub.register("idle", "grpc").unwrap();
+        }
+        let stats = hub.stats();
+        assert_eq!(stats.unlisted_idle, 36);
+        assert_eq!(stats.actors.len(), 1 + LISTED_IDLE);
+        assert!(stats.actors.iter().any(|a| a.actor_id == busy));
+        let line = accounting_json(&stats);
+        assert_eq!(line["unlisted_idle"], 36);
     }
 
     #[test]
