@@ -456,6 +456,12 @@ impl Hub {
             tracing::warn!(actor_id, seq, expected = a.next_seq, "a batch came twice");
             return Err(DropReason::Duplicate);
         }
+        // Batches lost with a connection are those in flight on it: a jump
+        // past this is no actor's count, and taken would make every later
+        // batch of the actor's look sent twice.
+        if seq - a.next_seq > MAX_SEQ_GAP {
+            return Err(DropReason::Malformed);
+        }
         if seq != a.next_seq {
             a.lost_batches += seq - a.next_seq;
             tracing::warn!(actor_id, seq, expected = a.next_seq, "batches went missing");
@@ -720,6 +726,9 @@ impl Hub {
     }
 }
 
+/// The most batches an actor may have lost between two that arrive.
+const MAX_SEQ_GAP: u64 = 1 << 20;
+
 /// Registered actors with nothing sent yet that `Stats` lists.
 const LISTED_IDLE: usize = 64;
 
@@ -889,12 +898,9 @@ mod tests {
         assert_eq!(hub.connected(), 0, "not before its first batch");
         assert_eq!(received(&hub, id, u64::MAX, 1), Err(DropReason::Malformed));
         assert_eq!(hub.connected(), 0, "nor after a bad one");
-        assert_eq!(received(&hub, id, u64::MAX - 1, 1), Ok(()));
+        assert_eq!(received(&hub, id, 0, 1), Ok(()));
         assert_eq!(hub.connected(), 1);
-        assert_eq!(
-            received(&hub, id, u64::MAX - 1, 1),
-            Err(DropReason::Duplicate)
-        );
+        assert_eq!(received(&hub, id, 0, 1), Err(DropReason::Duplicate));
         for _ in hub.snapshot().len()..MAX_ACTORS {
             hub.register("a", "grpc").unwrap();
         }
@@ -1035,6 +1041,23 @@ mod tests {
         hub.stream_opened(late);
         hub.ending();
         assert_eq!(warnings(|| hub.stream_closed(late)), "");
+    }
+
+    #[test]
+    fn a_sequence_number_past_any_loss_is_malformed_and_changes_nothing() {
+        let hub = hub();
+        let id = hub.register("a", "grpc").unwrap().actor_id;
+        assert_eq!(received(&hub, id, 0, 1), Ok(()));
+        assert_eq!(
+            received(&hub, id, u64::MAX - 1, 1),
+            Err(DropReason::Malformed)
+        );
+        assert_eq!(
+            received(&hub, id, 2 + MAX_SEQ_GAP, 1),
+            Err(DropReason::Malformed)
+        );
+        assert_eq!(received(&hub, id, 1 + MAX_SEQ_GAP, 1), Ok(()));
+        assert_eq!(hub.snapshot()[&id].lost_batches, MAX_SEQ_GAP);
     }
 
     #[test]
