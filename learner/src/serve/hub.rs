@@ -141,9 +141,9 @@ pub struct Account {
     pub staleness_sum: f64,
     pub staleness_max: u64,
     pub episodes: u64,
-    /// Transitions accepted that end an episode (terminal or truncated),
-    /// and the episode reports accepted against them: every episode ends
-    /// in at least one, sent before its report.
+    /// Transitions accepted that end an episode (terminal or truncated,
+    /// of one step), and the episode reports accepted against them: every
+    /// episode ends in exactly one, sent before its report.
     pub ends: u64,
     pub reports: u64,
     /// The sequence number expected next, to notice lost batches.
@@ -551,10 +551,12 @@ impl Hub {
         {
             return Err(format!("transition {k}: {why}"));
         }
+        // An episode's end flushes its pending n-step returns, each flagged
+        // with the end; only the last sums one step: one end an episode.
         let ends = i
             .transitions
             .iter()
-            .filter(|t| t.terminal() || t.truncated())
+            .filter(|t| (t.terminal() || t.truncated()) && t.steps() == 1)
             .count() as u64;
         let reports = i.episodes.len() as u64;
         if self.reports_fit(id, ends, reports) {
@@ -783,7 +785,12 @@ mod tests {
     }
 
     fn hub() -> Arc<Hub> {
-        let info = RunInfo {
+        Hub::new(info(), Published::default()).0
+    }
+
+    /// A paper run's settings.
+    fn info() -> RunInfo {
+        RunInfo {
             run_id: "t".into(),
             seed: 0,
             layout: ObsLayout::paper(shared::View::Egocentric),
@@ -796,8 +803,7 @@ mod tests {
             max_steps: 1800,
             grpc_batch: 256,
             shm: None,
-        };
-        Hub::new(info, Published::default()).0
+        }
     }
 
     #[test]
@@ -1058,6 +1064,65 @@ mod tests {
         );
         assert_eq!(received(&hub, id, 1 + MAX_SEQ_GAP, 1), Ok(()));
         assert_eq!(hub.snapshot()[&id].lost_batches, MAX_SEQ_GAP);
+    }
+
+    #[test]
+    fn an_episode_flushing_its_n_step_returns_ends_once() {
+        let hub = Hub::new(
+            RunInfo {
+                n_steps: 3,
+                ..info()
+            },
+            Published::default(),
+        )
+        .0;
+        let id = hub.register("a", "grpc").unwrap().actor_id;
+        let t = |steps: usize| Transition {
+            window: shared::observation::pack_window(&[0; 81]),
+            next_window: shared::observation::pack_window(&[0; 81]),
+            maps: [0; shared::coarse::BYTES],
+            next_maps: [0; shared::coarse::BYTES],
+            extra: [0; 4],
+            next_extra: [0; 4],
+            action: 0,
+            flags: Transition::TRUNCATED | Transition::steps_flags(steps),
+            time: 0.5,
+            next_time: 1.0,
+            reward: 1.0,
+            priority: 0.0,
+        };
+        let report = actor::EpisodeReport {
+            free: 10,
+            covered: 5,
+            collisions: 0,
+            steps: 4,
+            complete: false,
+            epsilon: 0.1,
+            weights_version: 0,
+            reward: 4.0,
+        };
+        // The end of one episode: its last three steps, 3, 2 and 1 long.
+        let batch = |reports: usize| Ingress {
+            actor_id: id,
+            weights_version: 0,
+            transitions: vec![t(3), t(2), t(1)],
+            episodes: vec![report; reports],
+        };
+        assert!(
+            hub.admit(id, batch(2)).is_err(),
+            "one episode ended, not two"
+        );
+        assert!(hub.admit(id, batch(1)).is_ok());
+        // A return of more steps than the run's.
+        let long = Ingress {
+            transitions: vec![t(4)],
+            ..batch(0)
+        };
+        let e = hub.admit(id, long).unwrap_err();
+        assert!(
+            e.starts_with("transition 0: it sums 4 steps, and the run 3"),
+            "{e}"
+        );
     }
 
     #[test]
