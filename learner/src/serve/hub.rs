@@ -1091,7 +1091,7 @@ mod tests {
             reward: 1.0,
             priority: 0.0,
         };
-        let report = actor::EpisodeReport {
+        let report = EpisodeReport {
             free: 10,
             covered: 5,
             collisions: 0,
