@@ -58,6 +58,18 @@ impl Pem {
         }
     }
 
+    /// The file at `path` (at most [`MAX_PEM_BYTES`]), if it holds a block
+    /// of this kind.
+    pub fn read(self, path: &Path) -> Result<Vec<u8>, CredentialsError> {
+        let bytes = shared::bounded_read::read(path, MAX_PEM_BYTES).map_err(|e| {
+            CredentialsError::Read {
+                path: path.display().to_string(),
+                reason: e.to_string(),
+            }
+        })?;
+        self.check(path, bytes)
+    }
+
     /// `bytes`, if they hold a block of this kind (a key's label may say
     /// its algorithm: `EC PRIVATE KEY`, `RSA PRIVATE KEY`). rustls and
     /// tonic say only "no certificates" of anything else, or worse.
@@ -136,15 +148,7 @@ pub fn read_token(file: Option<&Path>) -> Result<Option<Arc<str>>, CredentialsEr
 pub fn set(token_file: Option<&Path>, ca_file: Option<&Path>) -> Result<(), CredentialsError> {
     let token = read_token(token_file)?;
     let ca = match ca_file {
-        Some(p) => {
-            let bytes = shared::bounded_read::read(p, MAX_PEM_BYTES).map_err(|e| {
-                CredentialsError::Read {
-                    path: p.display().to_string(),
-                    reason: e.to_string(),
-                }
-            })?;
-            Some(Pem::Certificate.check(p, bytes)?)
-        }
+        Some(p) => Some(Pem::Certificate.read(p)?),
         None => None,
     };
     let _ = TOKEN.set(token);

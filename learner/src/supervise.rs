@@ -187,13 +187,10 @@ impl Supervisor {
             if slot.seen_running.duration_since(slot.started) >= STEADY {
                 slot.restarts = 0;
             }
-            if slot.restarts >= MAX_RESTARTS {
-                anyhow::bail!(
-                    "actor process {} keeps failing ({status}); giving up",
-                    actor_name(i)
-                );
-            }
             let name = actor_name(i);
+            if slot.restarts >= MAX_RESTARTS {
+                anyhow::bail!("actor process {name} keeps failing ({status}); giving up");
+            }
             tracing::warn!(actor = %name, %status, "actor process exited; restarting it");
             slot.restarts += 1;
             self.restarts += 1;

@@ -45,6 +45,7 @@ pub fn draw(scene: &Scene) -> String {
         while c < room.cols() {
             let colour = fill(shared::Pos::new(r, c));
             let start = c;
+            c += 1;
             while c < room.cols() && fill(shared::Pos::new(r, c)) == colour {
                 c += 1;
             }

@@ -118,8 +118,7 @@ impl Session {
     }
 
     fn invalid(&self, why: String) -> Status {
-        self.counters.count_invalid(&why);
-        Status::invalid_argument(shared::error_text::status_message(why))
+        self.counters.refuse(why)
     }
 
     /// The next message; `None` when the client has closed its side.

@@ -191,9 +191,8 @@ fn check_registration(hub: &Hub, r: &v1::RegisterRequest) -> Result<&'static str
     Ok(transport)
 }
 
-/// Checks and unpacks one batch of a run of `max_steps`; `Err` says what
-/// is wrong.
-fn unpack(b: &v1::TransitionBatch, max_steps: u32) -> Result<Ingress, String> {
+/// Checks and unpacks one batch; `Err` says what is wrong.
+fn unpack(b: &v1::TransitionBatch) -> Result<Ingress, String> {
     if b.layout_version != LAYOUT_VERSION {
         return Err(format!(
             "layout_version {} (expected {LAYOUT_VERSION})",
@@ -225,10 +224,7 @@ fn unpack(b: &v1::TransitionBatch, max_steps: u32) -> Result<Ingress, String> {
     let episodes = b
         .episodes
         .iter()
-        .map(|e| {
-            let r = wire::episode_from_wire(e)?;
-            wire::check_episode(&r, max_steps).map(|()| r)
-        })
+        .map(wire::episode_from_wire)
         .collect::<Result<Vec<_>, _>>()?;
     Ok(Ingress {
         actor_id: b.actor_id,
@@ -344,7 +340,7 @@ impl Learner for LearnerService {
             }
             // `received` marked it connected; the guard marks the end.
             actor.named(id);
-            match unpack(&b, hub.info.max_steps).and_then(|i| hub.admit(id, i)) {
+            match unpack(&b).and_then(|i| hub.admit(id, i)) {
                 Ok(ingress) => {
                     // Waits while the trainer is behind: HTTP/2 flow control
                     // then holds the actor back, and nothing is lost. If the

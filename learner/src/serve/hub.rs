@@ -518,46 +518,39 @@ impl Hub {
         true
     }
 
-    /// Why `t`, sound in itself, is not a transition of this run: one that
-    /// sums more steps than the run's returns, has a reward no such sum
-    /// can have, or carries a priority the run's actors do not compute.
-    fn foreign(&self, t: &Transition) -> Option<String> {
+    /// `i` from actor `id`, if it is of this run: each episode report one
+    /// the run can have ([`actor::wire::check_episode`]), each transition
+    /// of the run's returns, rewards and priorities, and the reports backed
+    /// by the ends of their episodes among what the actor sent
+    /// ([`Hub::reports_fit`]).
+    pub fn admit(&self, id: u32, i: Ingress) -> Result<Ingress, String> {
         let info = &self.info;
-        let n = info.n_steps.max(1);
-        if u32::from(t.steps()) > n {
-            return Some(format!("it sums {} steps, and the run {n}", t.steps()));
+        for r in &i.episodes {
+            actor::wire::check_episode(r, info.max_steps)?;
         }
+        let n = info.n_steps.max(1);
         // Each step's reward is ±1 (a new cell, a bump) or 0, less the step
         // penalty, plus the hint bonus; discounted, no sum is larger.
         let most = n as f32 * (1.0 + info.step_penalty.abs() + info.hint_bonus.abs());
-        if t.reward.abs() > most * 1.001 + 1e-3 {
-            return Some(format!("reward {}, beyond ±{most}", t.reward));
+        let mut ends = 0u64;
+        for (k, t) in i.transitions.iter().enumerate() {
+            let foreign = if u32::from(t.steps()) > n {
+                Some(format!("it sums {} steps, and the run {n}", t.steps()))
+            } else if t.reward.abs() > most * 1.001 + 1e-3 {
+                Some(format!("reward {}, beyond ±{most}", t.reward))
+            } else if t.actor_priority().is_some() && !info.actor_priorities {
+                Some("a priority, which this run's actors do not compute".into())
+            } else {
+                None
+            };
+            if let Some(why) = foreign {
+                return Err(format!("transition {k}: {why}"));
+            }
+            // An episode's end flushes its pending n-step returns, each
+            // flagged with the end; only the last sums one step: one end an
+            // episode.
+            ends += u64::from((t.terminal() || t.truncated()) && t.steps() == 1);
         }
-        if t.actor_priority().is_some() && !info.actor_priorities {
-            return Some("a priority, which this run's actors do not compute".into());
-        }
-        None
-    }
-
-    /// `i` from actor `id`, if each transition is one of this run's
-    /// ([`Hub::foreign`]) and its episode reports have the ends of their
-    /// episodes among what the actor sent ([`Hub::reports_fit`]).
-    pub fn admit(&self, id: u32, i: Ingress) -> Result<Ingress, String> {
-        if let Some((k, why)) = i
-            .transitions
-            .iter()
-            .enumerate()
-            .find_map(|(k, t)| self.foreign(t).map(|w| (k, w)))
-        {
-            return Err(format!("transition {k}: {why}"));
-        }
-        // An episode's end flushes its pending n-step returns, each flagged
-        // with the end; only the last sums one step: one end an episode.
-        let ends = i
-            .transitions
-            .iter()
-            .filter(|t| (t.terminal() || t.truncated()) && t.steps() == 1)
-            .count() as u64;
         let reports = i.episodes.len() as u64;
         if self.reports_fit(id, ends, reports) {
             Ok(i)
@@ -594,6 +587,9 @@ impl Hub {
     fn lost(&self, id: u32, a: &Account) {
         // A Ctrl-C reaches the actors of a terminal too, and they may leave
         // before the loop has seen it.
+        if !a.connected {
+            return;
+        }
         let expected = self.ending.load(Ordering::SeqCst)
             || crate::signals::stop_requested()
             || self
@@ -601,7 +597,7 @@ impl Hub {
                 .lock()
                 .unwrap_or_else(|e| e.into_inner())
                 .contains(&a.name);
-        if a.connected && !expected {
+        if !expected {
             tracing::warn!(
                 actor_id = id,
                 name = %a.name,
@@ -1077,25 +1073,19 @@ mod tests {
         )
         .0;
         let id = hub.register("a", "grpc").unwrap().actor_id;
-        let t = |steps: usize| Transition {
-            window: shared::observation::pack_window(&[0; 81]),
-            next_window: shared::observation::pack_window(&[0; 81]),
+        let s = shared::observation::PackedObs {
+            window: [0; shared::env::WINDOW_CELLS],
             maps: [0; shared::coarse::BYTES],
-            next_maps: [0; shared::coarse::BYTES],
-            extra: [0; 4],
-            next_extra: [0; 4],
-            action: 0,
-            flags: Transition::TRUNCATED | Transition::steps_flags(steps),
+            extra: [0; shared::observation::EXTRA],
             time: 0.5,
-            next_time: 1.0,
-            reward: 1.0,
-            priority: 0.0,
         };
+        let flags = |steps| Transition::TRUNCATED | Transition::steps_flags(steps);
+        let t = |steps| Transition::between(&s, 0, flags(steps), 1.0, &s);
         let report = EpisodeReport {
             free: 10,
             covered: 5,
             collisions: 0,
-            steps: 4,
+            steps: 1800,
             complete: false,
             epsilon: 0.1,
             weights_version: 0,
@@ -1113,6 +1103,16 @@ mod tests {
             "one episode ended, not two"
         );
         assert!(hub.admit(id, batch(1)).is_ok());
+        // A report no episode of the run can be: checked here too.
+        let short = Ingress {
+            episodes: vec![EpisodeReport { steps: 4, ..report }],
+            ..batch(0)
+        };
+        assert!(
+            hub.admit(id, short)
+                .unwrap_err()
+                .ends_with("ends at step 1800")
+        );
         // A return of more steps than the run's.
         let long = Ingress {
             transitions: vec![t(4)],

@@ -69,9 +69,11 @@ pub struct Counters {
 }
 
 impl Counters {
-    pub fn count_invalid(&self, why: &str) {
+    /// Counts a malformed request, and refuses it with `why` (bounded).
+    pub fn refuse(&self, why: String) -> Status {
         self.invalid.fetch_add(1, Ordering::Relaxed);
         tracing::debug!("invalid request: {why}");
+        Status::invalid_argument(shared::error_text::status_message(why))
     }
 }
 
@@ -128,8 +130,7 @@ impl PolicyService {
     }
 
     fn invalid(&self, why: String) -> Status {
-        self.counters.count_invalid(&why);
-        Status::invalid_argument(shared::error_text::status_message(why))
+        self.counters.refuse(why)
     }
 }
 

@@ -84,14 +84,14 @@ impl SecurityArgs {
         let tls = match (&self.tls_cert, &self.tls_key) {
             (Some(cert), Some(key)) => {
                 let read = |p: &PathBuf, what, pem: actor::credentials::Pem| {
-                    let bytes = shared::bounded_read::read(p, actor::credentials::MAX_PEM_BYTES)
-                        .map_err(|e| ConfigError::Read {
-                            path: p.display().to_string(),
-                            what,
-                            reason: e.to_string(),
-                        })?;
-                    pem.check(p, bytes)
-                        .map_err(|e| ConfigError::Value(e.to_string()))
+                    use actor::credentials::CredentialsError;
+                    pem.read(p).map_err(|e| match e {
+                        // A file that cannot be read is EX_IOERR, as every file's.
+                        CredentialsError::Read { path, reason } => {
+                            ConfigError::Read { path, what, reason }
+                        }
+                        e => ConfigError::Value(e.to_string()),
+                    })
                 };
                 // A connection that never finishes its handshake is let go,
                 // not held (and its descriptor with it) for good.

@@ -20,9 +20,8 @@ pub struct ShmIngest {
     root: String,
 }
 
-/// Checks one record of a run of `max_steps` and unpacks it; `Err` says
-/// what is wrong.
-fn unpack(r: &ShmRecord, max_steps: u32) -> Result<Ingress, String> {
+/// Checks one record and unpacks it; `Err` says what is wrong.
+fn unpack(r: &ShmRecord) -> Result<Ingress, String> {
     if r.layout_version != LAYOUT_VERSION {
         return Err(format!(
             "layout_version {} (expected {LAYOUT_VERSION})",
@@ -41,10 +40,7 @@ fn unpack(r: &ShmRecord, max_steps: u32) -> Result<Ingress, String> {
     }
     let episodes = r.episodes[..e]
         .iter()
-        .map(|e| {
-            let r = e.report()?;
-            actor::wire::check_episode(&r, max_steps).map(|()| r)
-        })
+        .map(shm::ShmEpisode::report)
         .collect::<Result<Vec<_>, _>>()?;
     Ok(Ingress {
         actor_id: r.actor_id,
@@ -65,7 +61,7 @@ fn take_record(hub: &Hub, r: &ShmRecord) -> Option<Ingress> {
     if r.flags & ShmRecord::LAST != 0 {
         hub.session_ended(id);
     }
-    match unpack(r, hub.info.max_steps).and_then(|i| hub.admit(id, i)) {
+    match unpack(r).and_then(|i| hub.admit(id, i)) {
         Ok(i) if i.transitions.is_empty() && i.episodes.is_empty() => None,
         Ok(i) => Some(i),
         Err(why) => {

@@ -852,16 +852,13 @@ fn check_listening(args: &TrainArgs, config: &TrainConfig) -> Result<(), ConfigE
         return Err(config.not_for_a_learner());
     }
     let s = &args.security;
-    let given: Vec<&str> = [
+    let given = config::given(&[
         ("--listen", args.listen.is_some()),
         ("--tls-cert", s.tls_cert.is_some()),
         ("--tls-key", s.tls_key.is_some()),
         ("--token-file", s.token_file.is_some()),
         ("--insecure", s.insecure),
-    ]
-    .into_iter()
-    .filter_map(|(flag, set)| set.then_some(flag))
-    .collect();
+    ]);
     if given.is_empty() {
         return Ok(());
     }
