@@ -48,6 +48,7 @@ pub struct Supervisor {
     /// Session summaries the actors printed on stdout.
     sessions: Arc<Mutex<Vec<serde_json::Value>>>,
     pub restarts: u32,
+    policy: Restarts,
 }
 
 impl std::fmt::Debug for Supervisor {
@@ -64,19 +65,36 @@ pub fn actor_name(i: usize) -> String {
     format!("local-{i}")
 }
 
-/// Restarts allowed per actor in a row before the run gives up on it.
-const MAX_RESTARTS: u32 = 20;
+/// How a crash-looping actor is restarted.
+#[derive(Debug, Clone, Copy)]
+struct Restarts {
+    /// Allowed per actor in a row before the run gives up on it.
+    max: u32,
+    /// The wait before the k-th restart in a row is k of these (at most
+    /// 10), so that a crash loop does not spin.
+    step: Duration,
+}
+
+const RESTARTS: Restarts = Restarts {
+    max: 20,
+    step: Duration::from_millis(100),
+};
 /// An actor that ran this long before it exited was not crash-looping: its
 /// count of restarts starts again (a days-long run may lose one now and then).
 const STEADY: Duration = Duration::from_secs(60);
 
 impl Supervisor {
     pub fn start(command: ActorCommand, n: usize) -> anyhow::Result<Supervisor> {
+        Supervisor::start_with(command, n, RESTARTS)
+    }
+
+    fn start_with(command: ActorCommand, n: usize, policy: Restarts) -> anyhow::Result<Supervisor> {
         let mut s = Supervisor {
             command,
             slots: Vec::new(),
             sessions: Arc::default(),
             restarts: 0,
+            policy,
         };
         for i in 0..n {
             let (child, reader) = s.spawn(i)?;
@@ -188,16 +206,13 @@ impl Supervisor {
                 slot.restarts = 0;
             }
             let name = actor_name(i);
-            if slot.restarts >= MAX_RESTARTS {
+            if slot.restarts >= self.policy.max {
                 anyhow::bail!("actor process {name} keeps failing ({status}); giving up");
             }
             tracing::warn!(actor = %name, %status, "actor process exited; restarting it");
             slot.restarts += 1;
             self.restarts += 1;
-            // A crash loop should not spin: wait a little more each time.
-            std::thread::sleep(Duration::from_millis(
-                100 * u64::from(slot.restarts.min(10)),
-            ));
+            std::thread::sleep(self.policy.step * slot.restarts.min(10));
             slot.join_reader();
             let (child, reader) = self.spawn(i)?;
             self.slots[i].child = Some(child);
@@ -266,5 +281,42 @@ impl Drop for Supervisor {
     fn drop(&mut self) {
         self.ask_to_stop();
         self.stop(Duration::from_secs(5));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_actor_that_keeps_failing_is_restarted_then_given_up_on() {
+        // The actor is started from this very binary: a test binary, which
+        // refuses the actor's arguments and exits at once, as a crash would.
+        let command = ActorCommand {
+            learner: "http://127.0.0.1:9".into(),
+            transport: "grpc",
+            run_id: "run".into(),
+            token: None,
+        };
+        let policy = Restarts {
+            max: 3,
+            step: Duration::from_millis(1),
+        };
+        let mut s = Supervisor::start_with(command, 1, policy).unwrap();
+        let deadline = Instant::now() + Duration::from_secs(60);
+        let e = loop {
+            match s.check() {
+                Ok(()) => assert!(Instant::now() < deadline, "never gave up"),
+                Err(e) => break e.to_string(),
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        };
+        assert_eq!(s.restarts, 3);
+        assert!(
+            e.starts_with("actor process local-0 keeps failing (exit status: "),
+            "{e}"
+        );
+        assert!(e.ends_with("); giving up"), "{e}");
+        assert_eq!(s.running(), 0);
     }
 }

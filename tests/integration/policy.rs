@@ -763,6 +763,16 @@ fn the_python_client_drives_episodes_as_eval_counts_them() {
             "INVALID_ARGUMENT: observation.time: NaN is not finite",
         ),
         (&["--time", "0.5"][..], "(Q: forward"),
+        // Out of what the field holds: the client's own usage error, not
+        // protobuf's exception.
+        (
+            &["--cells", "-1"][..],
+            "argument --cells: -1 is not in 0..1048576",
+        ),
+        (
+            &["--cells", "x"][..],
+            "argument --cells: 'x' is not an integer",
+        ),
     ] {
         let out = Command::new(&py)
             .arg(&act)
@@ -778,6 +788,18 @@ fn the_python_client_drives_episodes_as_eval_counts_them() {
         .to_string();
         assert!(text.contains(says), "{args:?}: {text}");
     }
+    let out = Command::new(&py)
+        .arg(&client)
+        .args(["--server", &server.addr, "--max-steps", "4294967296"])
+        .arg(&corridor)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("argument --max-steps: 4294967296 is not in 0..4294967295"),
+        "{err}"
+    );
 }
 
 /// A hand-made network of the hybrid layout that takes the search hint's
