@@ -2,6 +2,7 @@
 
 mod actors;
 mod campaign;
+mod deploy;
 mod eval;
 mod faults;
 mod learner_rpc;

@@ -35,7 +35,7 @@ fn write_checkpoint(dir: &Path, seed: u64, version: u64) {
 /// A hand-made network that drives until it bumps, then turns: right in the
 /// first half of the episode, left in the second. Every outcome a robot can
 /// report happens, and the time input matters.
-fn write_bouncer(dir: &Path, version: u64) {
+pub(crate) fn write_bouncer(dir: &Path, version: u64) {
     use shared::model::{ACTIONS, HIDDEN, INPUTS};
     const AHEAD: usize = 3 * 9 + 4;
     let mut p = vec![0f32; PaperMlp::PARAMS];
