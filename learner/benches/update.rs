@@ -1,5 +1,6 @@
 //! One DQN update (Huber on the taken action, backward, Adam) at batch 32,
-//! 64 and 256, with Double DQN at batch 64, and of the small CNN at batch 64.
+//! 64 and 256, with Double DQN at batch 64, and of the small CNN at batch 64;
+//! and a replay sample of 64.
 
 use learner::dqn::{Dqn, DqnConfig};
 use learner::replay::{Batch, Replay};

@@ -2,7 +2,8 @@
 //!
 //! Training (the DQN, the replay buffer, the ε schedule, actor supervision),
 //! the gRPC services (Learner for actors, Policy for robots and tools) and the
-//! user-facing commands: eval, room, render, plot, serve, load-test, status.
+//! user-facing commands: train, learner, actor, eval, room, render, plot,
+//! serve, status, campaign, bench-suite, load-test.
 
 pub mod agent_spec;
 pub mod atomic;

@@ -1,4 +1,4 @@
-//! SIGINT and SIGTERM as one flag that every long command of the process
+//! SIGINT, SIGTERM and SIGHUP as one flag that every long command of the process
 //! watches (a process may install only one handler, and a campaign runs
 //! training and evaluation in turn).
 

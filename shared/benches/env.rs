@@ -1,5 +1,6 @@
-//! Environment throughput: steps per second on one core, with the observation
-//! encoded every step, random actions, generated rooms.
+//! Environment throughput: steps per second on one core, random actions,
+//! generated rooms; with the observation encoded every step (either view), and
+//! without (`step_only`).
 
 use divan::counter::ItemsCount;
 use shared::env::{Env, OBS_LEN, View};

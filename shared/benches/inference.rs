@@ -1,4 +1,4 @@
-//! Inference with the actors' kernels: the paper's network at batch 1 and
+//! Inference with the actors' kernels: the paper's network at batch 1, 64 and
 //! 1024, the CNN over the map channels at batch 1 and 64.
 
 use divan::counter::ItemsCount;

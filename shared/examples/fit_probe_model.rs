@@ -4,7 +4,7 @@
 //!
 //! Imitation in rounds (DAgger): run the planner with the current weights on
 //! training rooms, record every probe it scores with the truth about the cell,
-//! refit a logistic regression on all records so far, repeat. Rooms come from
+//! refit the network on all records so far, repeat. Rooms come from
 //! seeds kept apart from the evaluation sets (`generated:N@1` and friends).
 //! The fit is deterministic: the same code gives the same weights.
 

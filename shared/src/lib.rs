@@ -1,8 +1,11 @@
-//! The coverage world of sweep: rooms, the simulator, the room generator and the
-//! classical agents, shared by every other crate.
+//! The coverage world of sweep, shared by every other crate: rooms, the
+//! simulator, the room generator, the classical agents, the observation
+//! layouts, packed transitions, the Q-networks' inference kernels and weights
+//! format (the `dqn:PATH` agent), and the tracker that rebuilds a real robot's
+//! map for Drive.
 //!
-//! Nothing here knows about networks, processes or the learner: a classical agent,
-//! an actor and an evaluation all run this very code.
+//! No threads, processes, network I/O or burn: a classical agent, an actor and
+//! an evaluation all run this very code.
 
 pub mod agents;
 pub mod bounded_read;

@@ -1,12 +1,13 @@
 //! The frontier planner's model of an unknown cell: how likely a probe finds it free.
 //!
-//! A logistic regression over what the robot knows near the probed cell: a 7x7
-//! window of the belief map around it, turned so that the probe direction is up,
-//! and three summaries of the line across the probe (how many bumped cells lie
-//! on it, the nearest one, and how long a strip of unknown cells beside visited
-//! ones it belongs to). Straight lines of bumps are walls; cells flanked by
-//! visited cells are gaps; the model learns how much each counts from the
-//! generator's rooms. The weights in `probe_weights.rs` are fitted by
+//! A network with one hidden layer of 48 ReLU units over binary features of
+//! what the robot knows near the probed cell: a 9x9 window of the belief map
+//! around it, turned so that the probe direction is up; three summaries of the
+//! line across the probe (how many bumped cells lie on it, the nearest one, and
+//! how long a strip of unknown cells beside visited ones it belongs to); the
+//! size of the unknown region it belongs to; and how far the visited cells
+//! extend. Straight lines of bumps are walls; cells flanked by visited cells
+//! are gaps; the model learns how much each counts from the generator's rooms. The weights in `probe_weights.rs` are fitted by
 //! `cargo run --release -p shared --example fit_probe_model` (see there).
 
 use crate::env::Belief;
