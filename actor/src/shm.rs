@@ -676,6 +676,7 @@ mod tests {
         );
         let w = weights_from_payload(&weights_payload(0.25, true, &bytes)).unwrap();
         assert_eq!((w.version, w.epsilon, w.run_over), (42, 0.25, true));
+        assert_eq!(&w.weights[..], &bytes[..]);
         assert!(
             weights_from_payload(&[1, 2, 3])
                 .unwrap_err()

@@ -476,6 +476,9 @@ mod tests {
         r.sample(50, &PAPER, &mut SweepRng::new(4), &mut b);
         let w = |slot| b.weights[b.slots.iter().position(|&s| s == slot).unwrap()];
         assert!(w(0) > w(4));
+        // (N P(i))^-β over its batch's largest: with α = 1 and β = 1/2, the
+        // ratio of priorities 1 and 5 is √5.
+        assert!((w(0) / w(4) - 5f32.sqrt()).abs() < 1e-3, "{}", w(0) / w(4));
         // Rebuilt as a resumed run rebuilds it, it draws the same batches.
         let (c, values, max) = r.priorities().unwrap();
         let back = Replay::from_parts(5, r.oldest_first().copied().collect(), 7)

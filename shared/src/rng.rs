@@ -119,11 +119,45 @@ mod tests {
 
     #[test]
     fn same_seed_same_sequence_and_streams_differ() {
-        let a: Vec<u64> = (0..8).map(|_| SweepRng::new(7).next_u64()).collect();
-        assert!(a.windows(2).all(|w| w[0] == w[1]));
-        let mut s0 = SweepRng::with_stream(7, 0);
-        let mut s1 = SweepRng::with_stream(7, 1);
-        assert_ne!(s0.next_u64(), s1.next_u64());
+        let draws = |mut r: SweepRng| (0..1000).map(|_| r.next_u64()).collect::<Vec<_>>();
+        assert_eq!(draws(SweepRng::new(7)), draws(SweepRng::new(7)));
+        let s0 = draws(SweepRng::with_stream(7, 0));
+        let s1 = draws(SweepRng::with_stream(7, 1));
+        assert!(s0.iter().zip(&s1).all(|(a, b)| a != b));
+        assert_ne!(draws(SweepRng::new(7)), draws(SweepRng::new(8)));
+    }
+
+    #[test]
+    fn splitmix64_is_the_reference() {
+        // The first output of Vigna's SplitMix64 seeded with 0, and with 1.
+        assert_eq!(splitmix64(0), 0xE220_A839_7B1D_CDAF);
+        assert_eq!(splitmix64(1), 0x910A_2DEC_8902_5CC1);
+    }
+
+    #[test]
+    fn below_rejects_what_would_bias_it() {
+        // For n = 2^63 + 1 Lemire's method rejects about half the draws: 1000
+        // values take about 2000 of them, each value below n.
+        let n = (1u64 << 63) + 1;
+        let mut a = SweepRng::new(5);
+        let mut b = a.clone();
+        let mut high = 0;
+        for _ in 0..1000 {
+            let x = a.below(n);
+            assert!(x < n);
+            high += usize::from(x >= 1 << 62);
+        }
+        assert!(
+            (400..600).contains(&high),
+            "{high} of 1000 in the upper half"
+        );
+        let mut used = 0;
+        while b.state() != a.state() {
+            b.next_u64();
+            used += 1;
+            assert!(used < 4000, "below drew more than 4000 numbers");
+        }
+        assert!((1800..2200).contains(&used), "{used} draws for 1000 values");
     }
 
     #[test]

@@ -189,7 +189,9 @@ fn a_second_signal_quits_at_once() {
     crate::catches_sigint(suite.id());
     crate::signal(suite.id(), "-INT");
     crate::signal(suite.id(), "-TERM");
-    std::thread::sleep(Duration::from_millis(1500));
+    // Well past the second (from when the handler ran) within which a
+    // repeat counts as the same signal, also on a loaded machine.
+    std::thread::sleep(Duration::from_millis(2500));
     assert!(
         suite.try_wait().unwrap().is_none(),
         "the first signal waits for the figure (of 120 s) to end"

@@ -95,9 +95,47 @@ mod tests {
             (0..first_bump).map(|_| s.next()).collect()
         };
         assert_eq!(actions[..first_bump], spiral[..]);
-        // After a bump: one or two turns, then forward until the next bump.
-        let next = actions[first_bump];
-        assert!(matches!(next, Action::Left | Action::Right));
-        assert!(env.collisions() > 1);
+        // After each bump: right, left or right twice, then forward.
+        let (mut seen, mut i) = ([0usize; 3], first_bump);
+        let bumps = env.collisions() as usize;
+        while i < actions.len() {
+            let turn = match actions[i..] {
+                [Action::Left, Action::Forward, ..] => 1,
+                [Action::Right, Action::Forward, ..] => 0,
+                [Action::Right, Action::Right, Action::Forward, ..] => 2,
+                _ if actions.len() - i <= 2 => break,
+                _ => panic!("after a bump at step {i}: {:?}", &actions[i..i + 3]),
+            };
+            seen[turn] += 1;
+            // On to the next bump: forward until one.
+            i += if turn == 2 { 2 } else { 1 };
+            i += actions[i..]
+                .iter()
+                .position(|&a| a != Action::Forward)
+                .unwrap_or(actions.len() - i);
+        }
+        assert!(bumps > 100, "{bumps}");
+        assert!(seen.iter().all(|&n| n > bumps / 5), "{seen:?} of {bumps}");
+    }
+
+    #[test]
+    fn random_turns_are_uniform_over_the_three_other_headings() {
+        let mut rng = SweepRng::new(11);
+        let (mut counts, mut pending) = ([0usize; 3], Vec::new());
+        for _ in 0..3000 {
+            pending.clear();
+            random_turn(&mut rng, &mut pending);
+            let k = match pending[..] {
+                [Action::Right] => 0,
+                [Action::Left] => 1,
+                [Action::Right, Action::Right] => 2,
+                _ => panic!("{pending:?}"),
+            };
+            counts[k] += 1;
+        }
+        assert!(
+            counts.iter().all(|&n| (850..1150).contains(&n)),
+            "{counts:?}"
+        );
     }
 }
