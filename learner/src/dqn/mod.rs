@@ -656,6 +656,123 @@ mod tests {
         assert!((q[batch.actions[0] as usize] - batch.rewards[0]).abs() < 0.5);
     }
 
+    #[test]
+    fn targets_discount_n_steps_leave_out_a_masked_forward_and_double_picks_online() {
+        let init: Network = PaperMlp::init(4).into();
+        for double in [false, true] {
+            let config = DqnConfig {
+                gamma: 0.9,
+                double,
+                target_sync: 1_000_000,
+                learning_rate: 1e-2,
+                huber_delta: 0.5,
+                ..DqnConfig::default()
+            };
+            let mut dqn = Dqn::new(config, PAPER, &init);
+            let (r, mut batch, mut rng) = (replay(), Batch::default(), SweepRng::new(2));
+            // The online network moves away from the target, which stays
+            // the initial one.
+            for _ in 0..30 {
+                r.sample(64, &PAPER, &mut rng, &mut batch);
+                dqn.update(&batch);
+            }
+            r.sample(64, &PAPER, &mut rng, &mut batch);
+            let n = batch.len();
+            for i in 0..n {
+                batch.steps[i] = [1, 2, 3][i % 3];
+                batch.not_terminal[i] = if i % 4 == 3 { 0.0 } else { 1.0 };
+                batch.next_blocked[i] = i % 2 == 1;
+                batch.weights[i] = 0.25 + i as f32 / n as f32;
+            }
+            let online = dqn.params();
+            assert_ne!(online, init);
+            let (mut masked, mut double_differs) = (0, 0);
+            let best = |q: &[f32; ACTIONS], among: &[usize]| {
+                *among
+                    .iter()
+                    .max_by(|&&x, &&y| q[x].total_cmp(&q[y]))
+                    .unwrap()
+            };
+            let want: Vec<f32> = (0..n)
+                .map(|i| {
+                    let next = &batch.next_obs[i * INPUTS..(i + 1) * INPUTS];
+                    let (qt, qo) = (init.q_values(next), online.q_values(next));
+                    let picker = if double { &qo } else { &qt };
+                    let among: &[usize] = if batch.next_blocked[i] {
+                        &[1, 2]
+                    } else {
+                        &[0, 1, 2]
+                    };
+                    let a = best(picker, among);
+                    masked += usize::from(batch.next_blocked[i] && best(picker, &[0, 1, 2]) == 0);
+                    double_differs += usize::from(a != best(&qt, among));
+                    let discount = 0.9f32.powi(i32::from(batch.steps[i]));
+                    batch.rewards[i] + discount * batch.not_terminal[i] * qt[a]
+                })
+                .collect();
+            // The cases under test happen in this batch.
+            assert!(masked > 0, "no masked forward would have been picked");
+            assert_eq!(double_differs > 0, double, "double: {double}");
+            let q: Vec<f32> = (0..n)
+                .map(|i| {
+                    online.q_values(&batch.obs[i * INPUTS..(i + 1) * INPUTS])
+                        [batch.actions[i] as usize]
+                })
+                .collect();
+            let stats = dqn.update(&batch);
+            let mut loss = 0f32;
+            for i in 0..n {
+                let d = q[i] - want[i];
+                let got = dqn.td_errors()[i];
+                assert!((got - d).abs() < 1e-4, "sample {i}: {got} vs {d}");
+                let h = if d.abs() <= 0.5 {
+                    0.5 * d * d
+                } else {
+                    0.5 * (d.abs() - 0.25)
+                };
+                loss += batch.weights[i] * h / n as f32;
+            }
+            assert!((stats.loss - loss).abs() < 1e-4, "{} vs {loss}", stats.loss);
+        }
+    }
+
+    #[test]
+    fn a_sample_of_weight_zero_moves_nothing_and_the_target_syncs_every_k_updates() {
+        let init: Network = PaperMlp::init(5).into();
+        let config = DqnConfig {
+            target_sync: 3,
+            learning_rate: 1e-2,
+            ..DqnConfig::default()
+        };
+        let (mut a, mut b) = (
+            Dqn::new(config, PAPER, &init),
+            Dqn::new(config, PAPER, &init),
+        );
+        let mut batch = Batch::default();
+        replay().sample(64, &PAPER, &mut SweepRng::new(3), &mut batch);
+        batch.weights[5] = 0.0;
+        // The same batch but for the target of the sample that weighs nothing.
+        let mut other = batch.clone();
+        other.rewards[5] += 100.0;
+        for k in 1..=7 {
+            let (before, target) = (a.params(), a.target.clone());
+            a.update(&batch);
+            b.update(&other);
+            assert_ne!(a.params(), before, "update {k} moves the network");
+            assert_eq!(a.params(), b.params(), "update {k}");
+            if k % 3 == 0 {
+                assert_eq!(a.target, a.params(), "synced at update {k}");
+            } else {
+                assert_eq!(a.target, target, "not synced at update {k}");
+            }
+        }
+        batch.weights[5] = 1.0;
+        other.weights[5] = 1.0;
+        a.update(&batch);
+        b.update(&other);
+        assert_ne!(a.params(), b.params(), "a sample that weighs counts");
+    }
+
     /// The update through burn's own Huber loss on gathered Q-values, which
     /// the hand-made gradient replaces.
     fn reference_update(dqn: &mut Dqn, batch: &Batch) {
