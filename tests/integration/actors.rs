@@ -4,11 +4,16 @@
 use crate::{Reaped, coverage, metrics, of_kind as kind, path_str, start_server, sweep_ok, wait};
 use serde_json::Value;
 use std::collections::BTreeMap;
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-/// Checks the learner's final accounting against what each actor says it sent.
-fn every_transition_is_accounted_for(lines: &[Value], transport: &str, actors: usize) {
+/// Checks the learner's final accounting against what each actor says it
+/// sent, and against what the trainer took in (the final checkpoint's
+/// `env_steps`): nothing a correct actor sends is refused or lost.
+pub(crate) fn every_transition_is_accounted_for(run: &Path, transport: &str, actors: usize) {
+    let lines = metrics(run);
+    let lines = &lines[..];
     let sessions = kind(lines, "actor_session");
     assert_eq!(
         sessions.len(),
@@ -34,12 +39,11 @@ fn every_transition_is_accounted_for(lines: &[Value], transport: &str, actors: u
         let id = a["actor_id"].as_u64().unwrap();
         let received = a["received"].as_u64().unwrap();
         let inserted = a["inserted"].as_u64().unwrap();
-        let dropped: u64 = a["dropped"]
-            .as_object()
-            .unwrap()
-            .values()
-            .map(|v| v.as_u64().unwrap())
-            .sum();
+        let dropped = a["dropped"].as_object().unwrap();
+        for bad in ["malformed", "duplicate", "unknown_actor"] {
+            assert!(!dropped.contains_key(bad), "actor {id}: {bad}: {a}");
+        }
+        let dropped: u64 = dropped.values().map(|v| v.as_u64().unwrap()).sum();
         assert_eq!(received, sent[&id], "actor {id}: received vs sent");
         assert_eq!(inserted + dropped, received, "actor {id}: {a}");
         assert!(inserted > 0, "actor {id} contributed nothing: {a}");
@@ -47,11 +51,12 @@ fn every_transition_is_accounted_for(lines: &[Value], transport: &str, actors: u
         inserted_total += inserted;
     }
     // The trainer saw exactly the inserted transitions.
-    let steps: u64 = kind(lines, "train")
-        .last()
-        .map_or(0, |t| t["updates"].as_u64().unwrap());
-    assert!(steps > 0, "training happened");
-    assert!(inserted_total > 0);
+    let note: Value = serde_json::from_slice(
+        &std::fs::read(run.join("checkpoints/final/checkpoint.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(Some(inserted_total), note["env_steps"].as_u64(), "{note}");
+    assert!(note["updates"].as_u64().unwrap() > 0, "training happened");
 }
 
 fn three_actors(transport: &str) {
@@ -72,8 +77,8 @@ fn three_actors(transport: &str) {
         "--run-dir",
         path_str(&run),
     ]);
+    every_transition_is_accounted_for(&run, transport, 3);
     let lines = metrics(&run);
-    every_transition_is_accounted_for(&lines, transport, 3);
     // Weight versions advance at the actors: later episodes ran newer weights.
     let versions: Vec<u64> = kind(&lines, "episode")
         .iter()

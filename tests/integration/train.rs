@@ -260,6 +260,9 @@ fn hybrid_actor_processes_take_the_layout_and_reward_from_the_learner() {
     ]);
     let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
     assert!(config.contains("deterministic = false"), "{config}");
+    // The ingest checks (the reward's bound with the hint's bonus, the
+    // actor's priorities) refuse none of a real actor's transitions.
+    crate::actors::every_transition_is_accounted_for(&run, "grpc", 1);
     let lines = crate::metrics(&run);
     let episodes = crate::of_kind(&lines, "episode");
     assert_eq!(episodes.len(), 120);
