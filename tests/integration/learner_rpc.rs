@@ -224,3 +224,191 @@ fn malformed_duplicate_and_stranger_batches_are_counted_and_train_nothing() {
         assert!(again.is_ok(), "the learner serves on after bad input");
     });
 }
+
+/// A registration the learner can take, as this project's actors send it.
+fn registration(settings: v1::ActorSettings) -> v1::RegisterRequest {
+    let layout = actor::wire::layout(Some(shared::View::Egocentric));
+    v1::RegisterRequest {
+        actor_name: "prober".into(),
+        transport: "grpc".into(),
+        layout_hash: actor::wire::layout_hash(&layout),
+        layout: Some(layout),
+        config_hash: actor::wire::settings_hash(&settings),
+        settings: Some(settings),
+        protocol: actor::wire::PROTOCOL,
+        ..Default::default()
+    }
+}
+
+#[test]
+fn registrations_the_run_cannot_take_and_oversized_batches_are_refused_by_name() {
+    use tonic::Code;
+    let dir = tempfile::tempdir().unwrap();
+    let (_learner, addr) = start_server(
+        Command::new(env!("CARGO_BIN_EXE_sweep-under-test"))
+            .args(["learner", "--listen", "127.0.0.1:0", "--episodes", "1000"])
+            .args(["--run-dir", path_str(&dir.path().join("run"))])
+            .stdout(Stdio::null()),
+    );
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let mut client = v1::learner_client::LearnerClient::connect(format!("http://{addr}"))
+            .await
+            .unwrap()
+            .max_encoding_message_size(64 << 20);
+        let rehashed = |mut r: v1::RegisterRequest| {
+            r.layout_hash = actor::wire::layout_hash(r.layout.as_ref().unwrap());
+            r
+        };
+        let with_layout = |f: fn(&mut v1::Layout)| {
+            let mut r = registration(Default::default());
+            f(r.layout.as_mut().unwrap());
+            rehashed(r)
+        };
+        let cases: Vec<(v1::RegisterRequest, Code, &str)> = vec![
+            (
+                v1::RegisterRequest {
+                    transport: "shm".into(),
+                    ..registration(Default::default())
+                },
+                Code::FailedPrecondition,
+                "this learner has no shared-memory transport",
+            ),
+            (
+                v1::RegisterRequest {
+                    run_id: "another-run".into(),
+                    ..registration(Default::default())
+                },
+                Code::FailedPrecondition,
+                "run id differs: the actor wants \"another-run\"",
+            ),
+            (
+                v1::RegisterRequest {
+                    layout: None,
+                    ..registration(Default::default())
+                },
+                Code::InvalidArgument,
+                "layout: missing",
+            ),
+            (
+                v1::RegisterRequest {
+                    layout_hash: 1,
+                    ..registration(Default::default())
+                },
+                Code::InvalidArgument,
+                "layout_hash does not match layout",
+            ),
+            (
+                with_layout(|l| l.transition_size -= 1),
+                Code::FailedPrecondition,
+                "the actor does not match this learner's run: transition size 175 bytes \
+                 (learner: 176)",
+            ),
+            (
+                with_layout(|l| l.transition_layout_version += 1),
+                Code::FailedPrecondition,
+                "the actor does not match this learner's run: transition layout version",
+            ),
+            (
+                with_layout(|l| l.view = "allocentric".into()),
+                Code::FailedPrecondition,
+                "the actor does not match this learner's run: view \"allocentric\" \
+                 (learner: egocentric)",
+            ),
+            (
+                v1::RegisterRequest {
+                    config_hash: 1,
+                    ..registration(Default::default())
+                },
+                Code::InvalidArgument,
+                "config_hash does not match settings",
+            ),
+            (
+                registration(v1::ActorSettings {
+                    envs: Some(3),
+                    max_steps: Some(900),
+                    view: None,
+                }),
+                Code::FailedPrecondition,
+                "the actor does not match this learner's run: envs 3 (learner: 8); \
+                 max_steps 900 (learner: 1800)",
+            ),
+            (
+                v1::RegisterRequest {
+                    actor_name: "a\u{1b}[2J".into(),
+                    ..registration(Default::default())
+                },
+                Code::InvalidArgument,
+                "actor_name",
+            ),
+            (
+                v1::RegisterRequest {
+                    actor_name: "n".repeat(257),
+                    ..registration(Default::default())
+                },
+                Code::InvalidArgument,
+                "actor_name: 257 bytes, at most 256",
+            ),
+        ];
+        for (request, code, says) in cases {
+            let e = client.register(request).await.unwrap_err();
+            assert_eq!(e.code(), code, "{says}: {e:?}");
+            assert!(e.message().starts_with(says), "{says}: {e:?}");
+        }
+        let r = client
+            .register(registration(Default::default()))
+            .await
+            .unwrap()
+            .into_inner();
+        // More records in one message than an actor ever sends: dropped
+        // whole, as malformed; past the decode limit, refused by size.
+        let most = actor::sink::MESSAGE_TRANSITIONS as u32;
+        let many = |count: u32, seq: u64| {
+            let mut bytes = Vec::with_capacity(count as usize * PACKED_SIZE);
+            for _ in 0..count {
+                good().pack_into(&mut bytes);
+            }
+            v1::TransitionBatch {
+                actor_id: r.actor_id,
+                seq,
+                layout_version: LAYOUT_VERSION,
+                count,
+                transitions: bytes.into(),
+                session_key: r.session_key,
+                ..Default::default()
+            }
+        };
+        let summary = client
+            .stream_transitions(tokio_stream::iter(vec![many(most + 1, 0)]))
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(summary.received, u64::from(most + 1), "{summary:?}");
+        assert_eq!(summary.dropped, u64::from(most + 1), "{summary:?}");
+        let huge = (8 << 20) / PACKED_SIZE as u32 + 1;
+        let e = client
+            .stream_transitions(tokio_stream::iter(vec![many(huge, 1)]))
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::OutOfRange, "{e:?}");
+        let stats = client
+            .stats(v1::StatsRequest {})
+            .await
+            .unwrap()
+            .into_inner();
+        let a = stats
+            .actors
+            .iter()
+            .find(|a| a.actor_id == r.actor_id)
+            .unwrap();
+        assert_eq!(
+            a.dropped.get("malformed"),
+            Some(&u64::from(most + 1)),
+            "{a:?}"
+        );
+        assert_eq!(a.inserted, 0, "{a:?}");
+    });
+}
