@@ -599,6 +599,109 @@ fn drive_sessions_are_checked_bounded_and_freed() {
             assert_eq!(e.code(), code, "{e:?}");
             assert!(e.message().starts_with(msg), "{}", e.message());
         }
+        let cases = [
+            (
+                v1::DriveRequest { kind: None },
+                "a message with none of start, report or stop",
+            ),
+            (
+                v1::DriveRequest {
+                    kind: Some(v1::drive_request::Kind::Report(v1::DriveReport {
+                        step: 1,
+                        outcome: 7,
+                    })),
+                },
+                "report.outcome: 7 is not an outcome",
+            ),
+        ];
+        for (bad, msg) in cases {
+            let (tx, mut s) = open_drive(&mut c, start.clone(), None).await;
+            next_command(&mut s).await;
+            tx.send(bad).await.unwrap();
+            let e = s.message().await.unwrap_err();
+            assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+            assert!(e.message().starts_with(msg), "{}", e.message());
+        }
+        // An outcome the command cannot have had.
+        let (tx, mut s) = open_drive(&mut c, start.clone(), None).await;
+        let cmd = next_command(&mut s).await;
+        let (wrong, msg) = if cmd.action == 0 {
+            (v1::Outcome::Turned, "a forward cannot have turned")
+        } else {
+            (v1::Outcome::Moved, "cannot have moved")
+        };
+        tx.send(report(1, wrong)).await.unwrap();
+        let e = s.message().await.unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+        assert!(
+            e.message().starts_with("report.outcome at step 1: a "),
+            "{e:?}"
+        );
+        assert!(e.message().contains(msg), "{e:?}");
+        // A start that does not fit, or a session that does not begin with one.
+        for (bad, msg) in [
+            (
+                v1::DriveStart {
+                    max_steps: 1_000_001,
+                    ..start.clone()
+                },
+                "start.max_steps: 1000001, at most 1000000",
+            ),
+            (
+                v1::DriveStart {
+                    start_heading: 9,
+                    ..start.clone()
+                },
+                "start.start_heading: 9 is not a heading",
+            ),
+        ] {
+            let (_tx, mut s) = open_drive(&mut c, bad, None).await;
+            let e = s.message().await.unwrap_err();
+            assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+            assert!(e.message().starts_with(msg), "{e:?}");
+        }
+        let (tx, rx) = tokio::sync::mpsc::channel(1);
+        tx.send(report(1, v1::Outcome::Moved)).await.unwrap();
+        let mut s = c
+            .drive(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await
+            .unwrap()
+            .into_inner();
+        let e = s.message().await.unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+        assert!(
+            e.message().starts_with("the first message must be start"),
+            "{e:?}"
+        );
+        // Stop, or the client's end of the stream, ends the episode where
+        // it is, as stopped.
+        for half_close in [false, true] {
+            let (tx, mut s) = open_drive(&mut c, start.clone(), None).await;
+            let cmd = next_command(&mut s).await;
+            let outcome = if cmd.action == 0 {
+                v1::Outcome::Moved
+            } else {
+                v1::Outcome::Turned
+            };
+            tx.send(report(1, outcome)).await.unwrap();
+            next_command(&mut s).await;
+            if half_close {
+                drop(tx);
+            } else {
+                tx.send(v1::DriveRequest {
+                    kind: Some(v1::drive_request::Kind::Stop(v1::DriveStop {})),
+                })
+                .await
+                .unwrap();
+            }
+            let end = match s.message().await.unwrap().unwrap().kind {
+                Some(v1::drive_response::Kind::End(e)) => e,
+                other => panic!("{other:?}"),
+            };
+            assert_eq!(end.reason, v1::EndReason::Stopped as i32, "{end:?}");
+            assert_eq!(end.steps, 1, "{end:?}");
+            assert!(s.message().await.unwrap().is_none(), "the stream ends");
+        }
         let (_tx, mut s) = open_drive(
             &mut c,
             v1::DriveStart {
@@ -649,6 +752,36 @@ fn drive_sessions_are_checked_bounded_and_freed() {
             }
         };
         assert_eq!(e.code(), Code::DeadlineExceeded, "{e:?}");
+    });
+    // A robot that goes quiet past --session-idle loses its session.
+    let quick = serve(&ckpt, &["--session-idle", "0.5"]);
+    runtime().block_on(async {
+        let mut c = PolicyClient::new(connect(&quick.addr).await);
+        let start = v1::DriveStart::default();
+        let (_tx, mut s) = open_drive(&mut c, start, None).await;
+        next_command(&mut s).await;
+        let e = s.message().await.unwrap_err();
+        assert_eq!(e.code(), Code::DeadlineExceeded, "{e:?}");
+        assert!(
+            e.message()
+                .starts_with("no message for 0.5 s: the session is closed"),
+            "{e:?}"
+        );
+        let t = Instant::now();
+        while c
+            .info(v1::InfoRequest {})
+            .await
+            .unwrap()
+            .into_inner()
+            .drive_sessions
+            > 0
+        {
+            assert!(
+                t.elapsed() < Duration::from_secs(10),
+                "the session was not freed"
+            );
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
     });
 }
 
