@@ -479,6 +479,29 @@ mod tests {
             }
         }
 
+        /// One damaged byte in the second of two valid records: refused,
+        /// naming that record, or taken as exactly what arrived.
+        #[test]
+        fn a_damaged_byte_is_refused_by_record_or_decodes_to_itself(
+            t in any_transition(),
+            at in 0..PACKED_SIZE,
+            value in any::<u8>(),
+        ) {
+            let mut bytes = Vec::new();
+            t.pack_into(&mut bytes);
+            t.pack_into(&mut bytes);
+            bytes[PACKED_SIZE + at] = value;
+            let mut out = Vec::new();
+            match Transition::unpack_all(&bytes, &mut out) {
+                Ok(()) => {
+                    let mut again = Vec::new();
+                    out.iter().for_each(|t| t.pack_into(&mut again));
+                    prop_assert_eq!(again, bytes);
+                }
+                Err(e) => prop_assert!(e.to_string().starts_with("transition 1: "), "{}", e),
+            }
+        }
+
         /// Valid transitions survive the wire; an out-of-range value in
         /// any field of any record is refused, naming the record and field.
         #[test]

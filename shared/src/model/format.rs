@@ -350,6 +350,27 @@ mod tests {
     }
 
     proptest! {
+        /// Weights with one byte changed, or cut short anywhere, are refused
+        /// (the checksum covers every byte): never taken for other weights.
+        #[test]
+        fn a_damaged_or_cut_file_is_refused(
+            seed in 0u64..4,
+            at in any::<proptest::sample::Index>(),
+            flip in 1u8..=255,
+            cut in any::<bool>(),
+        ) {
+            let net: Network = PaperMlp::init(seed).into();
+            let layout = ObsLayout::paper(crate::View::Egocentric);
+            let mut bytes = encode(&net, layout, 7);
+            let i = at.index(bytes.len());
+            if cut {
+                bytes.truncate(i);
+            } else {
+                bytes[i] ^= flip;
+            }
+            prop_assert!(decode(&bytes).is_err());
+        }
+
         #[test]
         fn arbitrary_bytes_never_panic(bytes in proptest::collection::vec(any::<u8>(), 0..600)) {
             let _ = decode(&bytes);
