@@ -124,6 +124,16 @@ fn a_learner_and_an_actor_started_apart_train_together() {
     );
     let addr = addr.to_string();
     let url = format!("http://{addr}");
+    // `sweep status` reads the learner's books over its Stats RPC.
+    let books: Value =
+        serde_json::from_str(&sweep_ok(&["status", "--once", "--json", &addr])).unwrap();
+    assert_eq!(books["kind"], "actors", "{books}");
+    assert_eq!(books["target_episodes"], 16, "{books}");
+    assert_eq!(books["episode"], 0, "{books}");
+    assert!(
+        books["run_id"].as_str().is_some_and(|r| !r.is_empty()),
+        "{books}"
+    );
     // An actor that insists on settings the learner does not run is refused
     // and told why.
     let refused = Reaped::new(
@@ -178,6 +188,14 @@ fn a_learner_and_an_actor_started_apart_train_together() {
     let status = wait(&mut learner, Duration::from_secs(120));
     assert!(status.success());
     assert!(run.join("checkpoints/final/weights.sweepnet").exists());
+    // Gone, it is said so, with its address.
+    let gone = crate::sweep(&["status", "--once", &addr]);
+    let err = String::from_utf8_lossy(&gone.stderr);
+    assert_eq!(gone.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains(&format!("cannot reach the learner at {addr}")),
+        "{err}"
+    );
     let lines = metrics(&run);
     assert_eq!(kind(&lines, "episode").len(), 16);
     // The actor's own summary matches the learner's count.
