@@ -99,13 +99,30 @@ mod tests {
         let c = Validation::new(4, 6, 300);
         assert_eq!(a.rooms, b.rooms);
         assert_ne!(a.rooms, c.rooms);
-        // Not the training rooms' nor a plain generated:N@3 set.
-        assert_ne!(a.rooms[0], shared::generator::generate(3, 0).room);
+        // Not the training rooms (those of the actors' environments, as
+        // `actor::rollout` draws them) nor a plain generated:N@3 set.
+        for slot in 0..8 {
+            let seed = shared::rng::derive_seed(3, &[0x726f_6f6d, slot]);
+            for episode in 0..100 {
+                let trained = shared::generator::generate(seed, episode).room;
+                assert!(!a.rooms.contains(&trained), "slot {slot} episode {episode}");
+            }
+        }
+        for i in 0..100 {
+            assert!(!a.rooms.contains(&shared::generator::generate(3, i).room));
+        }
         let net = Arc::new(shared::model::PaperMlp::init(1).into());
         let s1 = a.score(&net, ObsLayout::paper(shared::View::Egocentric), 1);
         let s2 = a.score(&net, ObsLayout::paper(shared::View::Egocentric), 2);
         assert_eq!(s1, s2, "independent of threads");
-        assert!(s1.coverage > 0.0 && s1.coverage <= 1.0);
+        // The base cell alone is more than nothing: the untrained net moves.
+        let base_only = a
+            .rooms
+            .iter()
+            .map(|r| 1.0 / r.free_cells() as f64)
+            .sum::<f64>()
+            / 6.0;
+        assert!(s1.coverage > base_only && s1.coverage <= 1.0, "{s1:?}");
         let mut v = a;
         assert!(v.improves(s1));
         assert!(!v.improves(s1), "a tie is no improvement");
