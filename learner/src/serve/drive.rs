@@ -63,9 +63,14 @@ pub struct Session {
     pub spinner: Option<Arc<super::spin::Spinner>>,
 }
 
-/// When a call with these headers must be over: the `grpc-timeout` header,
-/// up to 8 digits and a unit (H, M, S, m, u, n).
+/// When a call with these headers must be over: see [`timeout`].
 pub fn deadline(metadata: &MetadataMap) -> Option<Instant> {
+    timeout(metadata).map(|d| Instant::now() + d)
+}
+
+/// How long a call with these headers may take: the `grpc-timeout` header,
+/// up to 8 digits and a unit (H, M, S, m, u, n).
+fn timeout(metadata: &MetadataMap) -> Option<Duration> {
     let v = metadata.get("grpc-timeout")?.to_str().ok()?;
     let (digits, unit) = v.split_at(v.len().checked_sub(1)?);
     if digits.is_empty() || digits.len() > 8 {
@@ -81,7 +86,7 @@ pub fn deadline(metadata: &MetadataMap) -> Option<Instant> {
         "n" => Duration::from_nanos(n),
         _ => return None,
     };
-    Some(Instant::now() + d)
+    Some(d)
 }
 
 /// An outcome as a `DriveReport` carries it (what a client simulating its
@@ -328,20 +333,20 @@ mod tests {
 
     #[tokio::test]
     async fn reads_grpc_timeouts() {
-        let now = Instant::now();
-        let d = |v: &str| deadline(&with_timeout(v)).map(|d| d - now);
-        let near = |got: Option<Duration>, want: Duration| {
-            let got = got.expect("a deadline");
-            assert!(
-                got >= want && got < want + Duration::from_millis(50),
-                "{got:?}"
-            );
-        };
+        let d = |v: &str| timeout(&with_timeout(v));
+        let near = |got: Option<Duration>, want: Duration| assert_eq!(got, Some(want));
         near(d("3S"), Duration::from_secs(3));
         near(d("250m"), Duration::from_millis(250));
         near(d("2M"), Duration::from_secs(120));
         near(d("1H"), Duration::from_secs(3600));
         near(d("5000u"), Duration::from_millis(5));
+        near(d("7n"), Duration::from_nanos(7));
+        near(d("99999999S"), Duration::from_secs(99_999_999));
+        let before = Instant::now();
+        let at = deadline(&with_timeout("3S")).unwrap();
+        assert!(
+            at >= before + Duration::from_secs(3) && at <= Instant::now() + Duration::from_secs(3)
+        );
         assert_eq!(d("123456789S"), None, "more than 8 digits");
         assert_eq!(d("S"), None);
         assert_eq!(d("10x"), None);

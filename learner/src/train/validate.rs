@@ -102,7 +102,7 @@ mod tests {
         // Not the training rooms (those of the actors' environments, as
         // `actor::rollout` draws them) nor a plain generated:N@3 set.
         for slot in 0..8 {
-            let seed = shared::rng::derive_seed(3, &[0x726f_6f6d, slot]);
+            let seed = derive_seed(3, &[0x726f_6f6d, slot]);
             for episode in 0..100 {
                 let trained = shared::generator::generate(seed, episode).room;
                 assert!(!a.rooms.contains(&trained), "slot {slot} episode {episode}");
