@@ -78,7 +78,30 @@ pub fn skip_unless_required(what: &str, why: &str) {
         MISSING.iter().any(|m| lower.contains(m)),
         "{what}, and not for want of a permission or a tool: {why}"
     );
-    eprintln!("SKIPPED: {what}: {why}");
+    skipped(&format!("{what}: {why}"));
+}
+
+/// Says that a test skipped, on stderr (which the test harness shows only
+/// for a failing test) and on a line of the file `SWEEP_SKIPPED` names, if
+/// any, which `.ci/run` prints after the tests: a skip is never silent there.
+pub fn skipped(why: &str) {
+    eprintln!("SKIPPED: {why}");
+    if let Some(file) = std::env::var_os("SWEEP_SKIPPED") {
+        use std::io::Write;
+        let line = format!(
+            "{}: {}\n",
+            std::thread::current().name().unwrap_or("?"),
+            why.replace('\n', " ")
+        );
+        let appended = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&file)
+            .and_then(|mut f| f.write_all(line.as_bytes()));
+        if let Err(e) = appended {
+            panic!("SWEEP_SKIPPED={}: {e}", Path::new(&file).display());
+        }
+    }
 }
 
 /// The summary `sweep eval --format json` prints for `agent` on `rooms`.

@@ -803,10 +803,10 @@ fn the_python_client_drives_episodes_as_eval_counts_them() {
     let py = match python() {
         Ok(p) => p,
         Err(why) if std::env::var_os("SWEEP_REQUIRE_PYTHON").is_none() => {
-            eprintln!(
-                "SKIPPED: no Python with grpcio ({why}); \
+            crate::skipped(&format!(
+                "no Python with grpcio ({why}); \
                  pip install -r deploy/clients/python/requirements.txt"
-            );
+            ));
             return;
         }
         Err(why) => panic!("SWEEP_REQUIRE_PYTHON is set, but: {why}"),
