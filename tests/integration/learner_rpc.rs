@@ -65,20 +65,28 @@ fn batch(
     b
 }
 
+/// A `sweep learner` waiting for actors, with its run in `dir`.
+fn learner(dir: &std::path::Path) -> (crate::Reaped, std::net::SocketAddr) {
+    start_server(
+        Command::new(env!("CARGO_BIN_EXE_sweep-under-test"))
+            .args(["learner", "--listen", "127.0.0.1:0", "--episodes", "1000"])
+            .args(["--run-dir", path_str(&dir.join("run"))])
+            .stdout(Stdio::null()),
+    )
+}
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
 #[test]
 fn malformed_duplicate_and_stranger_batches_are_counted_and_train_nothing() {
     let dir = tempfile::tempdir().unwrap();
-    let (_learner, addr) = start_server(
-        Command::new(env!("CARGO_BIN_EXE_sweep-under-test"))
-            .args(["learner", "--listen", "127.0.0.1:0", "--episodes", "1000"])
-            .args(["--run-dir", path_str(&dir.path().join("run"))])
-            .stdout(Stdio::null()),
-    );
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
-    rt.block_on(async {
+    let (_learner, addr) = learner(dir.path());
+    runtime().block_on(async {
         let reg = actor::link::Registration {
             run_id: String::new(),
             name: "prober".into(),
@@ -244,17 +252,8 @@ fn registration(settings: v1::ActorSettings) -> v1::RegisterRequest {
 fn registrations_the_run_cannot_take_and_oversized_batches_are_refused_by_name() {
     use tonic::Code;
     let dir = tempfile::tempdir().unwrap();
-    let (_learner, addr) = start_server(
-        Command::new(env!("CARGO_BIN_EXE_sweep-under-test"))
-            .args(["learner", "--listen", "127.0.0.1:0", "--episodes", "1000"])
-            .args(["--run-dir", path_str(&dir.path().join("run"))])
-            .stdout(Stdio::null()),
-    );
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
-    rt.block_on(async {
+    let (_learner, addr) = learner(dir.path());
+    runtime().block_on(async {
         let mut client = v1::learner_client::LearnerClient::connect(format!("http://{addr}"))
             .await
             .unwrap()
