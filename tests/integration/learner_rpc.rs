@@ -392,7 +392,10 @@ fn registrations_the_run_cannot_take_and_oversized_batches_are_refused_by_name()
             .stream_transitions(tokio_stream::iter(vec![many(huge, 1)]))
             .await
             .unwrap_err();
+        // tonic's code for a message over the limit (gRPC's table says
+        // RESOURCE_EXHAUSTED), as the Policy service's test finds too.
         assert_eq!(e.code(), Code::OutOfRange, "{e:?}");
+        assert!(e.message().contains("the limit is: 8388608 bytes"), "{e:?}");
         let stats = client
             .stats(v1::StatsRequest {})
             .await
