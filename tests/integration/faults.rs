@@ -366,6 +366,65 @@ fn a_killed_learner_resumes_from_its_last_checkpoint_and_the_actor_rejoins() {
 }
 
 #[test]
+fn a_stop_held_up_by_a_frozen_actor_has_saved_its_state_already() {
+    use std::io::BufRead;
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let mut learner = Reaped::new(
+        Command::new(exe())
+            .args(["train", "--preset", "paper", "--episodes", "100000"])
+            .args(["--actors", "1", "--run-dir", path_str(&run)])
+            .env("RUST_LOG", "error")
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    let err = learner.stderr.take().unwrap();
+    let (tx, said) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(err).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    wait_until("training", Duration::from_secs(120), || {
+        episodes_logged(&run) >= 20
+    });
+    let actors = children(learner.id());
+    assert_eq!(actors.len(), 1, "{actors:?}");
+    crate::signal(actors[0], "-STOP");
+    crate::signal(learner.id(), "-INT");
+    let waiting = loop {
+        match said.recv_timeout(Duration::from_secs(30)) {
+            Ok(line) if line.starts_with("waiting for the actors to stop") => break line,
+            Ok(_) => {}
+            Err(e) => panic!("no word of the wait: {e}"),
+        }
+    };
+    assert!(waiting.contains("the state is saved"), "{waiting}");
+    let saved = state_episodes(&run.join("checkpoints/resume.state")).unwrap();
+    assert!(saved >= 20, "saved after {saved} episodes");
+    // The second signal quits at once, and what the first saved stands.
+    crate::signal(learner.id(), "-INT");
+    let status = wait(&mut learner, Duration::from_secs(10));
+    assert_eq!(status.code(), Some(130));
+    kill9(actors[0]);
+    let out = crate::sweep(&[
+        "train",
+        "--resume",
+        "--run-dir",
+        path_str(&run),
+        "--stop-after",
+        &(saved + 1).to_string(),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(!err.contains("undone part"), "{err}");
+    let resumed = state_episodes(&run.join("checkpoints/resume.state")).unwrap();
+    assert!(resumed > saved, "{saved} -> {resumed}");
+}
+
+#[test]
 fn a_killed_run_with_its_actor_thread_resumes_from_its_last_checkpoint() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
@@ -681,6 +740,15 @@ fn a_full_disk_stops_training_with_a_clear_error_and_earlier_checkpoints_intact(
         "names the file: {err}"
     );
     assert!(!err.contains("panicked"), "{err}");
+    // What the failure costs (the state is due after episode 10, saved
+    // where the environments under way have finished theirs).
+    assert!(
+        err.contains(
+            "episodes was not saved: --resume would go on from the last one saved, after 0 \
+             episodes"
+        ),
+        "{err}"
+    );
     // The checkpoints written before the disk filled still load and act.
     for name in ["initial", "ep-0000010"] {
         let ckpt = run.join("checkpoints").join(name);
@@ -699,6 +767,40 @@ fn a_full_disk_stops_training_with_a_clear_error_and_earlier_checkpoints_intact(
         .filter(|p| p.file_name().unwrap().to_string_lossy().contains(".tmp"))
         .collect();
     assert!(stray.is_empty(), "{stray:?}");
+    // A run whose last state does not fit still writes its trained network:
+    // `final` comes before the state, which holds the replay.
+    std::fs::write(
+        &config,
+        "episodes = 20\nseed = 9\ncheckpoint_every = 1000\nreplay_capacity = 50000\n",
+    )
+    .unwrap();
+    let run = disk.0.join("run2");
+    let err = crate::sweep_fails(
+        &[
+            "train",
+            "--transport",
+            "thread",
+            "--actors",
+            "1",
+            "--config",
+            path_str(&config),
+            "--run-dir",
+            path_str(&run),
+        ],
+        74,
+    );
+    assert!(
+        err.contains("episodes was not saved") && err.contains("No space left on device"),
+        "{err}"
+    );
+    let table = crate::sweep_ok(&[
+        "eval",
+        "--agent",
+        &format!("dqn:{}", run.join("checkpoints/final").display()),
+        "--rooms",
+        "generated:2@1",
+    ]);
+    assert!(table.contains("coverage"), "{table}");
 }
 
 fn walk(dir: &Path) -> Vec<PathBuf> {

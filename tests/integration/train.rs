@@ -587,3 +587,58 @@ fn a_dry_run_checks_the_flags_and_writes_nothing() {
     assert!(err.contains("episodes must be at least 1"), "{err}");
     assert!(!run.exists());
 }
+
+#[test]
+fn a_run_killed_while_it_started_starts_afresh() {
+    let dir = tempfile::tempdir().unwrap();
+    let train = |run: &Path, extra: &[&str]| {
+        let mut args = vec!["train", "--preset", "paper", "--deterministic"];
+        args.extend([
+            "--episodes",
+            "12",
+            "--seed",
+            "5",
+            "--run-dir",
+            path_str(run),
+        ]);
+        args.extend(extra);
+        crate::sweep(&args)
+    };
+    let whole = dir.path().join("whole");
+    assert!(train(&whole, &[]).status.success());
+    // What a kill before the first saved state leaves: the configuration,
+    // the metrics, the untrained network's checkpoints, a temporary file.
+    let run = dir.path().join("run");
+    assert!(train(&run, &["--stop-after", "0"]).status.success());
+    std::fs::remove_file(run.join("checkpoints/resume.state")).unwrap();
+    std::fs::write(run.join(".config.toml.tmp4242"), "half").unwrap();
+    let err = crate::sweep_fails(&["train", "--resume", "--run-dir", path_str(&run)], 74);
+    assert!(
+        err.contains(
+            "no saved state to resume from: the run stopped before it saved its first one, and \
+             nothing was trained; start it again without --resume"
+        ),
+        "{err}"
+    );
+    let again = train(&run, &[]);
+    let err = String::from_utf8_lossy(&again.stderr);
+    assert!(again.status.success(), "{err}");
+    assert!(err.contains("starting it afresh"), "{err}");
+    assert!(!run.join(".config.toml.tmp4242").exists());
+    let weights = |r: &Path| std::fs::read(r.join("checkpoints/final/weights.sweepnet")).unwrap();
+    assert_eq!(
+        weights(&run),
+        weights(&whole),
+        "the same run as one never stopped"
+    );
+    // One that trained is not started afresh, state or no state.
+    std::fs::remove_file(run.join("checkpoints/resume.state")).unwrap();
+    let err = String::from_utf8_lossy(&train(&run, &[]).stderr).into_owned();
+    assert!(err.contains("already holds a run"), "{err}");
+    // A state there that cannot be read is not called missing.
+    std::fs::create_dir(run.join("checkpoints/resume.state")).unwrap();
+    let out = crate::sweep(&["train", "--resume", "--run-dir", path_str(&run)]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("resume.state: cannot read: "), "{err}");
+    assert!(!out.status.success());
+}

@@ -99,6 +99,24 @@ fn remove_stale_temporaries(checkpoints: &Path) {
     }
 }
 
+/// Whether the run in `dir` stopped (was killed) before it saved its first
+/// state: no resume state, and no checkpoint but those written before it
+/// (`initial`, `best`). Nothing was trained, so it may start afresh.
+fn never_saved(dir: &Path) -> bool {
+    let checkpoints = dir.join("checkpoints");
+    if checkpoints.join(RESUME_FILE).exists() {
+        return false;
+    }
+    match std::fs::read_dir(&checkpoints) {
+        Ok(entries) => entries.flatten().all(|e| {
+            let name = e.file_name();
+            let name = name.to_string_lossy();
+            name == "initial" || name == "best" || crate::atomic::is_temporary(&name)
+        }),
+        Err(e) => e.kind() == std::io::ErrorKind::NotFound,
+    }
+}
+
 /// Locks `dir` for this process's run, until the file is dropped: two
 /// learners in one directory would truncate each other's metrics and
 /// overwrite each other's states and checkpoints.
@@ -196,6 +214,9 @@ struct Run {
     /// a stand-in while the thread runs, and ahead of what was taken in
     /// once it is back.
     rollout_away: Option<(Vec<u8>, Vec<u64>)>,
+    /// Episodes in the last state saved (or resumed from): what a resume
+    /// would go on from if the next save failed.
+    saved_episodes: Option<u64>,
 }
 
 impl Run {
@@ -252,6 +273,7 @@ impl Run {
             window: Window::default(),
             best: None,
             rollout_away: None,
+            saved_episodes: None,
             config,
             dir,
         })
@@ -272,8 +294,20 @@ impl Run {
             }
             .into()
         };
-        let bytes = std::fs::read(&path)
-            .with_context(|| format!("{}: no saved state to resume from", path.display()))?;
+        let bytes = std::fs::read(&path).map_err(|e| {
+            let what = if e.kind() != std::io::ErrorKind::NotFound {
+                format!("{}: cannot read", path.display())
+            } else if never_saved(&dir) {
+                format!(
+                    "{}: no saved state to resume from: the run stopped before it saved its \
+                     first one, and nothing was trained; start it again without --resume",
+                    path.display()
+                )
+            } else {
+                format!("{}: no saved state to resume from", path.display())
+            };
+            anyhow::Error::from(e).context(what)
+        })?;
         let s = RunState::decode(&bytes, config.dqn, &path.display().to_string())?;
         let rollout = VecRollout::restore(
             Self::rollout_config(&config),
@@ -452,6 +486,7 @@ impl Run {
             window: s.window,
             best,
             rollout_away: None,
+            saved_episodes: Some(s.counters.episodes),
             config,
             dir,
         })
@@ -499,11 +534,24 @@ impl Run {
         };
         let path = self.dir.join("checkpoints").join(RESUME_FILE);
         // The write's own error names the file (and is an I/O error, for
-        // the exit status).
-        state.save(&path).map_err(|e| match e {
-            state::SaveError::Io(e) => anyhow::Error::from(e),
-            state::SaveError::Dqn(e) => e.into(),
-        })
+        // the exit status); the context says what the failure costs.
+        let episodes = self.counters.episodes;
+        let saved = self.saved_episodes;
+        state
+            .save(&path)
+            .map_err(|e| match e {
+                state::SaveError::Io(e) => anyhow::Error::from(e),
+                state::SaveError::Dqn(e) => e.into(),
+            })
+            .with_context(|| match saved {
+                Some(n) => format!(
+                    "the state after {episodes} episodes was not saved: --resume would go on \
+                     from the last one saved, after {n} episodes"
+                ),
+                None => format!("the state after {episodes} episodes was not saved"),
+            })?;
+        self.saved_episodes = Some(episodes);
+        Ok(())
     }
 
     /// The run's identity for actors: stable across `--resume`.
@@ -919,17 +967,28 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     // Nor does a directory that holds no run get a lock file left in it.
     let _lock = if fresh.is_some() || dir.join(CONFIG_FILE).exists() {
         let lock = lock_run_dir(&dir)?;
+        remove_stale_temporaries(&dir);
         remove_stale_temporaries(&dir.join("checkpoints"));
         Some(lock)
     } else {
         None
     };
     if fresh.is_some() && dir.join(CONFIG_FILE).exists() {
-        return Err(ConfigError::Value(format!(
-            "{} already holds a run: continue it with --resume, or choose another --run-dir",
+        if !never_saved(&dir) {
+            return Err(ConfigError::Value(format!(
+                "{} already holds a run: continue it with --resume, or choose another --run-dir",
+                dir.display()
+            ))
+            .into());
+        }
+        // Killed while it started: there is nothing to continue, and
+        // refusing both commands would leave the directory to be removed
+        // by hand.
+        eprintln!(
+            "{}: its run stopped before it saved its first state (nothing was trained); \
+             starting it afresh",
             dir.display()
-        ))
-        .into());
+        );
     }
     // Before the run is made: a busy port leaves no half-made run (a resumed
     // run's transport is in its files, so it binds later).
@@ -993,6 +1052,11 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
             return Err(e);
         }
     };
+    if !stopped {
+        // Before the state, which is much larger (the replay): a disk too
+        // full for the state still gets the trained network.
+        run.checkpoint_validated("final")?;
+    }
     run.save_state()?;
     if stopped && args.caller_resumes {
         eprintln!("stopped after {} episodes", run.counters.episodes);
@@ -1003,7 +1067,6 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
             resume_hint(args, &run.dir)
         );
     } else {
-        run.checkpoint_validated("final")?;
         eprintln!(
             "trained {} ({} updates); checkpoints in {}",
             crate::report::counted(run.counters.episodes as usize, "episode"),

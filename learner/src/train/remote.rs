@@ -166,7 +166,7 @@ pub(super) fn with_actor_processes(
     let mut last_accounting = Instant::now();
     let mut last_progress = Instant::now();
     let mut stopped = false;
-    let outcome: anyhow::Result<()> = (|| {
+    let mut outcome: anyhow::Result<()> = (|| {
         while run.counters.episodes < run.config.episodes {
             if stop_wanted(run, stop, stop_after) {
                 stopped = true;
@@ -208,6 +208,13 @@ pub(super) fn with_actor_processes(
         }
         Ok(())
     })();
+    // Saved before the actors are waited for: one that hangs would hold the
+    // save back for seconds, and a second signal meanwhile quits without
+    // one. (The caller saves it again, with what the stop adds to the
+    // metrics.)
+    if stopped && outcome.is_ok() {
+        outcome = run.save_state();
+    }
     // Tell the actors (they stop at once), then count what is still coming.
     // A run that failed (a full disk) is not over: it can be resumed.
     hub.ending();
@@ -228,7 +235,9 @@ pub(super) fn with_actor_processes(
         let _ = quit_tx.send(true);
     }
     hub.set_progress(progress(run));
-    let deadline = Instant::now() + DRAIN;
+    let waiting = Instant::now();
+    let deadline = waiting + DRAIN;
+    let mut said = false;
     loop {
         // Our own actors are done when their processes are (one killed
         // mid-run never said goodbye); actors from elsewhere when they
@@ -241,6 +250,12 @@ pub(super) fn with_actor_processes(
         };
         if done || Instant::now() >= deadline {
             break;
+        }
+        if stopped && outcome.is_ok() && !said && waiting.elapsed() > Duration::from_secs(2) {
+            said = true;
+            eprintln!(
+                "waiting for the actors to stop (the state is saved: a second signal quits now)"
+            );
         }
         let next = rt.block_on(async {
             tokio::time::timeout(Duration::from_millis(50), ingress.recv()).await
