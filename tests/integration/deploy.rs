@@ -73,6 +73,11 @@ impl Image {
 
 #[test]
 fn the_learner_entrypoint_starts_resumes_sets_aside_or_serves() {
+    // The image has util-linux's flock, which the entrypoint's lock check needs.
+    if let Err(e) = Command::new("flock").arg("--version").output() {
+        crate::skip_unless_required("no flock(1) here", &e.to_string());
+        return;
+    }
     let image = Image::new();
     let run = image.run_dir();
     let state = run.join("checkpoints/resume.state");

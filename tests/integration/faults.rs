@@ -392,6 +392,16 @@ fn a_stop_held_up_by_a_frozen_actor_has_saved_its_state_already() {
     });
     let actors = children(learner.id());
     assert_eq!(actors.len(), 1, "{actors:?}");
+    // Killed however the test ends: a stopped process outlives its learner.
+    struct Frozen(u32);
+    impl Drop for Frozen {
+        fn drop(&mut self) {
+            let _ = Command::new("kill")
+                .args(["-9", &self.0.to_string()])
+                .status();
+        }
+    }
+    let frozen = Frozen(actors[0]);
     crate::signal(actors[0], "-STOP");
     crate::signal(learner.id(), "-INT");
     let waiting = loop {
@@ -408,7 +418,7 @@ fn a_stop_held_up_by_a_frozen_actor_has_saved_its_state_already() {
     crate::signal(learner.id(), "-INT");
     let status = wait(&mut learner, Duration::from_secs(10));
     assert_eq!(status.code(), Some(130));
-    kill9(actors[0]);
+    drop(frozen);
     let out = crate::sweep(&[
         "train",
         "--resume",
@@ -791,6 +801,11 @@ fn a_full_disk_stops_training_with_a_clear_error_and_earlier_checkpoints_intact(
     );
     assert!(
         err.contains("episodes was not saved") && err.contains("No space left on device"),
+        "{err}"
+    );
+    assert!(
+        err.contains("the trained network is written to ")
+            && err.contains("run2/checkpoints/final; the run's state is not:"),
         "{err}"
     );
     let table = crate::sweep_ok(&[

@@ -19,6 +19,24 @@ use std::time::{Duration, Instant};
 /// its test (and is killed) rather than holding CI until its own limit.
 pub const PROCESS_LIMIT: Duration = Duration::from_secs(300);
 
+/// Every file under `dir` with its bytes: to show that a command left a
+/// directory as it was.
+pub fn walk_bytes(dir: &Path) -> std::collections::BTreeMap<std::path::PathBuf, Vec<u8>> {
+    let mut out = std::collections::BTreeMap::new();
+    let mut todo = vec![dir.to_path_buf()];
+    while let Some(d) = todo.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                todo.push(p);
+            } else {
+                out.insert(p.clone(), std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    out
+}
+
 /// Runs `sweep` with `args` and returns its output.
 pub fn sweep(args: &[&str]) -> Output {
     let child = Command::new(env!("CARGO_BIN_EXE_sweep-under-test"))

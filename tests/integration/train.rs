@@ -631,10 +631,33 @@ fn a_run_killed_while_it_started_starts_afresh() {
         weights(&whole),
         "the same run as one never stopped"
     );
-    // One that trained is not started afresh, state or no state.
+    // One that trained is not started afresh, state or no state, nor with
+    // its checkpoints pruned to what an untrained run has.
     std::fs::remove_file(run.join("checkpoints/resume.state")).unwrap();
-    let err = String::from_utf8_lossy(&train(&run, &[]).stderr).into_owned();
-    assert!(err.contains("already holds a run"), "{err}");
+    let refused = |run: &Path| {
+        let before = crate::walk_bytes(run);
+        let out = train(run, &[]);
+        let err = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert_eq!(out.status.code(), Some(64), "{err}");
+        assert!(
+            err.contains("already holds a run, which has no saved state to resume from"),
+            "{err}"
+        );
+        assert_eq!(crate::walk_bytes(run), before, "the run was touched");
+    };
+    refused(&run);
+    for entry in std::fs::read_dir(run.join("checkpoints"))
+        .unwrap()
+        .flatten()
+    {
+        if !["initial", "best"].contains(&entry.file_name().to_str().unwrap()) {
+            std::fs::remove_dir_all(entry.path()).unwrap();
+        }
+    }
+    // The metrics hold its episodes, whatever `best` came from.
+    refused(&run);
+    std::fs::remove_dir_all(run.join("checkpoints/best")).unwrap();
+    refused(&run);
     // A state there that cannot be read is not called missing.
     std::fs::create_dir(run.join("checkpoints/resume.state")).unwrap();
     let out = crate::sweep(&["train", "--resume", "--run-dir", path_str(&run)]);

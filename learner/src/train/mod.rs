@@ -100,20 +100,60 @@ fn remove_stale_temporaries(checkpoints: &Path) {
 }
 
 /// Whether the run in `dir` stopped (was killed) before it saved its first
-/// state: no resume state, and no checkpoint but those written before it
-/// (`initial`, `best`). Nothing was trained, so it may start afresh.
+/// state, as its start leaves it: no resume state, no checkpoint but the
+/// untrained network's (`initial`, and `best` from it), and no episode in
+/// its metrics. Nothing was trained, so it may start afresh; anything else
+/// there (a state deleted by hand, pruned checkpoints) is a run's.
 fn never_saved(dir: &Path) -> bool {
+    use std::io::BufRead;
     let checkpoints = dir.join("checkpoints");
     if checkpoints.join(RESUME_FILE).exists() {
         return false;
     }
-    match std::fs::read_dir(&checkpoints) {
-        Ok(entries) => entries.flatten().all(|e| {
-            let name = e.file_name();
-            let name = name.to_string_lossy();
-            name == "initial" || name == "best" || crate::atomic::is_temporary(&name)
-        }),
+    let Ok(entries) = std::fs::read_dir(&checkpoints) else {
+        return false;
+    };
+    let untrained = |name: &str| {
+        let note = std::fs::read(checkpoints.join(name).join("checkpoint.json"));
+        note.ok()
+            .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+            .is_some_and(|n| n["episode"] == 0 && (name == "initial" || n["from"] == "initial"))
+    };
+    let only_untrained = entries.flatten().all(|e| {
+        let name = e.file_name();
+        let name = name.to_string_lossy();
+        crate::atomic::is_temporary(&name)
+            || ((name == "initial" || name == "best") && untrained(&name))
+    });
+    if !only_untrained {
+        return false;
+    }
+    match std::fs::File::open(dir.join(METRICS_FILE)) {
+        Ok(f) => std::io::BufReader::new(f)
+            .split(b'\n')
+            .all(|line| line.is_ok_and(|l| !line_is_kind(&l, "episode"))),
         Err(e) => e.kind() == std::io::ErrorKind::NotFound,
+    }
+}
+
+/// Temporary files of a `config.toml` written in `dir` by a process that
+/// died mid-write: only the run's own (the directory may be the user's).
+fn remove_stale_config_temporaries(dir: &Path) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let name = e.file_name();
+        let ours = name.to_str().is_some_and(|n| {
+            n.strip_prefix(".config.toml.tmp")
+                .is_some_and(|pid| !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()))
+        });
+        if ours && e.path().is_file() {
+            match std::fs::remove_file(e.path()) {
+                Ok(()) => tracing::info!(path = %e.path().display(), "removed a half-written file"),
+                Err(why) => tracing::warn!(path = %e.path().display(), %why, "cannot remove"),
+            }
+        }
     }
 }
 
@@ -544,6 +584,10 @@ impl Run {
                 state::SaveError::Dqn(e) => e.into(),
             })
             .with_context(|| match saved {
+                Some(n) if n == episodes => format!(
+                    "the state after {episodes} episodes was saved, but not again with the \
+                     metrics written since"
+                ),
                 Some(n) => format!(
                     "the state after {episodes} episodes was not saved: --resume would go on \
                      from the last one saved, after {n} episodes"
@@ -967,7 +1011,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     // Nor does a directory that holds no run get a lock file left in it.
     let _lock = if fresh.is_some() || dir.join(CONFIG_FILE).exists() {
         let lock = lock_run_dir(&dir)?;
-        remove_stale_temporaries(&dir);
+        remove_stale_config_temporaries(&dir);
         remove_stale_temporaries(&dir.join("checkpoints"));
         Some(lock)
     } else {
@@ -975,20 +1019,38 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     };
     if fresh.is_some() && dir.join(CONFIG_FILE).exists() {
         if !never_saved(&dir) {
-            return Err(ConfigError::Value(format!(
-                "{} already holds a run: continue it with --resume, or choose another --run-dir",
-                dir.display()
-            ))
+            let with_state = dir.join("checkpoints").join(RESUME_FILE).exists();
+            return Err(ConfigError::Value(if with_state {
+                format!(
+                    "{} already holds a run: continue it with --resume, or choose another \
+                     --run-dir",
+                    dir.display()
+                )
+            } else {
+                format!(
+                    "{} already holds a run, which has no saved state to resume from: choose \
+                     another --run-dir, or move that one aside",
+                    dir.display()
+                )
+            })
             .into());
         }
         // Killed while it started: there is nothing to continue, and
         // refusing both commands would leave the directory to be removed
-        // by hand.
+        // by hand. Its untrained checkpoints go, so that none passes for
+        // the new run's (a `best` where the new run validates nothing).
         eprintln!(
             "{}: its run stopped before it saved its first state (nothing was trained); \
              starting it afresh",
             dir.display()
         );
+        for name in ["initial", "best"] {
+            let old = dir.join("checkpoints").join(name);
+            if old.exists() {
+                std::fs::remove_dir_all(&old)
+                    .with_context(|| format!("{}: cannot remove", old.display()))?;
+            }
+        }
     }
     // Before the run is made: a busy port leaves no half-made run (a resumed
     // run's transport is in its files, so it binds later).
@@ -1038,7 +1100,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
             // may have left it mid-way, and its last sound state stands.
             if e.downcast_ref::<ActorsFailed>().is_some() {
                 match run.save_state() {
-                    Err(why) => tracing::warn!(%why, "the state at the failure was not saved"),
+                    Err(why) => tracing::warn!("the state at the failure was not saved: {why:#}"),
                     // Said as every other stop says it (a campaign says its own).
                     Ok(()) if !args.caller_resumes => eprintln!(
                         "the state after {} episodes is saved; once the actors can run, \
@@ -1052,12 +1114,23 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
             return Err(e);
         }
     };
+    let saved = run.save_state();
     if !stopped {
-        // Before the state, which is much larger (the replay): a disk too
-        // full for the state still gets the trained network.
-        run.checkpoint_validated("final")?;
+        // Also when the state could not be saved: it holds the replay, and a
+        // disk too full for it may still take the trained network.
+        let last = run.checkpoint_validated("final");
+        if let (Err(e), Ok(())) = (&saved, &last) {
+            tracing::debug!("the last state failed: {e:#}");
+            eprintln!(
+                "the trained network is written to {}; the run's state is not:",
+                run.dir.join("checkpoints/final").display()
+            );
+        }
+        saved?;
+        last?;
+    } else {
+        saved?;
     }
-    run.save_state()?;
     if stopped && args.caller_resumes {
         eprintln!("stopped after {} episodes", run.counters.episodes);
     } else if stopped {

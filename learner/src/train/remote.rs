@@ -8,7 +8,7 @@ use crate::serve::hub::{DropReason, Hub, Ingress, Progress, Published, RunInfo, 
 use crate::supervise::{ActorCommand, Supervisor};
 use anyhow::Context;
 use shared::model::encode;
-use std::sync::atomic::AtomicBool;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 /// Where the learner listens and how many actors it starts.
@@ -52,6 +52,10 @@ const GRPC_BATCH: u32 = 256;
 
 /// How long actors get to finish after the run is over.
 const DRAIN: Duration = Duration::from_secs(10);
+
+/// Actors not stopped this long after a stop are waited for with the
+/// state saved.
+const SLOW_TO_STOP: Duration = Duration::from_secs(1);
 
 /// What the learner publishes now; the weights are encoded again only when
 /// their version moved on (ε changes every episode, the weights less often).
@@ -208,13 +212,6 @@ pub(super) fn with_actor_processes(
         }
         Ok(())
     })();
-    // Saved before the actors are waited for: one that hangs would hold the
-    // save back for seconds, and a second signal meanwhile quits without
-    // one. (The caller saves it again, with what the stop adds to the
-    // metrics.)
-    if stopped && outcome.is_ok() {
-        outcome = run.save_state();
-    }
     // Tell the actors (they stop at once), then count what is still coming.
     // A run that failed (a full disk) is not over: it can be resumed.
     hub.ending();
@@ -237,7 +234,7 @@ pub(super) fn with_actor_processes(
     hub.set_progress(progress(run));
     let waiting = Instant::now();
     let deadline = waiting + DRAIN;
-    let mut said = false;
+    let mut saved_early = false;
     loop {
         // Our own actors are done when their processes are (one killed
         // mid-run never said goodbye); actors from elsewhere when they
@@ -251,11 +248,22 @@ pub(super) fn with_actor_processes(
         if done || Instant::now() >= deadline {
             break;
         }
-        if stopped && outcome.is_ok() && !said && waiting.elapsed() > Duration::from_secs(2) {
-            said = true;
-            eprintln!(
-                "waiting for the actors to stop (the state is saved: a second signal quits now)"
-            );
+        // Actors slow to stop (one that hangs is killed only after the
+        // drain and a grace) would hold the save back, and a second signal
+        // meanwhile quits without one: saved now, once the second within
+        // which a repeated signal counts as the same one is over. (The
+        // caller saves it again, with what the stop adds to the metrics.)
+        if stopped && outcome.is_ok() && !saved_early && waiting.elapsed() >= SLOW_TO_STOP {
+            saved_early = true;
+            outcome = run.save_state();
+            if outcome.is_ok() {
+                let quits = if stop.load(Ordering::SeqCst) {
+                    ": a second signal quits now"
+                } else {
+                    ""
+                };
+                eprintln!("waiting for the actors to stop (the state is saved{quits})");
+            }
         }
         let next = rt.block_on(async {
             tokio::time::timeout(Duration::from_millis(50), ingress.recv()).await
