@@ -816,6 +816,27 @@ fn a_full_disk_stops_training_with_a_clear_error_and_earlier_checkpoints_intact(
         "generated:2@1",
     ]);
     assert!(table.contains("coverage"), "{table}");
+    // A checkpoint that does not fit mid-run: the error says what a resume
+    // goes back to, as for a state.
+    let small = Tmpfs::mount(dir.path().join("small"), "400k").unwrap();
+    std::fs::write(&config, "episodes = 300\nseed = 9\n").unwrap();
+    let run = small.0.join("run");
+    let err = crate::sweep_fails(
+        &[
+            "train",
+            "--deterministic",
+            "--config",
+            path_str(&config),
+            "--run-dir",
+            path_str(&run),
+        ],
+        74,
+    );
+    assert!(
+        err.contains("--resume would go on from the last") && err.contains("after 0 episodes"),
+        "{err}"
+    );
+    assert!(err.contains("No space left on device"), "{err}");
 }
 
 fn walk(dir: &Path) -> Vec<PathBuf> {

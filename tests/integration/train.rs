@@ -645,7 +645,12 @@ fn a_run_killed_while_it_started_starts_afresh() {
         );
         assert_eq!(crate::walk_bytes(run), before, "the run was touched");
     };
+    // Refused, it leaves even temporary files as they were.
+    std::fs::write(run.join(".config.toml.tmp77"), "half").unwrap();
+    std::fs::create_dir(run.join("checkpoints/.final.new77")).unwrap();
     refused(&run);
+    std::fs::remove_file(run.join(".config.toml.tmp77")).unwrap();
+    std::fs::remove_dir(run.join("checkpoints/.final.new77")).unwrap();
     for entry in std::fs::read_dir(run.join("checkpoints"))
         .unwrap()
         .flatten()
@@ -657,6 +662,17 @@ fn a_run_killed_while_it_started_starts_afresh() {
     // The metrics hold its episodes, whatever `best` came from.
     refused(&run);
     std::fs::remove_dir_all(run.join("checkpoints/best")).unwrap();
+    refused(&run);
+    // Nor with its episodes taken out of the metrics: its training windows
+    // and later validations are still there.
+    let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let kept: String = metrics
+        .lines()
+        .filter(|l| !l.contains("\"kind\":\"episode\""))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    assert!(kept.contains("\"kind\":\"train\""), "{kept}");
+    std::fs::write(run.join("metrics.jsonl"), kept).unwrap();
     refused(&run);
     // A state there that cannot be read is not called missing.
     std::fs::create_dir(run.join("checkpoints/resume.state")).unwrap();

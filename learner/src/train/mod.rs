@@ -99,13 +99,22 @@ fn remove_stale_temporaries(checkpoints: &Path) {
     }
 }
 
+/// What a failed save of the run's state costs (the context of its error).
+#[derive(Debug)]
+struct StateNotSaved(String);
+
+impl std::fmt::Display for StateNotSaved {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
 /// Whether the run in `dir` stopped (was killed) before it saved its first
 /// state, as its start leaves it: no resume state, no checkpoint but the
 /// untrained network's (`initial`, and `best` from it), and no episode in
 /// its metrics. Nothing was trained, so it may start afresh; anything else
 /// there (a state deleted by hand, pruned checkpoints) is a run's.
 fn never_saved(dir: &Path) -> bool {
-    use std::io::BufRead;
     let checkpoints = dir.join("checkpoints");
     if checkpoints.join(RESUME_FILE).exists() {
         return false;
@@ -128,11 +137,23 @@ fn never_saved(dir: &Path) -> bool {
     if !only_untrained {
         return false;
     }
-    match std::fs::File::open(dir.join(METRICS_FILE)) {
-        Ok(f) => std::io::BufReader::new(f)
-            .split(b'\n')
-            .all(|line| line.is_ok_and(|l| !line_is_kind(&l, "episode"))),
-        Err(e) => e.kind() == std::io::ErrorKind::NotFound,
+    // What a start writes there before its first state: the untrained
+    // network's validation line (a kill may cut it short). Anything more is
+    // a run's; and a run's metrics are not read whole.
+    let metrics = match shared::bounded_read::read(&dir.join(METRICS_FILE), 64 << 10) {
+        Ok(m) => m,
+        Err(e) => return e.kind() == std::io::ErrorKind::NotFound,
+    };
+    let initial = |line: &[u8]| {
+        serde_json::from_slice::<serde_json::Value>(line)
+            .is_ok_and(|v| v["kind"] == "validation" && v["checkpoint"] == "initial")
+    };
+    match metrics.iter().rposition(|&b| b == b'\n') {
+        Some(end) => {
+            metrics[end + 1..].is_empty() && metrics[..end].split(|&b| b == b'\n').all(initial)
+        }
+        // Nothing, or the first line cut short.
+        None => true,
     }
 }
 
@@ -583,16 +604,18 @@ impl Run {
                 state::SaveError::Io(e) => anyhow::Error::from(e),
                 state::SaveError::Dqn(e) => e.into(),
             })
-            .with_context(|| match saved {
-                Some(n) if n == episodes => format!(
-                    "the state after {episodes} episodes was saved, but not again with the \
+            .with_context(|| {
+                StateNotSaved(match saved {
+                    Some(n) if n == episodes => format!(
+                        "the state after {episodes} episodes was saved, but not again with the \
                      metrics written since"
-                ),
-                Some(n) => format!(
-                    "the state after {episodes} episodes was not saved: --resume would go on \
+                    ),
+                    Some(n) => format!(
+                        "the state after {episodes} episodes was not saved: --resume would go on \
                      from the last one saved, after {n} episodes"
-                ),
-                None => format!("the state after {episodes} episodes was not saved"),
+                    ),
+                    None => format!("the state after {episodes} episodes was not saved"),
+                })
             })?;
         self.saved_episodes = Some(episodes);
         Ok(())
@@ -1010,10 +1033,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     let made_dir = !dir.exists();
     // Nor does a directory that holds no run get a lock file left in it.
     let _lock = if fresh.is_some() || dir.join(CONFIG_FILE).exists() {
-        let lock = lock_run_dir(&dir)?;
-        remove_stale_config_temporaries(&dir);
-        remove_stale_temporaries(&dir.join("checkpoints"));
-        Some(lock)
+        Some(lock_run_dir(&dir)?)
     } else {
         None
     };
@@ -1051,6 +1071,11 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
                     .with_context(|| format!("{}: cannot remove", old.display()))?;
             }
         }
+    }
+    // Only now that the run goes on (a refused one is left as it was).
+    if _lock.is_some() {
+        remove_stale_config_temporaries(&dir);
+        remove_stale_temporaries(&dir.join("checkpoints"));
     }
     // Before the run is made: a busy port leaves no half-made run (a resumed
     // run's transport is in its files, so it binds later).
@@ -1110,6 +1135,18 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
                     ),
                     Ok(()) => {}
                 }
+                return Err(e);
+            }
+            // A write that failed mid-run (a checkpoint, the metrics), or
+            // divergence: what a resume goes back to.
+            if e.downcast_ref::<StateNotSaved>().is_none()
+                && let Some(n) = run.saved_episodes
+            {
+                return Err(e.context(format!(
+                    "the run stopped after {} episodes: --resume would go on from the last \
+                     state saved, after {n} episodes",
+                    run.counters.episodes
+                )));
             }
             return Err(e);
         }
@@ -1119,12 +1156,17 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         // Also when the state could not be saved: it holds the replay, and a
         // disk too full for it may still take the trained network.
         let last = run.checkpoint_validated("final");
-        if let (Err(e), Ok(())) = (&saved, &last) {
-            tracing::debug!("the last state failed: {e:#}");
-            eprintln!(
+        let final_dir = run.dir.join("checkpoints/final");
+        match (&saved, &last) {
+            (Err(_), Ok(())) => eprintln!(
                 "the trained network is written to {}; the run's state is not:",
-                run.dir.join("checkpoints/final").display()
-            );
+                final_dir.display()
+            ),
+            (Err(_), Err(f)) => eprintln!(
+                "{} is not written either ({f:#}); the run's state:",
+                final_dir.display()
+            ),
+            _ => {}
         }
         saved?;
         last?;
