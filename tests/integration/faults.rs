@@ -724,25 +724,21 @@ fn a_full_disk_stops_training_with_a_clear_error_and_earlier_checkpoints_intact(
         }
     };
     let config = dir.path().join("train.toml");
-    std::fs::write(
-        &config,
-        "episodes = 40\nseed = 9\ncheckpoint_every = 10\nreplay_capacity = 50000\n",
-    )
-    .unwrap();
+    // Trains with `settings` in `run` (with actors as threads: `how`), and
+    // returns what it said as it failed.
+    let fails = |settings: &str, run: &Path, how: &[&str]| {
+        std::fs::write(&config, settings).unwrap();
+        let mut args = vec!["train"];
+        args.extend(how);
+        args.extend(["--config", path_str(&config), "--run-dir", path_str(run)]);
+        crate::sweep_fails(&args, 74)
+    };
+    let threads = ["--transport", "thread", "--actors", "1"];
     let run = disk.0.join("run");
-    let err = crate::sweep_fails(
-        &[
-            "train",
-            "--transport",
-            "thread",
-            "--actors",
-            "1",
-            "--config",
-            path_str(&config),
-            "--run-dir",
-            path_str(&run),
-        ],
-        74,
+    let err = fails(
+        "episodes = 40\nseed = 9\ncheckpoint_every = 10\nreplay_capacity = 50000\n",
+        &run,
+        &threads,
     );
     assert!(err.contains("No space left on device"), "{err}");
     assert!(
@@ -777,27 +773,13 @@ fn a_full_disk_stops_training_with_a_clear_error_and_earlier_checkpoints_intact(
         .filter(|p| p.file_name().unwrap().to_string_lossy().contains(".tmp"))
         .collect();
     assert!(stray.is_empty(), "{stray:?}");
-    // A run whose last state does not fit still writes its trained network:
-    // `final` comes before the state, which holds the replay.
-    std::fs::write(
-        &config,
-        "episodes = 20\nseed = 9\ncheckpoint_every = 1000\nreplay_capacity = 50000\n",
-    )
-    .unwrap();
+    // A run whose last state does not fit still writes its trained network
+    // (the state holds the replay; the network is small).
     let run = disk.0.join("run2");
-    let err = crate::sweep_fails(
-        &[
-            "train",
-            "--transport",
-            "thread",
-            "--actors",
-            "1",
-            "--config",
-            path_str(&config),
-            "--run-dir",
-            path_str(&run),
-        ],
-        74,
+    let err = fails(
+        "episodes = 20\nseed = 9\ncheckpoint_every = 1000\nreplay_capacity = 50000\n",
+        &run,
+        &threads,
     );
     assert!(
         err.contains("episodes was not saved") && err.contains("No space left on device"),
@@ -819,19 +801,8 @@ fn a_full_disk_stops_training_with_a_clear_error_and_earlier_checkpoints_intact(
     // A checkpoint that does not fit mid-run: the error says what a resume
     // goes back to, as for a state.
     let small = Tmpfs::mount(dir.path().join("small"), "400k").unwrap();
-    std::fs::write(&config, "episodes = 300\nseed = 9\n").unwrap();
     let run = small.0.join("run");
-    let err = crate::sweep_fails(
-        &[
-            "train",
-            "--deterministic",
-            "--config",
-            path_str(&config),
-            "--run-dir",
-            path_str(&run),
-        ],
-        74,
-    );
+    let err = fails("episodes = 300\nseed = 9\n", &run, &["--deterministic"]);
     assert!(
         err.contains("--resume would go on from the last") && err.contains("after 0 episodes"),
         "{err}"
