@@ -196,18 +196,35 @@ mod tests {
             "#....v.....#\n",
             "############\n",
         ));
-        let mut env = Env::new(&room, 600);
-        let mut agent = RoombaWall::default();
-        agent.begin(&Percept::new(&env), 1);
+        let run = |agent: &mut dyn Agent, seed: u64| {
+            let mut env = Env::new(&room, 600);
+            agent.begin(&Percept::new(&env), seed);
+            while !env.is_done() {
+                let a = agent.act(&Percept::new(&env));
+                env.step(a).unwrap();
+            }
+            env
+        };
+        let env = run(&mut RoombaWall::default(), 1);
         // Edge cells: the ones next to the outer wall.
-        while !env.is_done() {
-            let a = agent.act(&Percept::new(&env));
-            env.step(a).unwrap();
-        }
         let edge_visited = (1..11)
             .filter(|&c| env.belief(crate::Pos::new(1, c)).is_free())
             .count();
         assert!(edge_visited >= 8, "top edge visited {edge_visited}/10");
         assert!(env.coverage() > 0.9, "coverage {}", env.coverage());
+        // Better than random and the paper's roomba, on average over seeds.
+        let mean = |make: fn() -> Box<dyn Agent>| {
+            (1..=20)
+                .map(|seed| run(make().as_mut(), seed).coverage())
+                .sum::<f64>()
+                / 20.0
+        };
+        let wall = mean(|| Box::new(RoombaWall::default()));
+        let random = mean(|| Box::new(super::super::RandomAgent::default()));
+        let roomba = mean(|| Box::new(super::super::Roomba::default()));
+        assert!(
+            wall > random + 0.05 && wall > roomba + 0.05,
+            "{wall} {random} {roomba}"
+        );
     }
 }
