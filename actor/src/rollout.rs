@@ -423,6 +423,41 @@ mod tests {
     }
 
     #[test]
+    fn rewards_take_the_step_penalty_and_the_bonus_for_the_hints_action() {
+        let net = Network::from(PaperMlp::init_for(
+            &"egocentric+hint=nearest".parse().unwrap(),
+            3,
+        ));
+        let mut r = VecRollout::new(RolloutConfig {
+            layout: "egocentric+hint=nearest".parse().unwrap(),
+            step_penalty: 0.1,
+            hint_bonus: 2.0,
+            ..config(4)
+        });
+        let (mut ts, mut done) = (Vec::new(), Vec::new());
+        for _ in 0..120 {
+            r.step(&net, 0, 0.5, &mut ts, &mut done);
+        }
+        let (mut paid, mut unpaid) = (0, 0);
+        for t in &ts {
+            let hinted = t.extra[1] == t.action as i8;
+            if hinted {
+                paid += 1;
+            } else {
+                unpaid += 1;
+            }
+            // What the simulator gave: +1 a new cell, -1 a bump, 0 else.
+            let base = t.reward + 0.1 - if hinted { 2.0 } else { 0.0 };
+            assert!(
+                [-1.0f32, 0.0, 1.0].iter().any(|v| (base - v).abs() < 1e-5),
+                "reward {} (hinted: {hinted})",
+                t.reward
+            );
+        }
+        assert!(paid > 0 && unpaid > 0, "{paid} paid, {unpaid} not");
+    }
+
+    #[test]
     fn actor_priorities_are_the_td_errors_of_its_network() {
         let net = Network::from(PaperMlp::init(3));
         let layout: ObsLayout = "egocentric+mask".parse().unwrap();
