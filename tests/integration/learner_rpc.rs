@@ -75,6 +75,21 @@ fn learner(dir: &std::path::Path) -> (crate::Reaped, std::net::SocketAddr) {
     )
 }
 
+/// The learner's books, as `sweep status` reads them.
+async fn books(
+    client: &mut v1::learner_client::LearnerClient<tonic::transport::Channel>,
+) -> v1::StatsResponse {
+    client
+        .stats(v1::StatsRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+}
+
+fn account(stats: &v1::StatsResponse, id: u32) -> Option<&v1::ActorStats> {
+    stats.actors.iter().find(|a| a.actor_id == id)
+}
+
 fn runtime() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -150,24 +165,11 @@ fn malformed_duplicate_and_stranger_batches_are_counted_and_train_nothing() {
         // The learner's books say why, per actor, and it still serves.
         let start = Instant::now();
         let account = loop {
-            let stats = client
-                .stats(v1::StatsRequest {})
-                .await
-                .unwrap()
-                .into_inner();
-            let a = stats
-                .actors
-                .iter()
-                .find(|a| a.actor_id == id)
-                .unwrap()
-                .clone();
+            let stats = books(&mut client).await;
+            let a = account(&stats, id).unwrap().clone();
             if a.inserted == 3 * n || start.elapsed() > Duration::from_secs(20) {
-                let stranger = stats
-                    .actors
-                    .iter()
-                    // Every id nobody registered is counted on account 0.
-                    .find(|a| a.actor_id == 0)
-                    .cloned();
+                // Every id nobody registered is counted on account 0.
+                let stranger = account(&stats, 0).cloned();
                 break (a, stranger);
             }
             tokio::time::sleep(Duration::from_millis(50)).await;
@@ -396,16 +398,8 @@ fn registrations_the_run_cannot_take_and_oversized_batches_are_refused_by_name()
         // RESOURCE_EXHAUSTED), as the Policy service's test finds too.
         assert_eq!(e.code(), Code::OutOfRange, "{e:?}");
         assert!(e.message().contains("the limit is: 8388608 bytes"), "{e:?}");
-        let stats = client
-            .stats(v1::StatsRequest {})
-            .await
-            .unwrap()
-            .into_inner();
-        let a = stats
-            .actors
-            .iter()
-            .find(|a| a.actor_id == r.actor_id)
-            .unwrap();
+        let stats = books(&mut client).await;
+        let a = account(&stats, r.actor_id).unwrap();
         assert_eq!(
             a.dropped.get("malformed"),
             Some(&u64::from(most + 1)),

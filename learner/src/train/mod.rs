@@ -79,11 +79,24 @@ pub struct Finished {
 /// resume state's can be as large as the replay): with the run locked, no
 /// other process is writing them.
 fn remove_stale_temporaries(checkpoints: &Path) {
-    let Ok(entries) = std::fs::read_dir(checkpoints) else {
+    remove_stale(checkpoints, crate::atomic::is_temporary);
+}
+
+/// Temporary files of a `config.toml` written in `dir` by a process that
+/// died mid-write: only the run's own (the directory may be the user's).
+fn remove_stale_config_temporaries(dir: &Path) {
+    remove_stale(dir, |name| {
+        name.starts_with(".config.toml.tmp") && crate::atomic::is_temporary(name)
+    });
+}
+
+/// Removes the entries of `dir` whose names `stale` picks.
+fn remove_stale(dir: &Path, stale: impl Fn(&str) -> bool) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
         return;
     };
     for e in entries.flatten() {
-        if !crate::atomic::is_temporary(&e.file_name().to_string_lossy()) {
+        if !stale(&e.file_name().to_string_lossy()) {
             continue;
         }
         let path = e.path();
@@ -100,14 +113,9 @@ fn remove_stale_temporaries(checkpoints: &Path) {
 }
 
 /// What a failed save of the run's state costs (the context of its error).
-#[derive(Debug)]
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
 struct StateNotSaved(String);
-
-impl std::fmt::Display for StateNotSaved {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
-    }
-}
 
 /// Whether the run in `dir` stopped (was killed) before it saved its first
 /// state, as its start leaves it: no resume state, no checkpoint but the
@@ -154,27 +162,6 @@ fn never_saved(dir: &Path) -> bool {
         }
         // Nothing, or the first line cut short.
         None => true,
-    }
-}
-
-/// Temporary files of a `config.toml` written in `dir` by a process that
-/// died mid-write: only the run's own (the directory may be the user's).
-fn remove_stale_config_temporaries(dir: &Path) {
-    let Ok(entries) = std::fs::read_dir(dir) else {
-        return;
-    };
-    for e in entries.flatten() {
-        let name = e.file_name();
-        let ours = name.to_str().is_some_and(|n| {
-            n.strip_prefix(".config.toml.tmp")
-                .is_some_and(|pid| !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()))
-        });
-        if ours && e.path().is_file() {
-            match std::fs::remove_file(e.path()) {
-                Ok(()) => tracing::info!(path = %e.path().display(), "removed a half-written file"),
-                Err(why) => tracing::warn!(path = %e.path().display(), %why, "cannot remove"),
-            }
-        }
     }
 }
 
