@@ -16,7 +16,7 @@ use shared::tracker::{Outcome, Tracker};
 use shared::{Status as Episode, View};
 use std::sync::Arc;
 use std::time::Duration;
-use tokio::sync::{mpsc, watch};
+use tokio::sync::{OwnedSemaphorePermit, mpsc, watch};
 use tokio::time::Instant;
 use tonic::metadata::MetadataMap;
 use tonic::{Status, Streaming};
@@ -110,8 +110,15 @@ fn heading(h: v1::Heading) -> Heading {
 
 impl Session {
     /// Runs the session to its end; what goes wrong goes to the client as a
-    /// status, and a client that has gone just ends it.
-    pub async fn run(mut self, mut requests: Streaming<v1::DriveRequest>, tx: Tx) {
+    /// status, and a client that has gone just ends it. The session's place
+    /// (`permit`) is given back before the last message goes out, so that a
+    /// client told the session is over can open the next one at once.
+    pub async fn run(
+        mut self,
+        mut requests: Streaming<v1::DriveRequest>,
+        tx: Tx,
+        permit: OwnedSemaphorePermit,
+    ) {
         let last = match self.drive(&mut requests, &tx).await {
             Ok(Some(end)) => Ok(v1::DriveResponse {
                 kind: Some(Out::End(end)),
@@ -119,6 +126,7 @@ impl Session {
             Ok(None) => return,
             Err(status) => Err(status),
         };
+        drop(permit);
         let _ = tx.send(last).await;
     }
 

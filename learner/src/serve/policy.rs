@@ -246,10 +246,7 @@ impl Policy for PolicyService {
         };
         let (tx, rx) = tokio::sync::mpsc::channel(4);
         let requests = request.into_inner();
-        tokio::spawn(async move {
-            session.run(requests, tx).await;
-            drop(permit);
-        });
+        tokio::spawn(session.run(requests, tx, permit));
         Ok(Response::new(Box::pin(
             tokio_stream::wrappers::ReceiverStream::new(rx),
         )))
