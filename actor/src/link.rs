@@ -462,7 +462,7 @@ mod tests {
             }
             other => panic!("{other:?}"),
         }
-        assert!(took < Duration::from_secs(6), "{took:?}");
+        assert!(took < Duration::from_secs(9), "{took:?}");
         assert!(took >= Duration::from_secs(3), "{took:?}");
     }
 

@@ -173,7 +173,9 @@ fn bad_arguments_are_ex_usage_and_a_stopped_eval_prints_nothing() {
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
-    std::thread::sleep(std::time::Duration::from_secs(2));
+    // Once it catches signals, a while into its million episodes.
+    crate::catches_sigint(child.id());
+    std::thread::sleep(std::time::Duration::from_millis(500));
     assert!(
         child.try_wait().unwrap().is_none(),
         "finished before the signal"

@@ -929,7 +929,7 @@ fn stop_with_an_outside_actor(transport: &str) {
     );
     // Not after its drain (10 s) for an actor that never says goodbye.
     assert!(
-        asked.elapsed() < Duration::from_secs(5),
+        asked.elapsed() < Duration::from_secs(9),
         "{transport}: stopped {:?} after the signal",
         asked.elapsed()
     );

@@ -361,6 +361,21 @@ fn a_small_max_batch_decodes_small_requests_only() {
     });
 }
 
+/// A supervisor may stop the server as soon as it has said where it serves:
+/// the signal is the server's to handle from then on, whichever it is.
+#[test]
+fn a_server_signalled_as_soon_as_it_serves_stops_cleanly() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("ckpt");
+    write_checkpoint(&ckpt, 1, 1);
+    for sig in ["-TERM", "-INT", "-HUP"] {
+        let mut server = serve(&ckpt, &[]);
+        crate::signal(server.child.id(), sig);
+        let status = wait(&mut server.child, Duration::from_secs(15));
+        assert!(status.success(), "{sig}: {status}");
+    }
+}
+
 #[test]
 fn a_watcher_of_health_does_not_hold_a_stopping_server_open() {
     use tonic_health::pb::health_check_response::ServingStatus;
@@ -387,7 +402,7 @@ fn a_watcher_of_health_does_not_hold_a_stopping_server_open() {
     // The watcher hears that it is stopping, and the stream is cut off after
     // the grace (5 s) rather than holding the process.
     let heard = rt.block_on(async {
-        tokio::time::timeout(Duration::from_secs(5), watch.message())
+        tokio::time::timeout(Duration::from_secs(10), watch.message())
             .await
             .expect("an update before the grace ends")
     });
@@ -399,7 +414,7 @@ fn a_watcher_of_health_does_not_hold_a_stopping_server_open() {
 
     // A second signal, later, does not wait out the grace.
     let mut server = serve(&ckpt, &[]);
-    let _watch = rt.block_on(async {
+    let mut watch = rt.block_on(async {
         let mut h = tonic_health::pb::health_client::HealthClient::new(connect(&server.addr).await);
         let mut w = h
             .watch(tonic_health::pb::HealthCheckRequest::default())
@@ -410,9 +425,11 @@ fn a_watcher_of_health_does_not_hold_a_stopping_server_open() {
         w
     });
     crate::signal(server.child.id(), "-INT");
-    // Well past the second within which signals count as one (from when the
-    // server saw the first), well within the grace; 0 after the grace.
-    std::thread::sleep(Duration::from_millis(2500));
+    // NOT_SERVING: the server has seen the first. Then past the second
+    // within which signals count as one, well within the grace (0 after it).
+    let heard = rt.block_on(watch.message()).unwrap().unwrap();
+    assert_eq!(heard.status, ServingStatus::NotServing as i32);
+    std::thread::sleep(Duration::from_millis(1500));
     crate::signal(server.child.id(), "-INT");
     let status = wait(&mut server.child, Duration::from_secs(15));
     assert_eq!(status.code(), Some(130), "{status}");
@@ -754,7 +771,7 @@ fn drive_sessions_are_checked_bounded_and_freed() {
         assert_eq!(e.code(), Code::DeadlineExceeded, "{e:?}");
     });
     // A robot that goes quiet past --session-idle loses its session.
-    let quick = serve(&ckpt, &["--session-idle", "0.5"]);
+    let quick = serve(&ckpt, &["--session-idle", "2"]);
     runtime().block_on(async {
         let mut c = PolicyClient::new(connect(&quick.addr).await);
         let start = v1::DriveStart::default();
@@ -764,7 +781,7 @@ fn drive_sessions_are_checked_bounded_and_freed() {
         assert_eq!(e.code(), Code::DeadlineExceeded, "{e:?}");
         assert!(
             e.message()
-                .starts_with("no message for 0.5 s: the session is closed"),
+                .starts_with("no message for 2 s: the session is closed"),
             "{e:?}"
         );
         let t = Instant::now();

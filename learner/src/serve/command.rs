@@ -142,25 +142,44 @@ impl ServeArgs {
 }
 
 /// Resolves once SIGINT or SIGTERM arrives.
-async fn stop_signal() {
-    let ctrl_c = tokio::signal::ctrl_c();
+/// SIGINT, SIGTERM and SIGHUP, caught from the moment this is made. Made
+/// before the "serving" line: a supervisor that stops the server as soon as
+/// it has read that line must find the signal caught, not fatal.
+struct StopSignals {
     #[cfg(unix)]
-    {
-        use tokio::signal::unix::{SignalKind, signal};
-        match signal(SignalKind::terminate()) {
-            Ok(mut term) => {
-                tokio::select! {
-                    _ = ctrl_c => {}
-                    _ = term.recv() => {}
-                }
-            }
-            Err(_) => {
-                let _ = ctrl_c.await;
-            }
+    int: tokio::signal::unix::Signal,
+    #[cfg(unix)]
+    term: tokio::signal::unix::Signal,
+    #[cfg(unix)]
+    hup: tokio::signal::unix::Signal,
+}
+
+impl StopSignals {
+    fn new() -> std::io::Result<StopSignals> {
+        #[cfg(unix)]
+        {
+            use tokio::signal::unix::{SignalKind, signal};
+            Ok(StopSignals {
+                int: signal(SignalKind::interrupt())?,
+                term: signal(SignalKind::terminate())?,
+                hup: signal(SignalKind::hangup())?,
+            })
         }
+        #[cfg(not(unix))]
+        Ok(StopSignals {})
     }
-    #[cfg(not(unix))]
-    let _ = ctrl_c.await;
+
+    /// The next of them.
+    async fn recv(&mut self) {
+        #[cfg(unix)]
+        tokio::select! {
+            _ = self.int.recv() => {}
+            _ = self.term.recv() => {}
+            _ = self.hup.recv() => {}
+        }
+        #[cfg(not(unix))]
+        let _ = tokio::signal::ctrl_c().await;
+    }
 }
 
 /// `sweep serve`.
@@ -207,6 +226,7 @@ async fn serve(c: ServeConfig, security: super::security::Security) -> anyhow::R
         proto::v1::policy_server::PolicyServer::<PolicyService>::NAME,
     ])
     .await;
+    let mut signals = StopSignals::new().context("cannot catch the stop signals")?;
     {
         let s = served.borrow();
         tracing::info!(config = ?c, "serve");
@@ -222,14 +242,14 @@ async fn serve(c: ServeConfig, security: super::security::Security) -> anyhow::R
         .add_service(InterceptedService::new(reflection_alpha, auth.clone()))
         .add_service(InterceptedService::new(policy.server(), auth))
         .serve_with_incoming_shutdown(incoming(listener), async move {
-            stop_signal().await;
+            signals.recv().await;
             eprintln!("stopping: ending open Drive sessions (a second signal quits at once)");
             // As every sweep command: one more, later, does not wait out the
             // drain (Health watchers hold it for its whole grace).
             let first = std::time::Instant::now();
             tokio::spawn(async move {
                 loop {
-                    stop_signal().await;
+                    signals.recv().await;
                     if first.elapsed() >= actor::signals::SAME_SIGNAL {
                         eprintln!("a second signal: quitting at once");
                         std::process::exit(actor::signals::EXIT_SIGNALLED);

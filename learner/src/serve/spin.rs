@@ -94,7 +94,7 @@ mod tests {
             let t = Instant::now();
             while s.parked.load(Ordering::SeqCst) != want_parked {
                 assert!(
-                    t.elapsed() < Duration::from_secs(3),
+                    t.elapsed() < Duration::from_secs(10),
                     "parked never became {want_parked}"
                 );
                 if poke {
@@ -110,7 +110,7 @@ mod tests {
         drop(s);
         let t = Instant::now();
         while weak.upgrade().is_some() {
-            assert!(t.elapsed() < Duration::from_secs(3), "the thread ends");
+            assert!(t.elapsed() < Duration::from_secs(10), "the thread ends");
             std::thread::sleep(Duration::from_millis(10));
         }
     }

@@ -112,6 +112,9 @@ pub(super) fn with_actor_processes(
         shm: shm.clone(),
     };
     let (hub, mut ingress) = Hub::new(info, published(run, None));
+    // Before it serves, so that `sweep status` shows the target from the
+    // first answer on.
+    hub.set_progress(progress(run));
     // Shared memory first: an actor may register the moment gRPC serves.
     let shm_ingest = match &shm {
         Some(names) => Some(crate::serve::shm::ShmIngest::start(
@@ -164,9 +167,6 @@ pub(super) fn with_actor_processes(
     } else {
         None
     };
-    // From the start, so that `sweep status` shows the target before the
-    // first batch arrives.
-    hub.set_progress(progress(run));
     let mut last_accounting = Instant::now();
     let mut last_progress = Instant::now();
     let mut stopped = false;
