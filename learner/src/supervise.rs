@@ -10,6 +10,24 @@ use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+/// Why the actors could not be kept running.
+#[derive(Debug, thiserror::Error)]
+pub enum SupervisorError {
+    #[error("cannot find this program's binary to start actors from: {0}")]
+    OwnBinary(std::io::Error),
+    #[error("cannot start actor process {name} ({exe}): {source}")]
+    Spawn {
+        name: String,
+        exe: String,
+        source: std::io::Error,
+    },
+    #[error("actor process {name} keeps failing ({status}); giving up")]
+    GaveUp {
+        name: String,
+        status: std::process::ExitStatus,
+    },
+}
+
 /// How the actors are started.
 #[derive(Debug, Clone)]
 pub struct ActorCommand {
@@ -84,11 +102,15 @@ const RESTARTS: Restarts = Restarts {
 const STEADY: Duration = Duration::from_secs(60);
 
 impl Supervisor {
-    pub fn start(command: ActorCommand, n: usize) -> anyhow::Result<Supervisor> {
+    pub fn start(command: ActorCommand, n: usize) -> Result<Supervisor, SupervisorError> {
         Supervisor::start_with(command, n, RESTARTS)
     }
 
-    fn start_with(command: ActorCommand, n: usize, policy: Restarts) -> anyhow::Result<Supervisor> {
+    fn start_with(
+        command: ActorCommand,
+        n: usize,
+        policy: Restarts,
+    ) -> Result<Supervisor, SupervisorError> {
         let mut s = Supervisor {
             command,
             slots: Vec::new(),
@@ -109,8 +131,8 @@ impl Supervisor {
         Ok(s)
     }
 
-    fn spawn(&self, i: usize) -> anyhow::Result<(Child, std::thread::JoinHandle<()>)> {
-        let exe = own_binary()?;
+    fn spawn(&self, i: usize) -> Result<(Child, std::thread::JoinHandle<()>), SupervisorError> {
+        let exe = own_binary().map_err(SupervisorError::OwnBinary)?;
         let c = &self.command;
         let mut command = Command::new(&exe);
         // Named as the command it is (in `ps`, and in its own usage lines),
@@ -141,12 +163,10 @@ impl Supervisor {
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
             .spawn()
-            .map_err(|e| {
-                anyhow::anyhow!(
-                    "cannot start actor process {} ({}): {e}",
-                    actor_name(i),
-                    exe.display()
-                )
+            .map_err(|source| SupervisorError::Spawn {
+                name: actor_name(i),
+                exe: exe.display().to_string(),
+                source,
             })?;
         let stdout = child.stdout.take().expect("piped");
         let sessions = self.sessions.clone();
@@ -190,7 +210,7 @@ impl Supervisor {
     }
 
     /// Restarts actors that exited; call it regularly while training.
-    pub fn check(&mut self) -> anyhow::Result<()> {
+    pub fn check(&mut self) -> Result<(), SupervisorError> {
         for i in 0..self.slots.len() {
             let exited = match self.slots[i].child.as_mut().map(Child::try_wait) {
                 Some(Ok(Some(status))) => Some(status),
@@ -207,7 +227,7 @@ impl Supervisor {
             }
             let name = actor_name(i);
             if slot.restarts >= self.policy.max {
-                anyhow::bail!("actor process {name} keeps failing ({status}); giving up");
+                return Err(SupervisorError::GaveUp { name, status });
             }
             tracing::warn!(actor = %name, %status, "actor process exited; restarting it");
             slot.restarts += 1;

@@ -161,6 +161,7 @@ fn the_bench_suite_measures_every_figure() {
         path_str(dir.path()),
     ]);
     let v: serde_json::Value = serde_json::from_str(&read(&dir.path().join("perf.json"))).unwrap();
+    assert_eq!(v["seconds"].as_f64(), Some(0.2), "{v}");
     let figures = v["figures"].as_array().unwrap();
     assert_eq!(figures.len(), 10, "{out}");
     for f in figures {

@@ -320,6 +320,8 @@ pub fn run(args: &SuiteArgs) -> anyhow::Result<()> {
         let json = serde_json::json!({
             "cpu": crate::campaign::cpu_model(),
             "cores": std::thread::available_parallelism().map_or(1, |n| n.get()),
+            // What the figures stand on: each one's measuring window.
+            "seconds": args.seconds,
             "figures": figures,
         });
         crate::atomic::write_atomic(

@@ -260,6 +260,8 @@ impl Learner for LearnerService {
                     Status::invalid_argument(e.to_string())
                 }
                 RegisterError::Full => Status::resource_exhausted(e.to_string()),
+                // The server's fault, but passing (the OS's source of
+                // randomness failed once): an actor retries UNAVAILABLE.
                 RegisterError::NoRandomness => Status::unavailable(e.to_string()),
             })?;
         let id = session.actor_id;

@@ -3,7 +3,7 @@
 //! publications.
 
 use super::hub::Published;
-use crate::agent_spec::{load_weights, weights_file};
+use crate::agent_spec::{AgentSpecError, load_weights, weights_file};
 use shared::model::{Network, ObsLayout, PaperMlp, decode};
 use std::path::Path;
 use std::sync::Arc;
@@ -24,7 +24,7 @@ pub struct Served {
 pub type ServedRx = watch::Receiver<Arc<Served>>;
 
 /// Reads and decodes a checkpoint; the error names the file.
-pub fn load(path: &Path) -> anyhow::Result<Served> {
+pub fn load(path: &Path) -> Result<Served, AgentSpecError> {
     let (_, header, net) = load_weights(path)?;
     Ok(Served {
         net,
@@ -93,7 +93,7 @@ pub fn watch_checkpoint(
             // Answers keep their meaning: a network of another layout or
             // kind would read the same queries otherwise. Such a file is
             // whole, so it is read again only once it is replaced.
-            let loaded = load(&path).and_then(|s| {
+            let loaded = load(&path).map_err(anyhow::Error::from).and_then(|s| {
                 if (s.layout, s.net.kind()) == (layout, kind) {
                     return Ok(s);
                 }

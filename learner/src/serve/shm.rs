@@ -72,10 +72,25 @@ fn take_record(hub: &Hub, r: &ShmRecord) -> Option<Ingress> {
     }
 }
 
+/// Why the shared-memory ingest did not start.
+#[derive(Debug, thiserror::Error)]
+pub enum ShmIngestError {
+    #[error("cannot set up shared memory: {0}")]
+    Setup(#[from] shm::ShmError),
+    #[error("cannot start the shared-memory thread: {0}")]
+    Thread(std::io::Error),
+    #[error("the shared-memory thread ended as it started")]
+    ThreadEnded,
+}
+
 impl ShmIngest {
     /// Creates the run's services (cleaning what dead nodes left) and starts
     /// the thread; fails if shared memory cannot be set up.
-    pub fn start(hub: Arc<Hub>, names: &ShmNames, actors: usize) -> anyhow::Result<ShmIngest> {
+    pub fn start(
+        hub: Arc<Hub>,
+        names: &ShmNames,
+        actors: usize,
+    ) -> Result<ShmIngest, ShmIngestError> {
         shm::prepare_root(&names.root)?;
         let cfg = shm::config(&names.prefix, &names.root)?;
         let quit = Arc::new(AtomicBool::new(false));
@@ -206,7 +221,8 @@ impl ShmIngest {
                 // An actor killed at the end (one that outlived its grace)
                 // left its segments; a dead node's are removed only here.
                 node.try_cleanup_dead_nodes();
-            })?;
+            })
+            .map_err(ShmIngestError::Thread)?;
         match ready_rx.recv() {
             Ok(Ok(())) => Ok(ShmIngest {
                 quit,
@@ -214,8 +230,8 @@ impl ShmIngest {
                 prefix: names.prefix.clone(),
                 root: names.root.clone(),
             }),
-            Ok(Err(e)) => Err(anyhow::anyhow!("cannot set up shared memory: {e}")),
-            Err(_) => Err(anyhow::anyhow!("the shared-memory thread failed to start")),
+            Ok(Err(e)) => Err(e.into()),
+            Err(_) => Err(ShmIngestError::ThreadEnded),
         }
     }
 
