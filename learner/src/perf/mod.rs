@@ -144,9 +144,9 @@ pub fn policy_server_for(
     rt.spawn(async move {
         let _keep = (keep, stop);
         let policy = PolicyService::new(served, Limits::default(), stopping).with_spinner(spinner);
-        let _ = crate::serve::grpc::builder()
+        let _ = crate::serve::server::builder()
             .add_service(policy.server())
-            .serve_with_incoming(crate::serve::grpc::incoming(listener))
+            .serve_with_incoming(crate::serve::server::incoming(listener))
             .await;
     });
     Ok((rt, addr))

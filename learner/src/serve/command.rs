@@ -1,9 +1,9 @@
 //! `sweep serve`: the Policy service for a checkpoint, reloaded when the
 //! checkpoint file is replaced, until SIGINT or SIGTERM.
 
-use super::grpc::{health_and_reflection, incoming, secured};
 use super::live::watch_checkpoint;
 use super::policy::{Limits, MAX_BATCH, MAX_SESSIONS, PolicyService};
+use super::server::{health_and_reflection, incoming, secured};
 use crate::config::{ConfigError, load_toml};
 use anyhow::Context;
 use clap::Args;
@@ -259,7 +259,7 @@ async fn serve(c: ServeConfig, security: super::security::Security) -> anyhow::R
             reporter.stopping().await;
             let _ = stop_tx.send(true);
         });
-    super::grpc::drained(server, stopping)
+    super::server::drained(server, stopping)
         .await
         .context("the policy server failed")?;
     drop(served);

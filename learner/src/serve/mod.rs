@@ -9,6 +9,7 @@ pub mod live;
 pub mod observation;
 pub mod policy;
 pub mod security;
+pub mod server;
 pub mod shm;
 pub mod spin;
 
