@@ -177,6 +177,19 @@ pub fn main() -> ExitCode {
         }
     };
     init_logging();
+    // The long commands catch their stop signals from the start: one that
+    // comes while they set up is then theirs to handle (they stop at their
+    // first look at the flag), not fatal.
+    if matches!(
+        cli.command,
+        Command::Train(_)
+            | Command::Learner(_)
+            | Command::Eval(_)
+            | Command::Campaign(_)
+            | Command::BenchSuite(_)
+    ) {
+        crate::signals::stop_flag();
+    }
     let result = match &cli.command {
         Command::Train(args) => {
             crate::train::check_resume_args(args).and_then(|()| crate::train::run(args))

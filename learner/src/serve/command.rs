@@ -141,10 +141,9 @@ impl ServeArgs {
     }
 }
 
-/// Resolves once SIGINT or SIGTERM arrives.
 /// SIGINT, SIGTERM and SIGHUP, caught from the moment this is made. Made
-/// before the "serving" line: a supervisor that stops the server as soon as
-/// it has read that line must find the signal caught, not fatal.
+/// before anything else: a supervisor that stops the server as soon as it
+/// has read its "serving" line must find the signal caught, not fatal.
 struct StopSignals {
     #[cfg(unix)]
     int: tokio::signal::unix::Signal,
@@ -203,6 +202,9 @@ pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
 async fn serve(c: ServeConfig, security: super::security::Security) -> anyhow::Result<()> {
     use tonic::server::NamedService;
     use tonic::service::interceptor::InterceptedService;
+    // First: a signal while the checkpoint loads is then a clean stop once
+    // the server runs.
+    let mut signals = StopSignals::new().context("cannot catch the stop signals")?;
     let (served, refused) =
         watch_checkpoint(&c.checkpoint, seconds("reload_every", c.reload_every)?)?;
     let listener = tokio::net::TcpListener::bind(&c.listen)
@@ -226,7 +228,6 @@ async fn serve(c: ServeConfig, security: super::security::Security) -> anyhow::R
         proto::v1::policy_server::PolicyServer::<PolicyService>::NAME,
     ])
     .await;
-    let mut signals = StopSignals::new().context("cannot catch the stop signals")?;
     {
         let s = served.borrow();
         tracing::info!(config = ?c, "serve");
