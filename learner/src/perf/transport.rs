@@ -77,10 +77,48 @@ fn send_on_request(sink: &mut dyn Sink, data: &[Transition], go: &std::sync::mps
 
 /// Names of a run of its own for this process.
 pub fn names(tag: &str) -> ShmNames {
-    let run = format!("bench-{tag}-{}", std::process::id());
+    remove_dead_runs(tag);
+    bench_names(tag, std::process::id())
+}
+
+fn bench_names(tag: &str, pid: u32) -> ShmNames {
+    let run = format!("bench-{tag}-{pid}");
     ShmNames {
         prefix: shm::prefix_for(&run),
         root: shm::root_for(&run),
+    }
+}
+
+/// Removes the files of `tag` runs whose process is gone: one quit by a
+/// second signal, or killed, mid-measurement, never removes its own, and
+/// its process id names them, so no later run would.
+fn remove_dead_runs(tag: &str) {
+    let start = shm::prefix_for(&format!("bench-{tag}-"));
+    let start = start.strip_suffix('_').unwrap_or(&start);
+    let Ok(dir) = std::fs::read_dir("/dev/shm") else {
+        return;
+    };
+    let mut dead = std::collections::BTreeSet::new();
+    for e in dir.flatten() {
+        let name = e.file_name();
+        let Some(pid) = name
+            .to_str()
+            .and_then(|n| n.strip_prefix(start))
+            .and_then(|rest| rest.split('_').next())
+            .and_then(|pid| pid.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if pid != std::process::id() && !std::path::Path::new(&format!("/proc/{pid}")).exists() {
+            dead.insert(pid);
+        }
+    }
+    for pid in dead {
+        tracing::info!(
+            pid,
+            "removing the shared-memory files of a bench run that is gone"
+        );
+        cleanup(&bench_names(tag, pid));
     }
 }
 
@@ -211,4 +249,32 @@ pub fn grpc_one_actor() -> anyhow::Result<Harness> {
         stop: None,
         _rt: Some(rt),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_gone_bench_runs_files_are_removed_by_the_next_one() {
+        // No process has this id (beyond any pid_max).
+        let gone = bench_names("leftover", 4_000_000_000);
+        let mine = bench_names("leftover", std::process::id());
+        let files = [
+            format!("/dev/shm/{}x.data", gone.prefix),
+            format!("/dev/shm/{}x.data", mine.prefix),
+        ];
+        for f in &files {
+            std::fs::write(f, "x").unwrap();
+        }
+        std::fs::create_dir_all(&gone.root).unwrap();
+        let names = names("leftover");
+        assert_eq!(names.prefix, mine.prefix);
+        assert!(!std::path::Path::new(&files[0]).exists());
+        assert!(!std::path::Path::new(&gone.root).exists());
+        // This process's own are its to remove.
+        assert!(std::path::Path::new(&files[1]).exists());
+        cleanup(&mine);
+        assert!(!std::path::Path::new(&files[1]).exists());
+    }
 }
