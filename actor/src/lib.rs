@@ -5,6 +5,17 @@
 //! learner with transitions, and the actor process that streams them to a
 //! learner over gRPC or shared memory.
 
+/// `eprintln!` without its panic: a message to a stderr that has gone (a
+/// pipe whose reader a Ctrl-C also stopped, a terminal hung up) is lost,
+/// not a crash at the end of a stop that has saved everything.
+#[macro_export]
+macro_rules! say {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stderr(), $($arg)*);
+    }};
+}
+
 pub mod credentials;
 pub mod link;
 pub mod pool;

@@ -17,7 +17,7 @@ fn main() -> ExitCode {
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         Err(e) if e.kind() == clap::error::ErrorKind::InvalidUtf8 => {
-            eprintln!("{}", shared::error_text::not_utf8(std::env::args_os()));
+            actor::say!("{}", shared::error_text::not_utf8(std::env::args_os()));
             return ExitCode::from(64);
         }
         Err(e) => {
@@ -36,7 +36,7 @@ fn main() -> ExitCode {
     match actor::process::run(&cli.args, &stop) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e}");
+            actor::say!("error: {e}");
             ExitCode::from(e.exit_code())
         }
     }

@@ -26,7 +26,7 @@ pub fn on_signals(stop: Arc<AtomicBool>) -> Result<(), ctrlc::Error> {
         match *first {
             None => *first = Some(Instant::now()),
             Some(at) if at.elapsed() >= SAME_SIGNAL => {
-                eprintln!("a second signal: quitting at once");
+                crate::say!("a second signal: quitting at once");
                 std::process::exit(EXIT_SIGNALLED);
             }
             Some(_) => {}

@@ -162,7 +162,7 @@ pub fn main() -> ExitCode {
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         Err(e) if e.kind() == clap::error::ErrorKind::InvalidUtf8 => {
-            eprintln!("{}", shared::error_text::not_utf8(std::env::args_os()));
+            actor::say!("{}", shared::error_text::not_utf8(std::env::args_os()));
             return ExitCode::from(EXIT_USAGE);
         }
         Err(e) => {
@@ -214,7 +214,7 @@ pub fn main() -> ExitCode {
         Err(err) if err.downcast_ref::<crate::stdout::ReaderGone>().is_some() => ExitCode::SUCCESS,
         Err(err) => {
             // Each cause once: hyper repeats its source in its own text.
-            eprintln!("error: {}", shared::error_text::chain(err.as_ref()));
+            actor::say!("error: {}", shared::error_text::chain(err.as_ref()));
             ExitCode::from(exit_code(&err))
         }
     }

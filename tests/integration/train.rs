@@ -681,3 +681,39 @@ fn a_run_killed_while_it_started_starts_afresh() {
     assert!(err.contains("resume.state: cannot read: "), "{err}");
     assert!(!out.status.success());
 }
+
+/// `sweep train 2>&1 | tee log` and Ctrl-C: the signal stops `tee` too, and
+/// what the stopping run says then goes to a closed pipe. It is lost; the
+/// run still saves its state and exits 0 (it used to panic, exit 101).
+#[test]
+fn a_stop_whose_stderr_has_gone_still_saves_and_exits_cleanly() {
+    use std::io::BufRead;
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_sweep-under-test"))
+        .args([
+            "train",
+            "--preset",
+            "paper",
+            "--episodes",
+            "2000",
+            "--run-dir",
+        ])
+        .arg(&run)
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut err = std::io::BufReader::new(child.stderr.take().unwrap());
+    let mut line = String::new();
+    while !line.contains("learner listening") {
+        line.clear();
+        assert!(err.read_line(&mut line).unwrap() > 0, "no listening line");
+    }
+    drop(err);
+    crate::signal(child.id(), "-INT");
+    let status = crate::wait(&mut child, std::time::Duration::from_secs(60));
+    assert!(status.success(), "{status}");
+    assert!(run.join("checkpoints/resume.state").exists());
+}

@@ -86,14 +86,14 @@ fn train_step(t: &TrainSpec, dir: &Path, stop: &AtomicBool) -> anyhow::Result<()
         }
     }
     if dir.join("checkpoints/final").join(WEIGHTS_FILE).exists() {
-        eprintln!("training: done in an earlier run ({})", dir.display());
+        actor::say!("training: done in an earlier run ({})", dir.display());
         return Ok(());
     }
     let resume = dir.join("checkpoints").join(RESUME_FILE).exists();
     if !resume && dir.join(CONFIG_FILE).exists() {
         // Started, but stopped before it saved a state to continue from
         // (killed): it starts again.
-        eprintln!(
+        actor::say!(
             "training: {} has no state to continue from; starting it again",
             dir.display()
         );
@@ -594,7 +594,7 @@ pub fn run(args: &CampaignArgs) -> anyhow::Result<()> {
         &meta_path,
         serde_json::to_string_pretty(&finished.meta)?.as_bytes(),
     )?;
-    eprintln!(
+    actor::say!(
         "campaign {}: {} episodes; results in {}",
         campaign.name,
         total,

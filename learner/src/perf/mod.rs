@@ -188,7 +188,7 @@ pub fn measure(seconds: f64) -> anyhow::Result<Vec<Figure>> {
     // harness then removes what it made (shared-memory files among them).
     let stop = crate::signals::stop_flag();
     let mut add = |name, value, unit, target, how| -> anyhow::Result<()> {
-        eprintln!("{name}: {value:.3} {unit}");
+        actor::say!("{name}: {value:.3} {unit}");
         out.push(Figure {
             name,
             value,

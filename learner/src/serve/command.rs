@@ -231,9 +231,11 @@ async fn serve(c: ServeConfig, security: super::security::Security) -> anyhow::R
     {
         let s = served.borrow();
         tracing::info!(config = ?c, "serve");
-        eprintln!(
+        actor::say!(
             "serving {} (weights version {}, {} observation) on {addr}",
-            s.source, s.version, s.layout
+            s.source,
+            s.version,
+            s.layout
         );
     }
     let (mut server, auth) = secured(security)?;
@@ -244,7 +246,7 @@ async fn serve(c: ServeConfig, security: super::security::Security) -> anyhow::R
         .add_service(InterceptedService::new(policy.server(), auth))
         .serve_with_incoming_shutdown(incoming(listener), async move {
             signals.recv().await;
-            eprintln!("stopping: ending open Drive sessions (a second signal quits at once)");
+            actor::say!("stopping: ending open Drive sessions (a second signal quits at once)");
             // As every sweep command: one more, later, does not wait out the
             // drain (Health watchers hold it for its whole grace).
             let first = std::time::Instant::now();
@@ -252,7 +254,7 @@ async fn serve(c: ServeConfig, security: super::security::Security) -> anyhow::R
                 loop {
                     signals.recv().await;
                     if first.elapsed() >= actor::signals::SAME_SIGNAL {
-                        eprintln!("a second signal: quitting at once");
+                        actor::say!("a second signal: quitting at once");
                         std::process::exit(actor::signals::EXIT_SIGNALLED);
                     }
                 }

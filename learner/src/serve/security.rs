@@ -145,7 +145,7 @@ impl SecurityArgs {
                     )));
                 }
                 // Printed, not logged: RUST_LOG=error must not hide it.
-                eprintln!(
+                actor::say!(
                     "warning: serving {listen} without {} (--insecure): anyone who can reach it can use it",
                     missing.join(" and ")
                 );

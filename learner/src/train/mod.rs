@@ -370,7 +370,7 @@ impl Run {
         if !later.is_empty() {
             // Left, not removed: they are sound networks of the undone part,
             // and the run writes each again as it comes back to it.
-            eprintln!(
+            actor::say!(
                 "warning: {} in {} {} of the undone part of the run (after episode {}): \
                  the run writes {} again when it gets there",
                 later.join(", "),
@@ -712,7 +712,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         (None, c) => {
             let preset = c.as_ref().map_or("paper", |c| c.preset.as_str());
             let d = fresh_run_dir(Path::new("runs"), preset);
-            eprintln!("writing the run to {}", d.display());
+            actor::say!("writing the run to {}", d.display());
             d
         }
     };
@@ -749,7 +749,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         // refusing both commands would leave the directory to be removed
         // by hand. Its untrained checkpoints go, so that none passes for
         // the new run's (a `best` where the new run validates nothing).
-        eprintln!(
+        actor::say!(
             "{}: its run stopped before it saved its first state (nothing was trained); \
              starting it afresh",
             dir.display()
@@ -795,7 +795,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     } else {
         match Run::resume(dir) {
             Err(e) if e.downcast_ref::<Finished>().is_some() => {
-                eprintln!("{e}");
+                actor::say!("{e}");
                 return Ok(());
             }
             resumed => resumed?,
@@ -817,7 +817,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
                 match run.save_state() {
                     Err(why) => tracing::warn!("the state at the failure was not saved: {why:#}"),
                     // Said as every other stop says it (a campaign says its own).
-                    Ok(()) if !args.caller_resumes => eprintln!(
+                    Ok(()) if !args.caller_resumes => actor::say!(
                         "the state after {} episodes is saved; once the actors can run, \
                          continue with: {}",
                         run.counters.episodes,
@@ -848,11 +848,11 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         let last = run.checkpoint_validated("final");
         let final_dir = run.dir.join("checkpoints/final");
         match (&saved, &last) {
-            (Err(_), Ok(())) => eprintln!(
+            (Err(_), Ok(())) => actor::say!(
                 "the trained network is written to {}; the run's state is not:",
                 final_dir.display()
             ),
-            (Err(_), Err(f)) => eprintln!(
+            (Err(_), Err(f)) => actor::say!(
                 "{} is not written either ({f:#}); the run's state:",
                 final_dir.display()
             ),
@@ -864,15 +864,15 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         saved?;
     }
     if stopped && args.caller_resumes {
-        eprintln!("stopped after {} episodes", run.counters.episodes);
+        actor::say!("stopped after {} episodes", run.counters.episodes);
     } else if stopped {
-        eprintln!(
+        actor::say!(
             "stopped after {} episodes; continue with: {}",
             run.counters.episodes,
             resume_hint(args, &run.dir)
         );
     } else {
-        eprintln!(
+        actor::say!(
             "trained {} ({} updates); checkpoints in {}",
             crate::report::counted(run.counters.episodes as usize, "episode"),
             run.dqn.updates(),

@@ -138,7 +138,7 @@ pub(super) fn with_actor_processes(
         remote.security.clone(),
     ))];
     tracing::info!(%addr, run = %run_id, "learner listening");
-    eprintln!("learner listening on {addr} (run {run_id})");
+    actor::say!("learner listening on {addr} (run {run_id})");
     // The actors it starts itself reach it over loopback: in the clear (but
     // with the token) on a port of their own when the public one is TLS.
     let local = if remote.security.tls.is_some() && remote.spawn > 0 {
@@ -262,7 +262,7 @@ pub(super) fn with_actor_processes(
                 } else {
                     ""
                 };
-                eprintln!("waiting for the actors to stop (the state is saved{quits})");
+                actor::say!("waiting for the actors to stop (the state is saved{quits})");
             }
         }
         let next = rt.block_on(async {
